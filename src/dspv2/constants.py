@@ -1,0 +1,17 @@
+"""Batch keys shared by datasets, policies, the simulator and the server (DESIGN §4).
+
+Observation batches are flat dicts of tensors. A policy declares which keys it consumes.
+"""
+
+OBS_IMAGES = "images"  # (B, V, 3, H, W) float in [0, 1] or uint8, views in embodiment order
+OBS_STATE = "state"  # (B, D) the embodiment vector at the current step, robot units
+OBS_VOXEL_COORDS = "voxel_coords"  # (M, 4) int32 [batch, x, y, z] voxel indices — the sparse "voxels" batch
+OBS_VOXEL_FEATS = "voxel_feats"  # (M, C) float32 per-voxel features (xyz in metres)
+OBS_POINTS = "points"  # (B, N, C) float32 sampled point cloud (xyz [+ rgb]) for DP3 / WB-VIMA
+ACTION = "action"  # (B, T, D) target chunk, robot units
+ACTION_IS_PAD = "action_is_pad"  # (B, T) bool, True where the chunk runs past the episode end
+
+# file names inside a pretrained folder (DESIGN §5)
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+NORMALIZATION_NAME = "normalization.json"

@@ -1,0 +1,266 @@
+"""Embodiments: the robot's action/state vector layout and its cameras, as data (DESIGN §2).
+
+An :class:`Embodiment` is an ordered list of :class:`Component` s and a list of
+:class:`CameraSpec` s. The action and the state share one vector layout:
+
+- ``se2_delta`` (3): chassis Δx, Δy, Δyaw per control step in the previous step's chassis frame;
+- ``pose`` (7): xyz (m) + unit quaternion (x, y, z, w) relative to the chassis/base frame;
+- ``scalar`` (1): e.g. a gripper opening in [0, 1], 1 = open.
+
+Presets live in :data:`PRESETS`; the default ``s1`` follows the Astribot S1 layout the DSPv2
+authors use (33 dims). A custom robot is a YAML block with the same fields.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from dspv2 import geometry
+
+ComponentKind = Literal["se2_delta", "pose", "scalar"]
+KIND_DIMS: dict[str, int] = {"se2_delta": 3, "pose": 7, "scalar": 1}
+
+
+@dataclass(frozen=True)
+class Component:
+    """One part of the action/state vector.
+
+    Args:
+        name: unique component name, e.g. ``left_arm``.
+        kind: ``se2_delta``, ``pose`` or ``scalar``.
+        low/high: optional physical range of a scalar (e.g. gripper 0..1), used for clipping commands.
+    """
+
+    name: str
+    kind: ComponentKind
+    low: float | None = None
+    high: float | None = None
+
+    def __post_init__(self) -> None:
+        if not self.name or not self.name.replace("_", "").isalnum():
+            raise ValueError(f"component name {self.name!r} must be a non-empty identifier")
+        if self.kind not in KIND_DIMS:
+            raise ValueError(f"component {self.name!r}: kind {self.kind!r} not in {sorted(KIND_DIMS)}")
+        if (self.low is None) != (self.high is None):
+            raise ValueError(f"component {self.name!r}: give both low and high or neither")
+        if self.low is not None and self.high is not None and not self.low < self.high:
+            raise ValueError(f"component {self.name!r}: low {self.low} must be < high {self.high}")
+
+    @property
+    def dim(self) -> int:
+        return KIND_DIMS[self.kind]
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """A camera of the robot. Intrinsics are those of the native resolution (``width`` x ``height``).
+
+    Per-frame extrinsics ``T_base_cam`` (OpenCV: +z forward, +y down) are data, not config.
+    """
+
+    name: str
+    width: int = 0
+    height: int = 0
+    fx: float = 0.0
+    fy: float = 0.0
+    cx: float = 0.0
+    cy: float = 0.0
+    has_depth: bool = False
+
+    def __post_init__(self) -> None:
+        if not self.name:
+            raise ValueError("camera name must be non-empty")
+        if self.width < 0 or self.height < 0:
+            raise ValueError(f"camera {self.name!r}: negative image size {self.width}x{self.height}")
+
+    @property
+    def intrinsics(self) -> np.ndarray:
+        return np.array([self.fx, self.fy, self.cx, self.cy], dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class Embodiment:
+    """Ordered components (the vector layout) and cameras (``views`` order = policy input order)."""
+
+    name: str
+    components: tuple[Component, ...]
+    cameras: tuple[CameraSpec, ...] = ()
+    depth_camera: str | None = None
+
+    def __post_init__(self) -> None:
+        names = [c.name for c in self.components]
+        if not names:
+            raise ValueError(f"embodiment {self.name!r} has no components")
+        if len(set(names)) != len(names):
+            raise ValueError(f"embodiment {self.name!r}: duplicate component names {names}")
+        cams = [c.name for c in self.cameras]
+        if len(set(cams)) != len(cams):
+            raise ValueError(f"embodiment {self.name!r}: duplicate camera names {cams}")
+        if self.depth_camera is not None and self.depth_camera not in cams:
+            raise ValueError(f"embodiment {self.name!r}: depth_camera {self.depth_camera!r} not in {cams}")
+        bases = [c.name for c in self.components if c.kind == "se2_delta"]
+        if len(bases) > 1:
+            raise ValueError(
+                f"embodiment {self.name!r}: at most one se2_delta (chassis) component, got {bases}"
+            )
+
+    @classmethod
+    def from_config_str(cls, name: str) -> Embodiment:
+        """Lets a config say ``embodiment: s1`` instead of spelling out the layout."""
+        return get_embodiment(name)
+
+    @property
+    def chassis(self) -> str | None:
+        """Name of the mobile base component (the one se2_delta), or None for a fixed base."""
+        return next((c.name for c in self.components if c.kind == "se2_delta"), None)
+
+    # -- layout -------------------------------------------------------------------------------
+    @property
+    def dim(self) -> int:
+        return sum(c.dim for c in self.components)
+
+    @property
+    def component_names(self) -> list[str]:
+        return [c.name for c in self.components]
+
+    @property
+    def view_names(self) -> list[str]:
+        return [c.name for c in self.cameras]
+
+    def component(self, name: str) -> Component:
+        for c in self.components:
+            if c.name == name:
+                return c
+        raise KeyError(f"embodiment {self.name!r} has no component {name!r}; has {self.component_names}")
+
+    def slices(self) -> dict[str, slice]:
+        out, start = {}, 0
+        for c in self.components:
+            out[c.name] = slice(start, start + c.dim)
+            start += c.dim
+        return out
+
+    def slice(self, name: str) -> slice:
+        self.component(name)
+        return self.slices()[name]
+
+    def split(self, vec: Any) -> dict[str, Any]:
+        """``(..., D)`` -> ``{component: (..., dim)}`` views."""
+        self.check_vector(vec)
+        return {name: vec[..., s] for name, s in self.slices().items()}
+
+    def join(self, parts: dict[str, Any]) -> Any:
+        """Inverse of :meth:`split`; every component must be present."""
+        missing = [n for n in self.component_names if n not in parts]
+        if missing:
+            raise KeyError(f"embodiment {self.name!r}: missing components {missing}")
+        arrs = [parts[n] for n in self.component_names]
+        if geometry._is_torch(arrs[0]):
+            import torch
+
+            return torch.cat(arrs, -1)
+        return np.concatenate([np.asarray(a) for a in arrs], -1)
+
+    def indices(self, kinds: tuple[str, ...] | None = None, exclude: tuple[str, ...] = ()) -> list[int]:
+        """Flat vector indices of components of the given kinds, minus excluded components."""
+        idx = []
+        for c in self.components:
+            if (kinds is None or c.kind in kinds) and c.name not in exclude:
+                idx.extend(range(self.slice(c.name).start, self.slice(c.name).stop))
+        return idx
+
+    def quaternion_slices(self) -> list[slice]:
+        return [
+            slice(s.start + 3, s.start + 7)
+            for n, s in self.slices().items()
+            if self.component(n).kind == "pose"
+        ]
+
+    def state_indices(self) -> list[int]:
+        """Entries the policy sees as state: everything but the chassis (the paper excludes it)."""
+        return self.indices(exclude=(self.chassis,) if self.chassis else ())
+
+    def check_vector(self, vec: Any, what: str = "vector") -> None:
+        shape = tuple(vec.shape)
+        if not shape or shape[-1] != self.dim:
+            raise ValueError(
+                f"{what}: expected last dimension {self.dim} ({self.name} layout), got shape {shape}"
+            )
+
+    # -- conventions --------------------------------------------------------------------------
+    def standardize(self, vec: Any) -> Any:
+        """Normalize + sign-canonicalize every quaternion, wrap chassis yaw, clip bounded scalars."""
+        self.check_vector(vec)
+        out = vec.clone() if geometry._is_torch(vec) else np.array(vec, dtype=np.float64, copy=True)
+        for s in self.quaternion_slices():
+            out[..., s] = geometry.quat_standardize(out[..., s])
+        for c in self.components:
+            s = self.slice(c.name)
+            if c.kind == "se2_delta":
+                out[..., s.start + 2] = geometry.wrap_angle(out[..., s.start + 2])
+            elif c.kind == "scalar" and c.low is not None:
+                out[..., s] = out[..., s].clip(c.low, c.high)
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        from dspv2.configs import to_dict
+
+        return to_dict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Embodiment:
+        from dspv2.configs import from_dict
+
+        return from_dict(cls, data)
+
+
+def _s1() -> Embodiment:
+    return Embodiment(
+        name="s1",
+        components=(
+            Component("chassis", "se2_delta"),
+            Component("torso", "pose"),
+            Component("left_arm", "pose"),
+            Component("left_gripper", "scalar", 0.0, 1.0),
+            Component("right_arm", "pose"),
+            Component("right_gripper", "scalar", 0.0, 1.0),
+            Component("head", "pose"),
+        ),
+        # Native sizes/intrinsics of the real S1 cameras; the simulator reports its own per episode.
+        cameras=(
+            CameraSpec("head", 1280, 720, 748.029, 747.688, 633.376, 355.198, has_depth=True),
+            CameraSpec("left_wrist", 640, 360),
+            CameraSpec("right_wrist", 640, 360),
+            CameraSpec("torso", 1280, 720),
+        ),
+        depth_camera="head",
+    )
+
+
+def _r1() -> Embodiment:
+    """Galaxea R1 layout (BRS / WB-VIMA): chassis, torso, two 6-DoF arms with grippers, no head pose."""
+    return Embodiment(
+        name="r1",
+        components=(
+            Component("chassis", "se2_delta"),
+            Component("torso", "pose"),
+            Component("left_arm", "pose"),
+            Component("left_gripper", "scalar", 0.0, 1.0),
+            Component("right_arm", "pose"),
+            Component("right_gripper", "scalar", 0.0, 1.0),
+        ),
+        cameras=(CameraSpec("head", has_depth=True), CameraSpec("left_wrist"), CameraSpec("right_wrist")),
+        depth_camera="head",
+    )
+
+
+PRESETS = {"s1": _s1, "r1": _r1}
+
+
+def get_embodiment(name: str) -> Embodiment:
+    if name not in PRESETS:
+        raise KeyError(f"unknown embodiment preset {name!r}; presets: {sorted(PRESETS)}")
+    return PRESETS[name]()
