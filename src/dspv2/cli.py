@@ -1,0 +1,51 @@
+"""``dspv2 <command> [args]``: one entry point, each command implemented in its own module.
+
+Every command module exposes ``main(argv: list[str]) -> int`` and parses its own arguments, so a
+command is added by one line in :data:`COMMANDS` and imports only what it needs.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "quickstart": ("dspv2.quickstart", "collect demos, preprocess, train a CPU config, evaluate, print the table"),
+    "collect": ("dspv2.sim.collect", "record scripted-expert demonstrations in the simulator"),
+    "import": ("dspv2.data.importers.cli", "convert real-robot recordings (Astribot HDF5, ...) to episodes"),
+    "preprocess": ("dspv2.data.preprocess", "build the training cache (voxels, images, statistics)"),
+    "train": ("dspv2.training.cli", "train a policy (CPU, one GPU, or many via torchrun/accelerate)"),
+    "eval": ("dspv2.evaluation.cli", "evaluate a checkpoint in the simulator"),
+    "compare": ("dspv2.evaluation.compare", "train and evaluate several methods on several tasks"),
+    "serve": ("dspv2.serving.server", "serve a checkpoint over websocket + msgpack"),
+    "render": ("dspv2.sim.render", "write an mp4 / contact sheet of an episode file"),
+}
+
+
+def _usage() -> str:
+    width = max(len(c) for c in COMMANDS)
+    lines = ["usage: dspv2 <command> [options]   (dspv2 <command> --help for details)", "", "commands:"]
+    lines += [f"  {name.ljust(width)}  {help_}" for name, (_, help_) in COMMANDS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0
+    if argv[0] in ("-V", "--version"):
+        from dspv2 import __version__
+
+        print(__version__)
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"dspv2: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[name][0])
+    return int(module.main(rest) or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
