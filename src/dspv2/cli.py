@@ -10,7 +10,10 @@ import importlib
 import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "quickstart": ("dspv2.quickstart", "collect demos, preprocess, train a CPU config, evaluate, print the table"),
+    "quickstart": (
+        "dspv2.quickstart",
+        "collect demos, preprocess, train a CPU config, evaluate, print the table",
+    ),
     "collect": ("dspv2.sim.collect", "record scripted-expert demonstrations in the simulator"),
     "import": ("dspv2.data.importers.cli", "convert real-robot recordings (Astribot HDF5, ...) to episodes"),
     "preprocess": ("dspv2.data.preprocess", "build the training cache (voxels, images, statistics)"),
