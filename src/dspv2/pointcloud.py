@@ -1,0 +1,410 @@
+"""Depth images to point clouds, crops, voxels and point sampling (reference §1.2).
+
+DSPv2 turns the head camera's depth into points in the robot **base** frame, crops them to a box,
+and quantizes them into 5 mm voxels whose features are the mean xyz (metres) of their points.
+:func:`process_depth_to_voxels` is that whole chain; offline preprocessing and live evaluation both
+call it, so a policy sees exactly the same kind of input in training and on the robot.
+
+Differences from the authors' pipeline (all deliberate):
+
+- One pass: unique ``floor(xyz / voxel_size)`` cells with the **mean** xyz per cell. The authors ran
+  Open3D ``voxel_down_sample`` (means on a grid anchored at the cloud's minimum), then floored the
+  means onto a grid anchored at 0 and kept the first of any duplicates; at evaluation they skipped
+  the downsampling. Ours is one grid, in training and at evaluation.
+- The crop happens before voxelization (cheaper; the box edges are multiples of the voxel size, so
+  whole voxels are kept or dropped).
+- Output order is deterministic: voxels sorted lexicographically by (x, y, z).
+
+Also here: point sampling for the point-based baselines (DP3, WB-VIMA) and :func:`collate_voxels`,
+which batches per-sample voxels into the sparse batch the encoder consumes **without ever dropping
+an empty sample** (the authors' collate dropped them and shifted every later sample's batch index).
+
+Conventions: camera frame is OpenCV (+z forward, +y down, +x right); ``T_base_cam`` maps camera
+coordinates to base coordinates (``p_base = T_base_cam @ p_cam``); intrinsics are (fx, fy, cx, cy).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from dspv2.geometry import transform_points
+
+# ----------------------------------------------------------------------------- validation helpers
+
+
+def _as_intrinsics(intrinsics: Any) -> tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) from a length-4 sequence or a 3x3 camera matrix."""
+    k = np.asarray(intrinsics, dtype=np.float64)
+    if k.shape == (3, 3):
+        k = np.array([k[0, 0], k[1, 1], k[0, 2], k[1, 2]])
+    if k.shape != (4,):
+        raise ValueError(f"intrinsics must be (fx, fy, cx, cy) of shape (4,) or a 3x3 matrix, got {k.shape}")
+    if not np.all(np.isfinite(k)) or k[0] <= 0 or k[1] <= 0:
+        raise ValueError(f"intrinsics must be finite with fx, fy > 0, got {k.tolist()}")
+    return float(k[0]), float(k[1]), float(k[2]), float(k[3])
+
+
+def _as_transform(T: Any, name: str) -> np.ndarray:
+    """A rigid (4, 4) transform, checked for shape, finiteness and a proper rotation."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise ValueError(f"{name} must be a (4, 4) rigid transform, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise ValueError(f"{name} contains non-finite values")
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
+        raise ValueError(f"{name} last row must be [0, 0, 0, 1], got {T[3].tolist()}")
+    R = T[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+        raise ValueError(f"{name} rotation part is not a proper rotation (R R^T != I or det < 0)")
+    return T
+
+
+def _as_points(points: Any, name: str = "points") -> np.ndarray:
+    """A (N, C >= 3) numeric array (not copied when already an ndarray)."""
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise ValueError(f"{name} must have shape (N, 3) or (N, C >= 3), got {points.shape}")
+    if not (np.issubdtype(points.dtype, np.floating) or np.issubdtype(points.dtype, np.integer)):
+        raise ValueError(f"{name} must be numeric, got dtype {points.dtype}")
+    return points
+
+
+def _as_vec3(value: Any, name: str) -> np.ndarray:
+    v = np.asarray(value, dtype=np.float64)
+    if v.shape != (3,):
+        raise ValueError(f"{name} must be 3 values (x, y, z), got shape {v.shape}")
+    return v
+
+
+def _as_rng(rng: np.random.Generator | int | None) -> np.random.Generator:
+    return rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+
+
+# ----------------------------------------------------------------------------- depth -> points
+
+
+def depth_to_points(
+    depth: np.ndarray,
+    intrinsics: Any,
+    max_depth: float = 3.0,
+    depth_scale: float = 1000.0,
+    stride: int = 1,
+    rgb: np.ndarray | None = None,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """Unproject a depth image into camera-frame points (OpenCV pinhole model).
+
+    Args:
+        depth: (H, W) integer depth in ``1 / depth_scale`` metres (uint16 millimetres; 0 = invalid)
+            or floating depth in metres (NaN / inf / <= 0 = invalid; ``depth_scale`` is ignored).
+        intrinsics: (fx, fy, cx, cy) in pixels at the depth image's resolution (or a 3x3 matrix).
+        max_depth: pixels deeper than this (metres) are dropped (Open3D's depth truncation).
+        depth_scale: integer depth units per metre.
+        stride: keep every ``stride``-th row and column (pixel coordinates stay those of the full
+            image, so the geometry is unchanged; only the density drops).
+        rgb: optional (H, W, C) image aligned with ``depth``; its values at the kept pixels are
+            returned too.
+
+    Returns:
+        points (N, 3) float64 with X = (u - cx) Z / fx, Y = (v - cy) Z / fy, Z = depth, in row-major
+        pixel order; and, if ``rgb`` is given, the (N, C) colours of those pixels.
+    """
+    depth = np.asarray(depth)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be a single (H, W) image, got shape {depth.shape}")
+    if depth.dtype == np.bool_ or not (
+        np.issubdtype(depth.dtype, np.integer) or np.issubdtype(depth.dtype, np.floating)
+    ):
+        raise ValueError(f"depth must be integer (e.g. uint16 mm) or float metres, got dtype {depth.dtype}")
+    if not isinstance(stride, (int, np.integer)) or stride < 1:
+        raise ValueError(f"stride must be a positive integer, got {stride!r}")
+    if not max_depth > 0:
+        raise ValueError(f"max_depth must be > 0 metres, got {max_depth}")
+    if not depth_scale > 0:
+        raise ValueError(f"depth_scale must be > 0, got {depth_scale}")
+    if rgb is not None:
+        rgb = np.asarray(rgb)
+        if rgb.shape[:2] != depth.shape or rgb.ndim != 3:
+            raise ValueError(f"rgb must have shape (H, W, C) = {depth.shape} + (C,), got {rgb.shape}")
+    fx, fy, cx, cy = _as_intrinsics(intrinsics)
+
+    sub = depth[::stride, ::stride]
+    z = sub.astype(np.float64)
+    if np.issubdtype(depth.dtype, np.integer):
+        z = z / depth_scale
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(z) & (z > 0) & (z <= max_depth)
+    rows, cols = np.nonzero(valid)
+    z = z[rows, cols]
+    v = rows.astype(np.float64) * stride
+    u = cols.astype(np.float64) * stride
+    points = np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], axis=1)
+    if rgb is None:
+        return points
+    return points, rgb[::stride, ::stride][rows, cols]
+
+
+def depth_to_base_points(
+    depth: np.ndarray,
+    intrinsics: Any,
+    T_base_cam: np.ndarray,
+    max_depth: float = 3.0,
+    depth_scale: float = 1000.0,
+    stride: int = 1,
+    rgb: np.ndarray | None = None,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """:func:`depth_to_points`, then mapped into the base frame by the (4, 4) ``T_base_cam``.
+
+    Returns (N, 3) float64 base-frame points (and the (N, C) colours if ``rgb`` is given).
+    """
+    T = _as_transform(T_base_cam, "T_base_cam")
+    out = depth_to_points(depth, intrinsics, max_depth, depth_scale, stride, rgb)
+    if rgb is None:
+        return transform_points(T, out)
+    points, colours = out
+    return transform_points(T, points), colours
+
+
+# ----------------------------------------------------------------------------- crop / voxels
+
+
+def crop_mask(points: np.ndarray, low: Any, high: Any) -> np.ndarray:
+    """(N,) bool: True where ``low <= xyz <= high`` on every axis (inclusive, like Open3D's crop)."""
+    points = _as_points(points)
+    low, high = _as_vec3(low, "low"), _as_vec3(high, "high")
+    if np.any(low > high):
+        raise ValueError(f"crop box low {low.tolist()} must be <= high {high.tolist()} on every axis")
+    xyz = points[:, :3]
+    return np.all((xyz >= low) & (xyz <= high), axis=1)
+
+
+def crop_box(points: np.ndarray, low: Any, high: Any) -> np.ndarray:
+    """Keep the rows of (N, C >= 3) ``points`` whose xyz (first 3 columns) lie in the box.
+
+    Extra columns (e.g. rgb) travel with their points, so ``crop_box(np.hstack([xyz, rgb]), ...)``
+    keeps colours aligned. Use :func:`crop_mask` to crop several aligned arrays.
+    """
+    return np.asarray(points)[crop_mask(points, low, high)]
+
+
+def voxelize(points: np.ndarray, voxel_size: float = 0.005) -> tuple[np.ndarray, np.ndarray]:
+    """Quantize points into voxels: unique cells and the mean of each cell's points.
+
+    Args:
+        points: (N, C >= 3); the first 3 columns are xyz in metres, further columns (rgb...) are
+            averaged too.
+        voxel_size: cell edge in metres.
+
+    Returns:
+        coords (M, 3) int32 = unique ``floor(xyz / voxel_size)`` (floor, so -0.1 mm is cell -1),
+        sorted lexicographically by (x, y, z); feats (M, C) float32 = per-cell mean of the
+        points' columns (xyz in metres first). Empty input gives (0, 3) and (0, C).
+    """
+    points = _as_points(points)
+    if not voxel_size > 0:
+        raise ValueError(f"voxel_size must be > 0 metres, got {voxel_size}")
+    n, c = points.shape
+    if n == 0:
+        return np.zeros((0, 3), np.int32), np.zeros((0, c), np.float32)
+    pts = points.astype(np.float64, copy=False)
+    if not np.all(np.isfinite(pts)):
+        raise ValueError("points contain NaN or inf; drop them before voxelize (depth_to_points does)")
+    cells = np.floor(pts[:, :3] / voxel_size)
+    limit = np.iinfo(np.int32)
+    if cells.min() < limit.min or cells.max() > limit.max:
+        raise ValueError(f"points are too far out for int32 voxel coordinates at voxel_size {voxel_size}")
+    cells = cells.astype(np.int64)
+    # one int64 key per cell whose order is the lexicographic order of (x, y, z)
+    lo = cells.min(axis=0)
+    extent = cells.max(axis=0) - lo + 1
+    if float(extent[0]) * float(extent[1]) * float(extent[2]) < 2**62:
+        shifted = cells - lo
+        key = (shifted[:, 0] * extent[1] + shifted[:, 1]) * extent[2] + shifted[:, 2]
+        _, first, inverse, counts = np.unique(key, return_index=True, return_inverse=True, return_counts=True)
+        coords = cells[first]
+    else:  # absurdly spread clouds: fall back to row-wise unique (also lexicographic)
+        coords, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    m = len(counts)
+    feats = np.empty((m, c), np.float64)
+    for j in range(c):  # a loop over channels, not points
+        feats[:, j] = np.bincount(inverse, weights=pts[:, j], minlength=m)
+    feats /= counts[:, None]
+    return coords.astype(np.int32), feats.astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- point sampling (baselines)
+
+
+def random_sample(
+    points: np.ndarray,
+    n: int,
+    rng: np.random.Generator | int | None = None,
+    return_indices: bool = False,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """``n`` random rows of (N, C) ``points``: without replacement when N >= n; otherwise every
+    point once plus ``n - N`` repeats drawn with replacement (in shuffled order).
+
+    Returns (n, C) points (and the (n,) int64 indices if ``return_indices``).
+    """
+    points = _as_points(points)
+    if not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    num = len(points)
+    if num == 0:
+        raise ValueError(f"cannot sample {n} points from an empty cloud (points has shape {points.shape})")
+    rng = _as_rng(rng)
+    if num >= n:
+        idx = rng.choice(num, size=n, replace=False)
+    else:
+        idx = rng.permutation(np.concatenate([np.arange(num), rng.integers(0, num, size=n - num)]))
+    idx = idx.astype(np.int64)
+    return (points[idx], idx) if return_indices else points[idx]
+
+
+def farthest_point_sample(
+    points: np.ndarray,
+    n: int,
+    start: int | np.random.Generator = 0,
+    return_indices: bool = False,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """Farthest point sampling on xyz (the first 3 columns): each pick maximizes its distance to
+    the points already picked. O(N n); each of the n iterations is one vectorized pass.
+
+    Args:
+        points: (N, C >= 3).
+        n: number of samples. If n >= N, all N points are returned in FPS order and the order is
+            repeated cyclically up to n rows (so the output always has n rows).
+        start: index of the first pick, or a Generator to pick it at random.
+
+    Returns (n, C) points (and the (n,) int64 indices if ``return_indices``).
+    """
+    points = _as_points(points)
+    if not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    num = len(points)
+    if num == 0:
+        raise ValueError(f"cannot sample {n} points from an empty cloud (points has shape {points.shape})")
+    if isinstance(start, np.random.Generator):
+        first = int(start.integers(0, num))
+    elif isinstance(start, (int, np.integer)) and 0 <= start < num:
+        first = int(start)
+    else:
+        raise ValueError(f"start must be an index in [0, {num}) or a numpy Generator, got {start!r}")
+    xyz = points[:, :3].astype(np.float64)
+    k = min(n, num)
+    idx = np.empty(k, np.int64)
+    min_dist = np.full(num, np.inf)
+    far = first
+    for i in range(k):
+        idx[i] = far
+        min_dist = np.minimum(min_dist, np.sum((xyz - xyz[far]) ** 2, axis=1))
+        far = int(np.argmax(min_dist))
+    if n > k:
+        idx = np.resize(idx, n)
+    return (points[idx], idx) if return_indices else points[idx]
+
+
+# ----------------------------------------------------------------------------- the DSPv2 chain
+
+
+@dataclass
+class PointCloudConfig:
+    """Depth-to-voxel settings (defaults: the authors' values, reference §1.2 / §12).
+
+    ``crop_low`` / ``crop_high`` bound the kept region in the base frame (metres, inclusive).
+    ``pixel_stride`` > 1 subsamples the depth image before unprojection (faster, sparser).
+    """
+
+    crop_low: tuple[float, float, float] = (0.0, -0.8, -0.2)
+    crop_high: tuple[float, float, float] = (2.0, 0.8, 1.5)
+    voxel_size: float = 0.005
+    max_depth: float = 3.0
+    depth_scale: float = 1000.0
+    pixel_stride: int = 1
+
+    def __post_init__(self) -> None:
+        self.crop_low = tuple(float(v) for v in self.crop_low)  # type: ignore[assignment]
+        self.crop_high = tuple(float(v) for v in self.crop_high)  # type: ignore[assignment]
+        if len(self.crop_low) != 3 or len(self.crop_high) != 3:
+            raise ValueError(f"crop_low / crop_high need 3 values, got {self.crop_low} / {self.crop_high}")
+        if not all(np.isfinite(self.crop_low + self.crop_high)):
+            raise ValueError(f"crop box must be finite, got {self.crop_low} .. {self.crop_high}")
+        if any(lo >= hi for lo, hi in zip(self.crop_low, self.crop_high)):
+            raise ValueError(f"crop_low {self.crop_low} must be < crop_high {self.crop_high} on every axis")
+        if not (np.isfinite(self.voxel_size) and self.voxel_size > 0):
+            raise ValueError(f"voxel_size must be > 0 metres, got {self.voxel_size}")
+        if not (np.isfinite(self.max_depth) and self.max_depth > 0):
+            raise ValueError(f"max_depth must be > 0 metres, got {self.max_depth}")
+        if not (np.isfinite(self.depth_scale) and self.depth_scale > 0):
+            raise ValueError(f"depth_scale must be > 0 (units per metre), got {self.depth_scale}")
+        stride = self.pixel_stride
+        if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+            raise ValueError(f"pixel_stride must be an integer >= 1, got {self.pixel_stride!r}")
+
+
+def process_depth_to_voxels(
+    depth: np.ndarray,
+    intrinsics: Any,
+    T_base_cam: np.ndarray,
+    cfg: PointCloudConfig | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Depth image -> base-frame points -> crop -> 5 mm voxels: DSPv2's 3D input, train and test.
+
+    Returns coords (M, 3) int32 voxel indices and feats (M, 3) float32 mean xyz in metres (see
+    :func:`voxelize`); M may be 0 (an empty crop), which the encoder handles.
+    """
+    cfg = cfg or PointCloudConfig()
+    points = depth_to_base_points(
+        depth, intrinsics, T_base_cam, cfg.max_depth, cfg.depth_scale, cfg.pixel_stride
+    )
+    points = crop_box(points, cfg.crop_low, cfg.crop_high)
+    return voxelize(points, cfg.voxel_size)
+
+
+# ----------------------------------------------------------------------------- batching
+
+
+class VoxelBatch(NamedTuple):
+    """A sparse batch: coords (M, 4) int32 [batch_index, x, y, z], feats (M, C) float32, batch_size."""
+
+    coords: Any  # torch.Tensor
+    feats: Any  # torch.Tensor
+    batch_size: int
+
+
+def collate_voxels(samples: Sequence[tuple[Any, Any]]) -> VoxelBatch:
+    """Stack per-sample (coords (Mi, 3), feats (Mi, C)) into one sparse batch.
+
+    Sample i always gets batch index i, whether or not it has voxels: an empty sample contributes
+    no rows but keeps its slot, so the voxels stay paired with that sample's images and actions.
+    Accepts numpy arrays or torch tensors. Returns a :class:`VoxelBatch` of torch tensors.
+    """
+    import torch
+
+    if len(samples) == 0:
+        raise ValueError("collate_voxels needs at least one sample")
+    coords_list, feats_list = [], []
+    for i, item in enumerate(samples):
+        if not isinstance(item, (tuple, list)) or len(item) != 2:
+            raise ValueError(f"sample {i}: expected a (coords, feats) pair, got {type(item).__name__}")
+        c, f = (x if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x)) for x in item)
+        if c.ndim != 2 or c.shape[1] != 3:
+            raise ValueError(f"sample {i}: coords must have shape (M, 3), got {tuple(c.shape)}")
+        if c.dtype.is_floating_point or c.dtype == torch.bool:
+            raise ValueError(f"sample {i}: coords must be integer voxel indices, got {c.dtype}")
+        if f.ndim != 2 or f.shape[0] != c.shape[0]:
+            raise ValueError(f"sample {i}: feats must have shape ({c.shape[0]}, C), got {tuple(f.shape)}")
+        batch_col = torch.full((c.shape[0], 1), i, dtype=torch.int32)
+        coords_list.append(torch.cat([batch_col, c.to(torch.int32)], 1))
+        feats_list.append(f.to(torch.float32))
+    # the channel count comes from the non-empty samples; empty ones may have any (0, C)
+    widths = {f.shape[1] for f in feats_list if f.shape[0] > 0} or {feats_list[0].shape[1]}
+    if len(widths) != 1:
+        raise ValueError(f"feats of different samples have different channel counts {sorted(widths)}")
+    (channels,) = widths
+    feats_list = [f if f.shape[1] == channels else f.reshape(0, channels) for f in feats_list]
+    return VoxelBatch(torch.cat(coords_list, 0), torch.cat(feats_list, 0), len(samples))
