@@ -1,0 +1,1 @@
+"""Network modules: sparse 3D encoder, vision encoder, Q-former, readout, state encoder, heads."""
