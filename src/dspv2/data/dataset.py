@@ -1,0 +1,393 @@
+"""Training samples from a preprocessing cache: action windows, padding masks, sparse batches.
+
+A sample is anchored at a frame t of an episode (every frame can be the current one):
+
+- observations at frames t - To + 1 .. t (To = ``policy.n_obs_steps``; earlier than 0 repeats frame 0);
+- actions at frames t + a0 .. t + a0 + T - 1 with a0 = ``policy.action_start`` (0 for DSPv2: the
+  chunk starts at the current frame; -(To - 1) for Diffusion Policy's convention). Steps past the
+  episode end repeat the last action (chassis delta zero) and are flagged in ``action_is_pad`` so
+  that the loss ignores them.
+
+Every sample's own randomness (point sampling, point-cloud augmentation) is drawn from a generator
+seeded by (seed, epoch, index): the data a step sees does not depend on worker count or timing,
+which is what makes ``--resume`` exact. Image augmentation runs on whole batches on the training
+device (kornia, :class:`ImageAugmentation`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import torch
+from torch import nn
+
+from dspv2 import geometry
+from dspv2.configs import ConfigError, to_dict
+from dspv2.constants import (
+    ACTION,
+    ACTION_IS_PAD,
+    OBS_IMAGES,
+    OBS_POINTS,
+    OBS_STATE,
+    OBS_VOXEL_COORDS,
+    OBS_VOXEL_FEATS,
+)
+from dspv2.embodiment import Embodiment
+from dspv2.normalization import NormalizationStats, compute_stats
+from dspv2.observation import ObservationSpec, resize_images, sample_points
+from dspv2.pointcloud import collate_voxels
+
+
+@dataclass
+class ImageAugmentationConfig:
+    """Per-image augmentation (each view of each sample independently), the authors' recipe."""
+
+    enabled: bool = True
+    perspective: float = 0.2
+    perspective_p: float = 0.5
+    crop_scale: tuple[float, float] = (0.6, 1.0)
+    crop_ratio: tuple[float, float] = (1.0, 1.0)
+    jitter_p: float = 0.3
+    brightness: float = 0.4
+    contrast: float = 0.4
+    saturation: float = 0.2
+    hue: float = 0.1
+
+    def __post_init__(self) -> None:
+        if not 0 < self.crop_scale[0] <= self.crop_scale[1] <= 1:
+            raise ValueError(f"crop_scale must satisfy 0 < lo <= hi <= 1, got {self.crop_scale}")
+        for name in ("perspective_p", "jitter_p"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+
+
+@dataclass
+class PointCloudAugmentationConfig:
+    """Random planar rigid motion of the scene relative to the base (DSP v1 used SE(3) jitter).
+
+    The same transform moves the cloud and every ``pose`` component of state and action, so the
+    labels stay consistent; chassis deltas describe the base's own motion and are left unchanged,
+    so keep the ranges small. Off by default (the DSPv2 authors use none).
+    """
+
+    enabled: bool = False
+    translation: float = 0.05
+    yaw_degrees: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.translation < 0 or self.yaw_degrees < 0:
+            raise ValueError("point cloud augmentation ranges must be >= 0")
+
+
+@dataclass
+class DatasetConfig:
+    """Where the training cache is and how samples are drawn from it.
+
+    Args:
+        cache_dir: a folder written by ``dspv2 preprocess``.
+        val_fraction: share of episodes held out for the validation loss (at least one when > 0
+            and there are >= 2 episodes); ``val_episodes`` names them explicitly instead.
+        max_episodes: use only the first N episodes (sorted by name), as the authors' NUM_DEMO.
+    """
+
+    cache_dir: str = "data/cache"
+    val_fraction: float = 0.1
+    val_episodes: list[str] | None = None
+    max_episodes: int | None = None
+    image_augmentation: ImageAugmentationConfig = field(default_factory=ImageAugmentationConfig)
+    pointcloud_augmentation: PointCloudAugmentationConfig = field(
+        default_factory=PointCloudAugmentationConfig
+    )
+    stats_low_quantile: float = 5.0
+    stats_high_quantile: float = 95.0
+    stats_range_floor: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.val_fraction < 1:
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.max_episodes is not None and self.max_episodes < 1:
+            raise ValueError(f"max_episodes must be >= 1, got {self.max_episodes}")
+        if not 0 <= self.stats_low_quantile < self.stats_high_quantile <= 100:
+            raise ValueError("need 0 <= stats_low_quantile < stats_high_quantile <= 100")
+
+
+class CacheIndex:
+    """The cache's ``meta.json`` plus lazily opened per-episode HDF5 handles (one set per process)."""
+
+    def __init__(self, cache_dir: str | Path) -> None:
+        self.root = Path(cache_dir)
+        meta_path = self.root / "meta.json"
+        if not meta_path.is_file():
+            raise FileNotFoundError(
+                f"{self.root}: no meta.json (run `dspv2 preprocess --out {self.root}` first)"
+            )
+        self.meta = json.loads(meta_path.read_text())
+        if self.meta.get("format") != "dspv2-cache":
+            raise ConfigError(f"{meta_path}: not a dspv2 training cache")
+        self.names: list[str] = sorted(self.meta["episodes"])
+        if not self.names:
+            raise ValueError(f"{self.root}: the cache holds no episodes")
+        self.config: dict[str, Any] = self.meta["config"]
+        self._files: dict[str, h5py.File] = {}
+        self._pid = os.getpid()
+
+    def frames(self, name: str) -> int:
+        return int(self.meta["episodes"][name]["frames"])
+
+    def file(self, name: str) -> h5py.File:
+        if os.getpid() != self._pid:  # forked into a DataLoader worker: never share HDF5 handles
+            self._files, self._pid = {}, os.getpid()
+        if name not in self._files:
+            self._files[name] = h5py.File(self.root / "episodes" / f"{name}.h5", "r")
+        return self._files[name]
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_files": {}}
+
+    def arrays(self, name: str, key: str) -> np.ndarray:
+        return self.file(name)[key][:]
+
+
+def _pad_action(action: np.ndarray, embodiment: Embodiment) -> np.ndarray:
+    """The filler action past an episode's end: the last action, with the chassis standing still."""
+    filler = action.copy()
+    if embodiment.chassis is not None:
+        filler[embodiment.slice(embodiment.chassis)] = 0.0
+    return filler
+
+
+class ChunkDataset(torch.utils.data.Dataset):
+    """Samples of one policy's inputs and action windows from a set of cached episodes."""
+
+    def __init__(
+        self,
+        cache: CacheIndex,
+        episodes: Sequence[str],
+        policy_config: Any,
+        cfg: DatasetConfig,
+        seed: int,
+        train: bool,
+    ) -> None:
+        self.cache, self.episodes, self.cfg, self.seed, self.train = cache, list(episodes), cfg, seed, train
+        self.policy_config = policy_config
+        self.spec: ObservationSpec = policy_config.observation
+        self.embodiment: Embodiment = policy_config.embodiment
+        self.n_obs = int(policy_config.n_obs_steps)
+        self.action_start = int(policy_config.action_start)
+        self.horizon = int(policy_config.chunk_size)
+        self.keys = set(policy_config.input_keys)
+        self._check_compatible()
+        lengths = [cache.frames(n) for n in self.episodes]
+        self._ep_of = np.repeat(np.arange(len(self.episodes)), lengths)
+        self._t_of = np.concatenate([np.arange(n) for n in lengths]) if lengths else np.zeros(0, np.int64)
+        self._low = {
+            n: {k: cache.arrays(n, k).astype(np.float32) for k in ("state", "action")} for n in self.episodes
+        }
+
+    def _check_compatible(self) -> None:
+        cfg = self.cache.config
+        views = self.cache.meta["episodes"][self.episodes[0]]["views"] if self.episodes else []
+        missing = [v for v in self.spec.views if v not in views]
+        if missing:
+            raise ConfigError(
+                f"{self.cache.root}: cache lacks views {missing} that the policy uses (has {views})"
+            )
+        if self.spec.use_voxels or self.spec.num_points:
+            if cfg.get("pointcloud") is None:
+                raise ConfigError(f"{self.cache.root}: cache has no point cloud, the policy needs one")
+            if to_dict(self.spec.pointcloud) != cfg["pointcloud"]:
+                raise ConfigError(
+                    f"{self.cache.root}: cache point cloud settings {cfg['pointcloud']} differ from "
+                    f"policy.observation.pointcloud {to_dict(self.spec.pointcloud)}; preprocess again "
+                    "with the policy's settings"
+                )
+            if self.spec.voxel_colors and not cfg.get("voxel_colors"):
+                raise ConfigError(
+                    f"{self.cache.root}: policy needs coloured voxels; preprocess with voxel_colors=true"
+                )
+        if self.spec.use_voxels and self.n_obs != 1:
+            raise ConfigError("voxel inputs support n_obs_steps = 1 only")
+        dim = self.embodiment.dim
+        first = self.episodes[0] if self.episodes else None
+        if first is not None:
+            got = self.cache.file(first)["state"].shape[1]
+            if got != dim:
+                raise ConfigError(
+                    f"{self.cache.root}: cached vectors have {got} dims, "
+                    f"embodiment {self.embodiment.name!r} has {dim}"
+                )
+
+    def __len__(self) -> int:
+        return len(self._ep_of)
+
+    def batch_augmentation(self) -> nn.Module | None:
+        if not (self.train and self.cfg.image_augmentation.enabled and OBS_IMAGES in self.keys):
+            return None
+        return ImageAugmentation(self.cfg.image_augmentation, tuple(self.spec.image_size))
+
+    def episode_of(self, index: int) -> tuple[str, int]:
+        return self.episodes[int(self._ep_of[index])], int(self._t_of[index])
+
+    def __getitem__(self, key: int | tuple[int, int]) -> dict[str, Any]:
+        index, epoch = key if isinstance(key, tuple) else (key, 0)
+        name, t = self.episode_of(index)
+        rng = np.random.default_rng([self.seed, epoch, index])
+        low = self._low[name]
+        n = len(low["state"])
+        obs_t = np.clip(np.arange(t - self.n_obs + 1, t + 1), 0, n - 1)
+        act_t = np.arange(t + self.action_start, t + self.action_start + self.horizon)
+        is_pad = act_t >= n
+        action = low["action"][np.clip(act_t, 0, n - 1)].copy()
+        if is_pad.any():
+            action[is_pad] = _pad_action(low["action"][n - 1], self.embodiment)
+        state = low["state"][obs_t].copy()
+        sample: dict[str, Any] = {ACTION: action, ACTION_IS_PAD: is_pad}
+        f = self.cache.file(name)
+        if OBS_IMAGES in self.keys:
+            imgs = np.stack([np.stack([f[f"images/{v}"][i] for v in self.spec.views]) for i in obs_t])
+            imgs_t = torch.from_numpy(imgs)
+            if tuple(imgs_t.shape[-2:]) != tuple(self.spec.image_size):
+                imgs_t = resize_images(imgs_t.permute(0, 1, 3, 4, 2), tuple(self.spec.image_size))
+            sample[OBS_IMAGES] = imgs_t
+        feats_per_frame = []
+        if OBS_VOXEL_COORDS in self.keys or OBS_POINTS in self.keys:
+            offsets = f["voxels/offsets"]
+            for i in obs_t:
+                a, b = int(offsets[i]), int(offsets[i + 1])
+                coords = f["voxels/coords"][a:b]
+                feats = f["voxels/feats"][a:b]
+                feats_per_frame.append((coords, feats))
+        aug = self.cfg.pointcloud_augmentation
+        T = self._random_planar_motion(rng) if (self.train and aug.enabled) else None
+        if T is not None:
+            state = self._move_poses(state, T)
+            sample[ACTION] = action = self._move_poses(action, T)
+            vs = self.spec.pointcloud.voxel_size
+            moved = []
+            for _, feats in feats_per_frame:
+                xyz = geometry.transform_points(T, feats[:, :3].astype(np.float64))
+                feats = np.concatenate([xyz.astype(np.float32), feats[:, 3:]], 1)
+                moved.append((np.floor(xyz / vs).astype(np.int32), feats))
+            feats_per_frame = moved
+        if OBS_VOXEL_COORDS in self.keys:
+            coords, feats = feats_per_frame[-1]
+            sample[OBS_VOXEL_COORDS], sample[OBS_VOXEL_FEATS] = (
+                coords,
+                feats[:, :3] if not self.spec.voxel_colors else feats,
+            )
+        if OBS_POINTS in self.keys:
+            pts = []
+            cached = "points" in f and f["points"].shape[1] == self.spec.num_points and T is None
+            for k, (_, feats) in enumerate(feats_per_frame):
+                if cached and self.spec.point_sampling == "fps":
+                    p = f["points"][int(obs_t[k])]
+                else:
+                    p = sample_points(feats, self.spec, rng)
+                pts.append(p[:, : self.spec.point_channels])
+            sample[OBS_POINTS] = np.stack(pts) if self.n_obs > 1 else pts[0]
+        sample[OBS_STATE] = state if self.n_obs > 1 else state[0]
+        if OBS_IMAGES in sample and self.n_obs == 1:
+            sample[OBS_IMAGES] = sample[OBS_IMAGES][0]
+        return sample
+
+    def _random_planar_motion(self, rng: np.random.Generator) -> np.ndarray:
+        aug = self.cfg.pointcloud_augmentation
+        yaw = math.radians(rng.uniform(-aug.yaw_degrees, aug.yaw_degrees))
+        dx, dy = rng.uniform(-aug.translation, aug.translation, size=2)
+        return geometry.se2_to_matrix(np.array([dx, dy, yaw]))
+
+    def _move_poses(self, vec: np.ndarray, T: np.ndarray) -> np.ndarray:
+        out = vec.astype(np.float64).copy()
+        for comp in self.embodiment.components:
+            if comp.kind == "pose":
+                s = self.embodiment.slice(comp.name)
+                out[..., s] = geometry.matrix_to_pose(T @ geometry.pose_to_matrix(out[..., s]))
+        return out.astype(np.float32)
+
+
+def collate_samples(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Stack dense keys; voxels become one sparse batch whose batch column is the sample's position."""
+    if not samples:
+        raise ValueError("collate_samples needs at least one sample")
+    out: dict[str, Any] = {}
+    for key in samples[0]:
+        if key in (OBS_VOXEL_COORDS, OBS_VOXEL_FEATS):
+            continue
+        values = [s[key] for s in samples]
+        out[key] = torch.stack([v if isinstance(v, torch.Tensor) else torch.as_tensor(v) for v in values])
+    if OBS_VOXEL_COORDS in samples[0]:
+        vb = collate_voxels([(s[OBS_VOXEL_COORDS], s[OBS_VOXEL_FEATS]) for s in samples])
+        out[OBS_VOXEL_COORDS], out[OBS_VOXEL_FEATS] = vb.coords, vb.feats
+    return out
+
+
+class ImageAugmentation(nn.Module):
+    """Batch-level image augmentation on the training device: uint8 (B, [To,] V, 3, H, W) -> float [0, 1]."""
+
+    def __init__(self, cfg: ImageAugmentationConfig, size: tuple[int, int]) -> None:
+        super().__init__()
+        import kornia.augmentation as K
+
+        self.ops = nn.Sequential(
+            K.RandomPerspective(distortion_scale=cfg.perspective, p=cfg.perspective_p),
+            K.RandomResizedCrop(size, scale=cfg.crop_scale, ratio=cfg.crop_ratio),
+            K.ColorJitter(cfg.brightness, cfg.contrast, cfg.saturation, cfg.hue, p=cfg.jitter_p),
+        )
+
+    def forward(self, batch: dict[str, Any]) -> dict[str, Any]:
+        if OBS_IMAGES not in batch:
+            return batch
+        imgs = batch[OBS_IMAGES]
+        shape = imgs.shape
+        x = imgs.reshape(-1, *shape[-3:])
+        x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
+        x = self.ops(x).clamp_(0.0, 1.0)
+        return {**batch, OBS_IMAGES: x.reshape(shape)}
+
+
+def split_episodes(names: Sequence[str], cfg: DatasetConfig, seed: int) -> tuple[list[str], list[str]]:
+    """Deterministic train/validation split of episode names."""
+    names = list(names)
+    if cfg.val_episodes is not None:
+        unknown = [n for n in cfg.val_episodes if n not in names]
+        if unknown:
+            raise ConfigError(f"dataset.val_episodes {unknown} are not in the cache")
+        val = [n for n in names if n in set(cfg.val_episodes)]
+    elif cfg.val_fraction > 0 and len(names) >= 2:
+        k = max(1, round(cfg.val_fraction * len(names)))
+        order = np.random.default_rng(seed).permutation(len(names))
+        val = sorted(names[i] for i in order[:k])
+    else:
+        val = []
+    train = [n for n in names if n not in set(val)]
+    if not train:
+        raise ConfigError("no training episodes left after the validation split")
+    return train, val
+
+
+def build_datasets(
+    cfg: DatasetConfig, policy_config: Any, seed: int
+) -> tuple[ChunkDataset, ChunkDataset | None, NormalizationStats]:
+    """Train and validation datasets plus normalization statistics computed on the train split."""
+    cache = CacheIndex(cfg.cache_dir)
+    names = cache.names[: cfg.max_episodes] if cfg.max_episodes else cache.names
+    train_names, val_names = split_episodes(names, cfg, seed)
+    states = np.concatenate([cache.arrays(n, "state") for n in train_names])
+    actions = np.concatenate([cache.arrays(n, "action") for n in train_names])
+    q = {
+        "low_q": cfg.stats_low_quantile,
+        "high_q": cfg.stats_high_quantile,
+        "range_floor": cfg.stats_range_floor,
+    }
+    stats = NormalizationStats({OBS_STATE: compute_stats(states, **q), ACTION: compute_stats(actions, **q)})
+    train = ChunkDataset(cache, train_names, policy_config, cfg, seed, train=True)
+    val = ChunkDataset(cache, val_names, policy_config, cfg, seed, train=False) if val_names else None
+    return train, val, stats

@@ -1,0 +1,1 @@
+"""Evaluation: simulator rollouts, success statistics with confidence intervals, reports."""

@@ -1,0 +1,352 @@
+"""The policy API every method implements (DESIGN §4), modelled on LeRobot's ``PreTrainedPolicy``.
+
+- ``forward(batch) -> (loss, metrics)`` for training; ``batch`` is in robot units.
+- ``predict_action_chunk(obs) -> (B, T, D)`` in robot units, quaternions normalized (w >= 0).
+- ``select_action(obs) -> (B, D)`` pops from an internal queue refilled one chunk at a time.
+- ``reset()`` clears the queue at the start of an episode.
+- ``save_pretrained(dir)`` / ``from_pretrained(dir)``: ``config.json`` (the full typed config),
+  ``model.safetensors`` and ``normalization.json``; loading is strict.
+
+Normalization lives inside the policy (its statistics are saved with the weights), so a
+checkpoint cannot silently be paired with the wrong statistics.
+"""
+
+from __future__ import annotations
+
+import abc
+import json
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar, Literal
+
+import torch
+from safetensors.torch import load_model, save_model
+from torch import nn
+
+from dspv2.configs import ChoiceRegistry, ConfigError, from_dict, to_dict
+from dspv2.constants import (
+    ACTION,
+    CONFIG_NAME,
+    NORMALIZATION_NAME,
+    OBS_IMAGES,
+    OBS_POINTS,
+    OBS_STATE,
+    OBS_VOXEL_COORDS,
+    OBS_VOXEL_FEATS,
+    WEIGHTS_NAME,
+)
+from dspv2.embodiment import Embodiment, get_embodiment
+from dspv2.normalization import NormalizationStats, Normalizer, NormMode
+from dspv2.observation import ObservationSpec
+
+
+@dataclass
+class OptimizerPreset:
+    """A method's default optimizer and schedule (the trainer uses it unless told otherwise)."""
+
+    lr: float = 1e-4
+    betas: tuple[float, float] = (0.9, 0.999)
+    weight_decay: float = 1e-6
+    warmup_steps: int = 500
+    schedule: Literal["cosine", "constant"] = "cosine"
+    grad_clip_norm: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.lr <= 0:
+            raise ValueError(f"optimizer.lr must be > 0, got {self.lr}")
+        if self.weight_decay < 0 or self.warmup_steps < 0:
+            raise ValueError("optimizer.weight_decay and warmup_steps must be >= 0")
+        if not all(0 <= b < 1 for b in self.betas):
+            raise ValueError(f"optimizer.betas must lie in [0, 1), got {self.betas}")
+
+
+@dataclass
+class PolicyConfig(ChoiceRegistry):
+    """Fields shared by every method. Subclasses register with ``@PolicyConfig.register(name)``.
+
+    Args:
+        embodiment: the action/state layout (a preset name in YAML, e.g. ``embodiment: s1``).
+        chunk_size: T (Tp), the number of actions predicted per inference.
+        n_action_steps: Ta, how many of them ``select_action`` executes before predicting again.
+        n_obs_steps: To, observation frames per inference (1 for DSPv2). With To > 1 observation
+            tensors carry a time axis after the batch axis, e.g. ``state (B, To, D)``, and the chunk
+            starts at the oldest observed frame (Diffusion Policy's convention), so the executed
+            slice is ``[To - 1, To - 1 + Ta)``.
+        normalization: how state and action are mapped before the network.
+        observation: which cameras, image size, point cloud settings the method consumes; the same
+            spec drives the training cache reader and live inference, and is saved with the weights.
+        optimizer: the method's training preset.
+    """
+
+    embodiment: Embodiment = field(default_factory=lambda: get_embodiment("s1"))
+    chunk_size: int = 16
+    n_action_steps: int = 16
+    n_obs_steps: int = 1
+    normalization: NormMode = "min_max_01"
+    observation: ObservationSpec = field(default_factory=ObservationSpec)
+    optimizer: OptimizerPreset = field(default_factory=OptimizerPreset)
+
+    def __post_init__(self) -> None:
+        if self.chunk_size < 1:
+            raise ValueError(f"chunk_size must be >= 1, got {self.chunk_size}")
+        if self.n_obs_steps < 1:
+            raise ValueError(f"n_obs_steps must be >= 1, got {self.n_obs_steps}")
+        limit = self.chunk_size - self.first_executed
+        if not 1 <= self.n_action_steps <= limit:
+            raise ValueError(
+                f"n_action_steps must be in [1, chunk_size - (n_obs_steps - 1) = {limit}], "
+                f"got {self.n_action_steps}"
+            )
+
+    @property
+    def first_executed(self) -> int:
+        """Index of the current step inside a predicted chunk."""
+        return -self.action_start
+
+    @property
+    def action_start(self) -> int:
+        """Offset of the chunk's first action relative to the current frame (<= 0)."""
+        return -(self.n_obs_steps - 1)
+
+    @property
+    def action_dim(self) -> int:
+        return self.embodiment.dim
+
+    @property
+    def views(self) -> list[str]:
+        return self.embodiment.view_names
+
+    @property
+    def input_keys(self) -> tuple[str, ...]:
+        """The observation keys the policy consumes (and the dataset must provide)."""
+        keys = [OBS_STATE]
+        if self.observation.views:
+            keys.append(OBS_IMAGES)
+        if self.observation.use_voxels:
+            keys += [OBS_VOXEL_COORDS, OBS_VOXEL_FEATS]
+        if self.observation.num_points:
+            keys.append(OBS_POINTS)
+        return tuple(keys)
+
+
+class Policy(nn.Module, abc.ABC):
+    """Base class: normalization, queueing, validation, save/load. Subclasses implement the network.
+
+    Subclasses set ``name`` and ``config_class`` and implement ``compute_loss(batch)`` and
+    ``generate_actions(obs)`` on *normalized* data; this class handles the units.
+    """
+
+    name: ClassVar[str] = ""
+    config_class: ClassVar[type[PolicyConfig]] = PolicyConfig
+    _registry: ClassVar[dict[str, type[Policy]]] = {}
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if cls.name:
+            Policy._registry[cls.name] = cls
+
+    def __init__(self, config: PolicyConfig, stats: NormalizationStats | None = None) -> None:
+        super().__init__()
+        if not isinstance(config, self.config_class):
+            raise TypeError(f"{type(self).__name__} needs a {self.config_class.__name__}, got {type(config)}")
+        self.config = config
+        self.embodiment = config.embodiment
+        dim = self.embodiment.dim
+        if stats is None:
+            stats = NormalizationStats.identity({OBS_STATE: dim, ACTION: dim})
+        for key in (OBS_STATE, ACTION):
+            if key not in stats.features:
+                raise KeyError(f"normalization statistics lack {key!r}; have {sorted(stats.features)}")
+            if stats.features[key].dim != dim:
+                raise ValueError(
+                    f"normalization statistics for {key!r} have {stats.features[key].dim} dims, "
+                    f"embodiment {self.embodiment.name!r} has {dim}"
+                )
+        self.stats = stats
+        self.normalizers = nn.ModuleDict(
+            {k: Normalizer(stats.features[k], config.normalization) for k in (OBS_STATE, ACTION)}
+        )
+        self._state_index = torch.tensor(self.embodiment.state_indices(), dtype=torch.long)
+        self._queue: deque[torch.Tensor] = deque()
+        self._obs_history: deque[dict[str, Any]] = deque(maxlen=config.n_obs_steps)
+
+    # ------------------------------------------------------------------ subclass hooks
+    @abc.abstractmethod
+    def compute_loss(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+        """Loss on a batch whose ``state`` and ``action`` are already normalized."""
+
+    @abc.abstractmethod
+    def generate_actions(self, obs: dict[str, Any]) -> torch.Tensor:
+        """Normalized action chunk (B, T, D) from an observation whose state is normalized."""
+
+    # ------------------------------------------------------------------ API
+    @property
+    def device(self) -> torch.device:
+        for p in self.parameters():
+            return p.device
+        return torch.device("cpu")
+
+    def policy_state(self, state_normalized: torch.Tensor) -> torch.Tensor:
+        """The entries of the normalized state the network sees (the chassis is excluded)."""
+        return state_normalized.index_select(-1, self._state_index.to(state_normalized.device))
+
+    def forward(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+        self.validate_batch(batch, training=True)
+        batch = dict(batch)
+        batch[OBS_STATE] = self.normalizers[OBS_STATE].normalize(batch[OBS_STATE].float())
+        batch[ACTION] = self.normalizers[ACTION].normalize(batch[ACTION].float())
+        return self.compute_loss(batch)
+
+    @torch.no_grad()
+    def predict_action_chunk(self, obs: dict[str, Any]) -> torch.Tensor:
+        """(B, T, D) actions in robot units with standardized quaternions and wrapped yaw."""
+        self.validate_batch(obs, training=False)
+        obs = dict(obs)
+        obs[OBS_STATE] = self.normalizers[OBS_STATE].normalize(obs[OBS_STATE].float())
+        actions = self.generate_actions(obs)
+        expected = (obs[OBS_STATE].shape[0], self.config.chunk_size, self.embodiment.dim)
+        if tuple(actions.shape) != expected:
+            raise RuntimeError(f"{self.name}: generated actions {tuple(actions.shape)}, expected {expected}")
+        return self.embodiment.standardize(self.normalizers[ACTION].unnormalize(actions))
+
+    @torch.no_grad()
+    def select_action(self, obs: dict[str, Any]) -> torch.Tensor:
+        """One action (B, D) per call; a new chunk is predicted when the queue runs dry."""
+        self.eval()
+        if self.config.n_obs_steps > 1:
+            obs = self._stack_history(obs)
+        if not self._queue:
+            k = self.config.first_executed
+            chunk = self.predict_action_chunk(obs)[:, k : k + self.config.n_action_steps]
+            self._queue.extend(chunk.transpose(0, 1))
+        return self._queue.popleft()
+
+    def _stack_history(self, obs: dict[str, Any]) -> dict[str, Any]:
+        """Keep the last To single-frame observations; the first one is repeated at episode start."""
+        keys = [k for k in self.config.input_keys if k in obs]
+        frame = {k: obs[k] for k in keys}
+        if not self._obs_history:
+            self._obs_history.extend([frame] * self.config.n_obs_steps)
+        else:
+            self._obs_history.append(frame)
+        return {k: torch.stack([f[k] for f in self._obs_history], 1) for k in keys}
+
+    def reset(self) -> None:
+        self._queue.clear()
+        self._obs_history.clear()
+
+    def optim_param_groups(self) -> list[dict[str, Any]]:
+        """Trainable parameters for the optimizer (subclasses may split groups)."""
+        return [{"params": [p for p in self.parameters() if p.requires_grad]}]
+
+    # ------------------------------------------------------------------ validation
+    def validate_batch(self, batch: dict[str, Any], training: bool) -> None:
+        """Clear errors for missing keys, wrong shapes and NaNs, naming the key and expected shape."""
+        if not isinstance(batch, dict):
+            raise TypeError(f"{self.name}: batch must be a dict of tensors, got {type(batch).__name__}")
+        needed = list(self.config.input_keys) + ([ACTION] if training else [])
+        missing = [k for k in needed if k not in batch]
+        if missing:
+            raise KeyError(f"{self.name}: batch is missing {missing}; this policy consumes {needed}")
+        state = batch[OBS_STATE]
+        dim, to = self.embodiment.dim, self.config.n_obs_steps
+        want = (dim,) if to == 1 else (to, dim)
+        if (
+            not isinstance(state, torch.Tensor)
+            or tuple(state.shape[1:]) != want
+            or state.ndim != len(want) + 1
+        ):
+            shape = tuple(state.shape) if hasattr(state, "shape") else type(state).__name__
+            raise ValueError(
+                f"{self.name}: batch['{OBS_STATE}'] must be (B, {', '.join(map(str, want))}), got {shape}"
+            )
+        bad = ~torch.isfinite(state)
+        if bad.any():
+            idx = torch.nonzero(bad)
+            rows, cols = idx[:, 0], idx[:, -1]
+            names = self.embodiment.component_names
+            comps = sorted(
+                {
+                    n
+                    for n, s in self.embodiment.slices().items()
+                    for c in cols.tolist()
+                    if s.start <= c < s.stop
+                }
+            )
+            raise ValueError(
+                f"{self.name}: batch['{OBS_STATE}'] has NaN/inf at samples {sorted(set(rows.tolist()))[:8]}, "
+                f"components {comps} (of {names})"
+            )
+        if training:
+            action = batch[ACTION]
+            b, t = state.shape[0], self.config.chunk_size
+            if not isinstance(action, torch.Tensor) or tuple(action.shape) != (b, t, dim):
+                shape = tuple(action.shape) if hasattr(action, "shape") else type(action).__name__
+                raise ValueError(f"{self.name}: batch['{ACTION}'] must be ({b}, {t}, {dim}), got {shape}")
+            if not torch.isfinite(action).all():
+                raise ValueError(f"{self.name}: batch['{ACTION}'] contains NaN/inf")
+        self.validate_observation(batch)
+
+    def validate_observation(self, batch: dict[str, Any]) -> None:
+        """Method-specific checks (image shapes, point counts, ...)."""
+
+    # ------------------------------------------------------------------ persistence
+    def save_pretrained(self, directory: str | Path) -> Path:
+        """Write config.json, model.safetensors and normalization.json into ``directory``."""
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        cfg = to_dict(self.config)
+        tmp = directory / (CONFIG_NAME + ".tmp")
+        tmp.write_text(json.dumps(cfg, indent=2))
+        tmp.replace(directory / CONFIG_NAME)
+        self.stats.save(directory / NORMALIZATION_NAME)
+        tmp_weights = directory / (WEIGHTS_NAME + ".tmp")
+        save_model(self, str(tmp_weights))
+        tmp_weights.replace(directory / WEIGHTS_NAME)
+        return directory
+
+    @classmethod
+    def from_pretrained(
+        cls, directory: str | Path, device: str | torch.device | None = None, strict: bool = True
+    ) -> Policy:
+        """Rebuild the policy from its folder; the concrete class comes from the config's ``type``."""
+        directory = Path(directory)
+        for name in (CONFIG_NAME, WEIGHTS_NAME, NORMALIZATION_NAME):
+            if not (directory / name).is_file():
+                raise FileNotFoundError(f"{directory}: missing {name} (not a pretrained policy folder)")
+        try:
+            data = json.loads((directory / CONFIG_NAME).read_text())
+        except json.JSONDecodeError as err:
+            raise ConfigError(f"{directory / CONFIG_NAME}: not valid JSON: {err}") from err
+        config = from_dict(PolicyConfig, data, where=str(directory / CONFIG_NAME))
+        policy_cls = get_policy_class(config.type_name)
+        if cls is not Policy and not issubclass(policy_cls, cls):
+            raise TypeError(f"{directory} holds a {policy_cls.__name__}, not a {cls.__name__}")
+        stats = NormalizationStats.load(directory / NORMALIZATION_NAME)
+        policy = policy_cls.build_for_loading(config, stats)
+        missing, unexpected = load_model(policy, str(directory / WEIGHTS_NAME), strict=strict)
+        if strict and (missing or unexpected):  # pragma: no cover - load_model raises itself
+            raise RuntimeError(f"{directory}: missing keys {missing}, unexpected keys {unexpected}")
+        if device is not None:
+            policy.to(device)
+        policy.eval()
+        return policy
+
+    @classmethod
+    def build_for_loading(cls, config: PolicyConfig, stats: NormalizationStats) -> Policy:
+        """Construct without fetching pretrained backbone weights (they come from the checkpoint)."""
+        return cls(config, stats)
+
+
+def get_policy_class(name: str) -> type[Policy]:
+    """Policy class by method name (``dspv2``, ``dspv2_diffusion``, ``dp``, ``dp3``, ``wbvima``)."""
+    import dspv2.policies  # noqa: F401  (registers the built-in methods)
+
+    if name not in Policy._registry:
+        raise KeyError(f"unknown policy {name!r}; available: {sorted(Policy._registry)}")
+    return Policy._registry[name]
+
+
+def make_policy(config: PolicyConfig, stats: NormalizationStats | None = None) -> Policy:
+    return get_policy_class(config.type_name)(config, stats)

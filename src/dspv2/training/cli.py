@@ -1,0 +1,53 @@
+"""``dspv2 train``: train a policy from a YAML config plus dotted overrides.
+
+Examples::
+
+    dspv2 train --config configs/quickstart.yaml dataset.cache_dir=data/cache steps=2000
+    dspv2 train --config configs/sim-pick_and_place.yaml --policy dp3
+    dspv2 train --resume runs/quickstart            # continue exactly where it stopped
+    torchrun --nproc-per-node 4 $(which dspv2) train --config configs/paper-s1.yaml
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+from dspv2.configs import ConfigError, load_config
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="dspv2 train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--config", help="YAML/JSON TrainConfig file (defaults are used for anything it omits)")
+    p.add_argument(
+        "--policy", help="method to train: dspv2, dspv2_diffusion, dp, dp3, wbvima (= policy.type=NAME)"
+    )
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR from its last checkpoint")
+    p.add_argument("overrides", nargs="*", help="dotted overrides, e.g. policy.dim_model=256 steps=500")
+    return p
+
+
+def main(argv: list[str]) -> int:
+    from dspv2.training.config import TrainConfig
+    from dspv2.training.trainer import load_resume_config, train
+
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    overrides = list(args.overrides)
+    if args.policy:
+        overrides.insert(0, f"policy.type={args.policy}")
+    try:
+        if args.resume:
+            if args.config or args.policy:
+                raise ConfigError("--resume takes the run's saved config; do not pass --config/--policy")
+            cfg = load_resume_config(args.resume, overrides)
+        else:
+            cfg = load_config(TrainConfig, args.config, overrides)
+    except (ConfigError, FileNotFoundError) as err:
+        print(f"dspv2 train: {err}")
+        return 2
+    run_dir = train(cfg, resume=bool(args.resume))
+    print(f"run folder: {run_dir}")
+    return 0

@@ -1,0 +1,80 @@
+"""The training run's typed config: everything a run needs, saved as ``config.yaml`` in the run folder."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from dspv2.data.dataset import DatasetConfig
+from dspv2.policies.base import OptimizerPreset, PolicyConfig
+
+
+def _default_policy() -> PolicyConfig:
+    from dspv2.policies.dspv2.configuration_dspv2 import DSPv2Config
+
+    return DSPv2Config()
+
+
+@dataclass
+class EMAConfig:
+    """Exponential moving average of the weights; the saved ``pretrained`` folder holds the EMA weights."""
+
+    enabled: bool = False
+    decay: float = 0.999
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.decay < 1.0:
+            raise ValueError(f"ema.decay must be in (0, 1), got {self.decay}")
+
+
+@dataclass
+class TrainConfig:
+    """A training run.
+
+    Args:
+        policy: the method and its architecture (``policy.type`` picks the method).
+        dataset: the training cache and the data pipeline.
+        output_dir: where run folders are created; the run folder is ``output_dir/run_name``.
+        steps: optimizer steps in total.
+        batch_size: samples per process per step (effective batch = batch_size x world size).
+        optimizer: overrides the method's preset (``policy.optimizer``) when given.
+        mixed_precision: ``auto`` = bf16 autocast on CUDA, fp32 on CPU.
+        val_freq / val_batches: validation loss on held-out episodes every ``val_freq`` steps.
+        save_freq: checkpoint every ``save_freq`` steps (and always at the end).
+        keep_last: keep only the newest N checkpoints (None = all).
+    """
+
+    policy: PolicyConfig = field(default_factory=_default_policy)
+    dataset: DatasetConfig = field(default_factory=DatasetConfig)
+    output_dir: str = "runs"
+    run_name: str = "train"
+    seed: int = 233
+    steps: int = 100_000
+    batch_size: int = 40
+    num_workers: int = 4
+    optimizer: OptimizerPreset | None = None
+    ema: EMAConfig = field(default_factory=EMAConfig)
+    mixed_precision: Literal["auto", "no", "bf16"] = "auto"
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    log_freq: int = 20
+    save_freq: int = 5_000
+    val_freq: int = 1_000
+    val_batches: int = 20
+    keep_last: int | None = 3
+    find_unused_parameters: bool = False
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "log_freq", "save_freq", "val_freq"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.num_workers < 0 or self.val_batches < 0:
+            raise ValueError("num_workers and val_batches must be >= 0")
+        if self.keep_last is not None and self.keep_last < 1:
+            raise ValueError(f"keep_last must be >= 1 or null, got {self.keep_last}")
+        if not self.run_name or "/" in self.run_name:
+            raise ValueError(f"run_name must be a plain folder name, got {self.run_name!r}")
+
+    @property
+    def optimizer_settings(self) -> OptimizerPreset:
+        return self.optimizer if self.optimizer is not None else self.policy.optimizer

@@ -1,0 +1,371 @@
+"""The training loop: one function, readable top to bottom (nanoGPT style), on CPU, one GPU or DDP.
+
+Launch on many GPUs with ``torchrun --nproc-per-node N $(which dspv2) train ...`` (or
+``accelerate launch``): the usual RANK / WORLD_SIZE / LOCAL_RANK variables switch DDP on.
+
+Exact resume: the data order is a pure function of (seed, epoch), every sample's own randomness is
+seeded by (seed, epoch, index), and the RNG states of every rank are checkpointed, so a resumed run
+reproduces the uninterrupted loss trajectory (on CPU; cuDNN/atomics may differ on GPU).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Iterator
+from contextlib import nullcontext
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, Sampler
+from tqdm.auto import tqdm
+
+from dspv2.configs import ConfigError, load_config, save_config, to_dict
+from dspv2.data.dataset import build_datasets, collate_samples
+from dspv2.policies.base import make_policy
+from dspv2.training.checkpoint import last_checkpoint, load_training_state, rng_state, save_checkpoint
+from dspv2.training.config import TrainConfig
+from dspv2.training.ema import EMA
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class DistInfo:
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @property
+    def enabled(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @classmethod
+    def from_env(cls) -> DistInfo:
+        return cls(
+            rank=int(os.environ.get("RANK", 0)),
+            world_size=int(os.environ.get("WORLD_SIZE", 1)),
+            local_rank=int(os.environ.get("LOCAL_RANK", 0)),
+        )
+
+
+class EpochShardSampler(Sampler):
+    """Yields ``(index, epoch)`` keys of one epoch's shard for this rank, starting at batch ``start``.
+
+    The permutation depends only on (seed, epoch); global batch k is ``perm[k*G:(k+1)*G]`` with
+    G = batch_size x world_size, and rank r takes its r-th slice. Incomplete batches are dropped.
+    """
+
+    def __init__(self, n: int, batch_size: int, dist_info: DistInfo, seed: int, epoch: int, start: int = 0):
+        self.n, self.bs, self.d, self.seed, self.epoch, self.start = (
+            n,
+            batch_size,
+            dist_info,
+            seed,
+            epoch,
+            start,
+        )
+
+    def batches_per_epoch(self) -> int:
+        return self.n // (self.bs * self.d.world_size)
+
+    def __iter__(self) -> Iterator[tuple[int, int]]:
+        perm = np.random.default_rng([self.seed, self.epoch]).permutation(self.n)
+        g = self.bs * self.d.world_size
+        for k in range(self.start, self.batches_per_epoch()):
+            for i in perm[k * g + self.d.rank * self.bs : k * g + (self.d.rank + 1) * self.bs]:
+                yield int(i), self.epoch
+
+    def __len__(self) -> int:
+        return max(0, self.batches_per_epoch() - self.start) * self.bs
+
+
+def cosine_with_warmup(warmup: int, total: int, kind: str = "cosine"):
+    """LR multiplier: linear warm-up from 0, then half-cosine to 0 (the authors' diffusers schedule)."""
+
+    def factor(step: int) -> float:
+        if step < warmup:
+            return step / max(1, warmup)
+        if kind == "constant":
+            return 1.0
+        progress = (step - warmup) / max(1, total - warmup)
+        return max(0.0, 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress))))
+
+    return factor
+
+
+def _to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
+    return {
+        k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()
+    }
+
+
+def _resolve_device(cfg: TrainConfig, d: DistInfo) -> torch.device:
+    if cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available()):
+        if not torch.cuda.is_available():
+            raise RuntimeError("device=cuda requested but CUDA is not available")
+        torch.cuda.set_device(d.local_rank)
+        return torch.device("cuda", d.local_rank)
+    return torch.device("cpu")
+
+
+def _seed_everything(seed: int) -> None:
+    import random
+
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _all_reduce_mean(value: float, d: DistInfo, device: torch.device) -> float:
+    if not d.enabled:
+        return value
+    t = torch.tensor([value], dtype=torch.float64, device=device)
+    dist.all_reduce(t)
+    return float(t.item()) / d.world_size
+
+
+def prepare_run_dir(cfg: TrainConfig, resume: bool) -> Path:
+    run_dir = Path(cfg.output_dir) / cfg.run_name
+    if not resume and last_checkpoint(run_dir) is not None:
+        raise FileExistsError(
+            f"{run_dir} already holds checkpoints; use --resume {run_dir} to continue it, "
+            "or choose another run_name / output_dir"
+        )
+    return run_dir
+
+
+def load_resume_config(run_dir: str | Path, overrides: list[str]) -> TrainConfig:
+    """The saved config of a run, with only ``steps`` (and logging knobs) allowed to change."""
+    run_dir = Path(run_dir)
+    cfg_file = run_dir / "config.yaml"
+    if not cfg_file.is_file():
+        raise FileNotFoundError(f"--resume {run_dir}: no config.yaml (not a run folder)")
+    where = [f"output_dir={run_dir.parent}", f"run_name={run_dir.name}"]  # the folder may have moved
+    saved = load_config(TrainConfig, cfg_file, where)
+    cfg = load_config(TrainConfig, cfg_file, [*where, *overrides])
+    allowed = {
+        "steps",
+        "log_freq",
+        "save_freq",
+        "val_freq",
+        "val_batches",
+        "progress",
+        "num_workers",
+        "keep_last",
+    }
+    a, b = to_dict(saved), to_dict(cfg)
+    changed = sorted(k for k in a if a[k] != b[k] and k not in allowed)
+    if changed:
+        raise ConfigError(f"--resume {run_dir}: cannot change {changed} of a run (only {sorted(allowed)})")
+    return cfg
+
+
+def train(cfg: TrainConfig, resume: bool = False) -> Path:
+    """Train ``cfg.policy`` on ``cfg.dataset``; returns the run folder."""
+    d = DistInfo.from_env()
+    if d.enabled and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() and cfg.device != "cpu" else "gloo")
+    device = _resolve_device(cfg, d)
+    run_dir = prepare_run_dir(cfg, resume)
+    if d.is_main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        save_config(cfg, run_dir / "config.yaml")
+    _seed_everything(cfg.seed + d.rank)
+
+    train_ds, val_ds, stats = build_datasets(cfg.dataset, cfg.policy, seed=cfg.seed)
+    policy = make_policy(cfg.policy, stats).to(device)
+    model: torch.nn.Module = policy
+    if d.enabled:
+        model = DistributedDataParallel(
+            policy,
+            device_ids=[device.index] if device.type == "cuda" else None,
+            find_unused_parameters=cfg.find_unused_parameters,
+        )
+    opt_cfg = cfg.optimizer_settings
+    optimizer = torch.optim.AdamW(
+        policy.optim_param_groups(), lr=opt_cfg.lr, betas=opt_cfg.betas, weight_decay=opt_cfg.weight_decay
+    )
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, cosine_with_warmup(opt_cfg.warmup_steps, cfg.steps, opt_cfg.schedule)
+    )
+    ema = EMA(policy, cfg.ema.decay) if cfg.ema.enabled else None
+    use_bf16 = cfg.mixed_precision == "bf16" or (cfg.mixed_precision == "auto" and device.type == "cuda")
+    autocast = (
+        (lambda: torch.autocast(device_type=device.type, dtype=torch.bfloat16)) if use_bf16 else nullcontext
+    )
+
+    step = 0
+    if resume:
+        ckpt = last_checkpoint(run_dir)
+        if ckpt is None:
+            raise FileNotFoundError(f"--resume {run_dir}: no complete checkpoint found")
+        info = load_training_state(ckpt, policy, optimizer, scheduler, ema, d.rank)
+        if info.get("world_size", 1) != d.world_size:
+            raise RuntimeError(
+                f"{ckpt} was written by {info['world_size']} processes; resuming with {d.world_size} "
+                "would change the data order and batch size"
+            )
+        step = int(info["step"])
+        if d.is_main:
+            log.info("resumed %s at step %d", run_dir, step)
+
+    writer = None
+    if d.is_main:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(run_dir / "logs"))
+
+    probe = EpochShardSampler(len(train_ds), cfg.batch_size, d, cfg.seed, 0)
+    per_epoch = probe.batches_per_epoch()
+    if per_epoch < 1:
+        raise ValueError(
+            f"training set has {len(train_ds)} samples, fewer than one global batch "
+            f"({cfg.batch_size} x {d.world_size}); lower batch_size"
+        )
+
+    def batches_from(start_step: int) -> Iterator[dict[str, Any]]:
+        epoch, offset = divmod(start_step, per_epoch)
+        while True:
+            sampler = EpochShardSampler(len(train_ds), cfg.batch_size, d, cfg.seed, epoch, offset)
+            loader = DataLoader(
+                train_ds,
+                batch_size=cfg.batch_size,
+                sampler=sampler,
+                num_workers=cfg.num_workers,
+                collate_fn=collate_samples,
+                pin_memory=device.type == "cuda",
+                drop_last=True,
+                persistent_workers=False,
+            )
+            yield from loader
+            epoch, offset = epoch + 1, 0
+
+    augment = train_ds.batch_augmentation().to(device) if hasattr(train_ds, "batch_augmentation") else None
+    data_iter = batches_from(step)
+    bar = tqdm(
+        total=cfg.steps,
+        initial=step,
+        desc=f"train {cfg.policy.type_name}",
+        disable=not (d.is_main and cfg.progress),
+    )
+    t_log, samples_since = time.perf_counter(), 0
+    history: list[dict[str, float]] = []
+    policy.train()
+    while step < cfg.steps:
+        batch = _to_device(next(data_iter), device)
+        if augment is not None:
+            batch = augment(batch)
+        with autocast():
+            loss, metrics = model(batch)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"step {step}: loss is {loss.item()} (metrics {metrics})")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = None
+        if opt_cfg.grad_clip_norm is not None:
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(policy.parameters(), opt_cfg.grad_clip_norm))
+        optimizer.step()
+        scheduler.step()
+        if ema is not None:
+            ema.update(policy)
+        step += 1
+        samples_since += cfg.batch_size * d.world_size
+        loss_value = _all_reduce_mean(float(loss.detach()), d, device)
+        bar.update(1)
+
+        if step % cfg.log_freq == 0 or step == cfg.steps:
+            dt = time.perf_counter() - t_log
+            row = {
+                "step": step,
+                "loss": loss_value,
+                "lr": scheduler.get_last_lr()[0],
+                "samples_per_s": samples_since / dt,
+            }
+            row.update({f"train/{k}": float(v) for k, v in metrics.items()})
+            if grad_norm is not None:
+                row["grad_norm"] = grad_norm
+            history.append(row)
+            if writer is not None:
+                for k, v in row.items():
+                    if k != "step":
+                        writer.add_scalar(k if "/" in k else f"train/{k}", v, step)
+            bar.set_postfix(loss=f"{loss_value:.4f}", sps=f"{row['samples_per_s']:.1f}")
+            t_log, samples_since = time.perf_counter(), 0
+
+        if val_ds is not None and cfg.val_batches > 0 and (step % cfg.val_freq == 0 or step == cfg.steps):
+            val_loss = evaluate_loss(ema.averaged if ema else policy, val_ds, cfg, device, d, autocast)
+            if writer is not None:
+                writer.add_scalar("val/loss", val_loss, step)
+            history.append({"step": step, "val_loss": val_loss})
+            bar.set_postfix(loss=f"{loss_value:.4f}", val=f"{val_loss:.4f}")
+
+        if step % cfg.save_freq == 0 or step == cfg.steps:
+            states = _gather_rng(d)
+            if d.is_main:
+                save_checkpoint(
+                    run_dir,
+                    step,
+                    policy,
+                    ema.averaged if ema else policy,
+                    optimizer,
+                    scheduler,
+                    ema,
+                    states,
+                    keep_last=cfg.keep_last,
+                )
+            if d.enabled:
+                dist.barrier()
+    bar.close()
+    if d.is_main:
+        with (run_dir / "train_history.jsonl").open("a") as f:
+            for row in history:
+                f.write(json.dumps(row) + "\n")
+    if writer is not None:
+        writer.close()
+    return run_dir
+
+
+def _gather_rng(d: DistInfo) -> list[dict[str, Any]]:
+    state = rng_state()
+    if not d.enabled:
+        return [state]
+    out: list[Any] = [None] * d.world_size
+    dist.all_gather_object(out, state)
+    return out
+
+
+@torch.no_grad()
+def evaluate_loss(policy, val_ds, cfg: TrainConfig, device, d: DistInfo, autocast) -> float:
+    """Mean loss over the first ``val_batches`` batches of the held-out episodes (fixed order)."""
+    was_training = policy.training
+    policy.eval()
+    loader = DataLoader(
+        val_ds,
+        batch_size=cfg.batch_size,
+        sampler=[(i, 0) for i in range(len(val_ds))][: cfg.batch_size * cfg.val_batches],
+        num_workers=0,
+        collate_fn=collate_samples,
+    )
+    total, count = 0.0, 0
+    for batch in loader:
+        batch = _to_device(batch, device)
+        with autocast():
+            loss, _ = policy(batch)
+        n = batch["state"].shape[0]
+        total += float(loss) * n
+        count += n
+    policy.train(was_training)
+    return _all_reduce_mean(total / max(count, 1), d, device)
