@@ -66,9 +66,9 @@ class VisionEncoderConfig:
         for name in ("hidden_size", "num_layers", "num_heads", "mlp_ratio", "patch_size", "lora_r"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.hidden_size % self.num_heads != 0:
-            raise ValueError(f"num_heads={self.num_heads} must divide hidden_size={self.hidden_size}")
-        if self.pretrained is None:  # with a pretrained backbone the patch size comes from its config
+        if self.pretrained is None:  # with a pretrained backbone the sizes come from its config
+            if self.hidden_size % self.num_heads != 0:
+                raise ValueError(f"num_heads={self.num_heads} must divide hidden_size={self.hidden_size}")
             check_patch_divisibility(self.image_size, self.patch_size)
         if not self.lora_alpha > 0:
             raise ValueError(f"lora_alpha must be > 0, got {self.lora_alpha}")
