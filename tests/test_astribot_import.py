@@ -45,6 +45,7 @@ def make_raw(
     world_poses: bool = False,
     with_command: bool = False,
     time_ns: bool = False,
+    layout: str = "flat",
 ) -> dict[str, np.ndarray]:
     """Write one raw recording in the authors' layout; returns the ground truth used."""
     rng = np.random.default_rng(seed)
@@ -100,13 +101,28 @@ def make_raw(
             else:
                 blobs = [_encode(fr, encoded) for fr in frames]
                 truth[f"decoded_{cam}"] = np.stack([np.asarray(Image.open(io.BytesIO(b))) for b in blobs])
-                g["rgb"] = np.frombuffer(b"".join(blobs), dtype=np.uint8)
-                g["rgb_size"] = np.array([len(b) for b in blobs])
-                if cam == "head":
-                    dblobs = [_encode(d, "png") for d in depth]
-                    g["depth"] = np.frombuffer(b"".join(dblobs), dtype=np.uint8)
-                    g["depth_size"] = np.array([len(b) for b in dblobs])
+                _store_blobs(g, "rgb", blobs, layout)
+                if cam == "head":  # 16-bit PNG, or the raw uint16 buffers eval.py reads
+                    dblobs = [_encode(d, "png") if layout != "vlen" else d.tobytes() for d in depth]
+                    _store_blobs(g, "depth", dblobs, layout)
     return truth
+
+
+def _store_blobs(g: h5py.Group, key: str, blobs: list[bytes], layout: str) -> None:
+    """Per-frame compressed streams in the layouts seen in the wild."""
+    if layout == "flat":  # the first commit's README: one byte stream + per-frame sizes
+        g[key] = np.frombuffer(b"".join(blobs), dtype=np.uint8)
+        g[key + "_size"] = np.array([len(b) for b in blobs])
+    elif layout == "padded":
+        arr = np.zeros((len(blobs), max(map(len, blobs)) + 5), dtype=np.uint8)
+        for i, b in enumerate(blobs):
+            arr[i, : len(b)] = np.frombuffer(b, dtype=np.uint8)
+        g[key] = arr
+        g[key + "_size"] = np.array([len(b) for b in blobs])
+    else:
+        d = g.create_dataset(key, (len(blobs),), dtype=h5py.vlen_dtype(np.uint8))
+        for i, b in enumerate(blobs):
+            d[i] = np.frombuffer(b, dtype=np.uint8)
 
 
 def _encode(arr: np.ndarray, fmt: str) -> bytes:
@@ -211,9 +227,11 @@ def test_resize_scales_intrinsics_and_uses_nearest_depth(tmp_path: Path) -> None
     assert ep.cameras["torso"].rgb.shape == (N, H, W, 3)
 
 
-@pytest.mark.parametrize("fmt", ["png", "jpeg"])
-def test_compressed_frames_decode(tmp_path: Path, fmt: str) -> None:
-    truth = make_raw(tmp_path / "raw.hdf5", encoded=fmt, time_ns=True)
+@pytest.mark.parametrize(
+    ("fmt", "layout"), [("png", "flat"), ("jpeg", "flat"), ("png", "padded"), ("jpeg", "vlen")]
+)
+def test_compressed_frames_decode(tmp_path: Path, fmt: str, layout: str) -> None:
+    truth = make_raw(tmp_path / "raw.hdf5", encoded=fmt, time_ns=True, layout=layout)
     ep = load_astribot_episode(tmp_path / "raw.hdf5")
     head = ep.cameras["head"]
     assert head.rgb.shape == (N, H, W, 3) and head.rgb.dtype == np.uint8
