@@ -351,8 +351,8 @@ def _compression_kwargs(compression: str | None, level: int | None) -> dict[str,
     raise ValueError(f"compression must be 'gzip', 'lzf' or 'none', got {compression!r}")
 
 
-def _frame_block(n_pixels_per_frame: int, budget_bytes: int = 64 << 20) -> int:
-    return max(1, budget_bytes // max(1, n_pixels_per_frame))
+def _frame_block(frame_bytes: int, budget_bytes: int = 64 << 20) -> int:
+    return max(1, budget_bytes // max(1, frame_bytes))
 
 
 def _copy_frames(
@@ -611,6 +611,8 @@ class EpisodeReader:
         return list(self._extras)
 
     def _camera(self, name: str) -> h5py.Group:
+        if not self._f.id.valid:
+            raise ValueError(f"{self.path.name}: the reader is closed")
         if name not in self._cams:
             raise KeyError(f"{self.path.name}: no camera {name!r}; cameras: {self.camera_names}")
         return self._cams[name]
