@@ -1,0 +1,271 @@
+"""Depth unprojection, crop, voxelization, point sampling and sparse collation."""
+
+import numpy as np
+import pytest
+import torch
+
+from dspv2.configs import ConfigError, from_dict
+from dspv2.geometry import invert_transform, pose_to_matrix, quat_from_axis_angle, transform_points
+from dspv2.pointcloud import (
+    PointCloudConfig,
+    collate_voxels,
+    crop_box,
+    crop_mask,
+    depth_to_base_points,
+    depth_to_points,
+    farthest_point_sample,
+    process_depth_to_voxels,
+    random_sample,
+    voxelize,
+)
+
+H, W = 48, 64
+K = (60.0, 62.0, 31.5, 23.25)  # fx, fy, cx, cy
+
+
+def _T_base_cam() -> np.ndarray:
+    """A camera 1.2 m up, pitched down and yawed: nothing axis-aligned."""
+    q = quat_from_axis_angle(np.array([0.3, -0.8, 0.5]), 2.1)
+    return pose_to_matrix(np.concatenate([[0.4, -0.1, 1.2], q]))
+
+
+def _plane_depth(normal: np.ndarray, dist: float) -> np.ndarray:
+    """Float depth (metres) of the plane {p : n . p = dist} in the camera frame, per pixel."""
+    fx, fy, cx, cy = K
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    rays = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], -1)
+    return dist / (rays @ normal)
+
+
+PLANE_N = np.array([0.2, -0.3, 1.0]) / np.linalg.norm([0.2, -0.3, 1.0])  # tilted, facing the camera
+PLANE_D = 1.1
+
+
+def test_known_pixel_unprojects_with_opencv_convention():
+    depth = np.zeros((H, W), np.uint16)
+    depth[10, 50] = 1500  # row v=10, column u=50, 1.5 m
+    (p,) = depth_to_points(depth, K)
+    fx, fy, cx, cy = K
+    np.testing.assert_allclose(p, [(50 - cx) * 1.5 / fx, (10 - cy) * 1.5 / fy, 1.5])
+
+
+def test_tilted_plane_lands_on_the_plane_in_the_base_frame():
+    depth = _plane_depth(PLANE_N, PLANE_D)
+    T = _T_base_cam()
+    pts = depth_to_base_points(depth, K, T)
+    assert pts.shape == (H * W, 3)
+    # the plane moved into the base frame: n_b = R n, d_b = d + n_b . t
+    n_b = T[:3, :3] @ PLANE_N
+    d_b = PLANE_D + n_b @ T[:3, 3]
+    np.testing.assert_allclose(pts @ n_b, d_b, atol=1e-9)
+    # and mapping back gives the camera-frame points
+    back = transform_points(invert_transform(T), pts)
+    np.testing.assert_allclose(back, depth_to_points(depth, K), atol=1e-9)
+
+
+def test_uint16_millimetres_and_float_metres_agree():
+    mm = np.round(_plane_depth(PLANE_N, PLANE_D) * 1000).astype(np.uint16)
+    a = depth_to_base_points(mm, K, _T_base_cam())
+    b = depth_to_base_points(mm.astype(np.float32) / 1000.0, K, _T_base_cam())
+    np.testing.assert_allclose(a, b, atol=1e-6)
+    # millimetre rounding keeps points within ~1 mm of the plane
+    n_b = _T_base_cam()[:3, :3] @ PLANE_N
+    assert np.abs(a @ n_b - (PLANE_D + n_b @ _T_base_cam()[:3, 3])).max() < 1.5e-3
+
+
+def test_invalid_far_and_nonfinite_pixels_are_dropped():
+    depth = np.full((H, W), 2.0)
+    depth[0, :] = 0.0
+    depth[1, :5] = np.nan
+    depth[2, :7] = np.inf
+    depth[3, :2] = -1.0
+    depth[4, :3] = 3.5  # beyond max_depth
+    pts = depth_to_points(depth, K, max_depth=3.0)
+    assert len(pts) == H * W - W - 5 - 7 - 2 - 3
+    assert np.all(np.isfinite(pts)) and np.all(pts[:, 2] == 2.0)
+    mm = np.full((H, W), 2000, np.uint16)
+    mm[5:, :] = 0
+    assert len(depth_to_points(mm, K)) == 5 * W
+
+
+def test_pixel_stride_keeps_the_full_image_geometry():
+    depth = _plane_depth(PLANE_N, PLANE_D)
+    full = depth_to_points(depth, K).reshape(H, W, 3)
+    sub = depth_to_points(depth, K, stride=3)
+    np.testing.assert_allclose(sub, full[::3, ::3].reshape(-1, 3))
+
+
+def test_rgb_stays_aligned_with_kept_pixels():
+    depth = np.zeros((H, W), np.uint16)
+    depth[7, 9] = depth[20, 30] = 1000
+    rgb = np.zeros((H, W, 3), np.uint8)
+    rgb[7, 9] = (1, 2, 3)
+    rgb[20, 30] = (4, 5, 6)
+    pts, colours = depth_to_points(depth, K, rgb=rgb)
+    assert pts.shape == (2, 3)
+    np.testing.assert_array_equal(colours, [[1, 2, 3], [4, 5, 6]])
+
+
+@pytest.mark.parametrize(
+    ("call", "match"),
+    [
+        (lambda: depth_to_points(np.zeros((2, H, W)), K), "depth"),
+        (lambda: depth_to_points(np.zeros((H, W), bool), K), "depth"),
+        (lambda: depth_to_points(np.zeros((H, W)), (1.0, 2.0, 3.0)), "intrinsics"),
+        (lambda: depth_to_points(np.zeros((H, W)), (0.0, 2.0, 3.0, 4.0)), "intrinsics"),
+        (lambda: depth_to_points(np.zeros((H, W)), K, stride=0), "stride"),
+        (lambda: depth_to_base_points(np.zeros((H, W)), K, np.eye(4)[:3]), "T_base_cam"),
+        (lambda: depth_to_base_points(np.zeros((H, W)), K, np.diag([1.0, 1.0, -1.0, 1.0])), "T_base_cam"),
+        (lambda: voxelize(np.zeros((5, 2))), "points"),
+        (lambda: voxelize(np.zeros((5, 3)), voxel_size=0.0), "voxel_size"),
+        (lambda: voxelize(np.array([[0.0, np.nan, 0.0]])), "NaN"),
+        (lambda: crop_box(np.zeros((4, 3)), (0, 0), (1, 1, 1)), "low"),
+    ],
+)
+def test_bad_inputs_raise_clear_errors(call, match):
+    with pytest.raises(ValueError, match=match):
+        call()
+
+
+def test_crop_is_inclusive_and_keeps_extra_channels():
+    pts = np.array([[0.0, 0.0, 0.0, 7], [1.0, 1.0, 1.0, 8], [1.0001, 0.5, 0.5, 9], [0.5, -0.1, 0.5, 10]])
+    out = crop_box(pts, (0, 0, 0), (1, 1, 1))
+    np.testing.assert_array_equal(out[:, 3], [7, 8])
+    np.testing.assert_array_equal(crop_mask(pts, (0, 0, 0), (1, 1, 1)), [True, True, False, False])
+
+
+def test_voxelize_merges_duplicates_with_mean_and_floors_negatives():
+    vs = 0.01
+    pts = np.array(
+        [
+            [0.001, 0.002, 0.003],
+            [0.009, 0.004, 0.001],  # same cell (0, 0, 0) as the first
+            [-0.0001, 0.0, 0.0],  # floor -> cell (-1, 0, 0), not 0
+            [0.015, -0.025, 0.0],  # cell (1, -3, 0)
+            [-0.0001, 0.005, 0.0099],  # cell (-1, 0, 0) again
+        ]
+    )
+    coords, feats = voxelize(pts, vs)
+    assert coords.dtype == np.int32 and feats.dtype == np.float32
+    np.testing.assert_array_equal(coords, [[-1, 0, 0], [0, 0, 0], [1, -3, 0]])  # lexicographic
+    np.testing.assert_allclose(feats[0], pts[[2, 4]].mean(0), atol=1e-7)
+    np.testing.assert_allclose(feats[1], pts[[0, 1]].mean(0), atol=1e-7)
+    np.testing.assert_allclose(feats[2], pts[3], atol=1e-7)
+    np.testing.assert_array_equal(coords, np.floor(feats / vs))  # every mean lies in its own cell
+
+
+def test_voxelize_averages_extra_channels_and_handles_empty():
+    pts = np.array([[0.001, 0, 0, 10.0], [0.002, 0, 0, 20.0]])
+    coords, feats = voxelize(pts, 0.005)
+    assert coords.shape == (1, 3) and feats.shape == (1, 4) and feats[0, 3] == 15.0
+    coords, feats = voxelize(np.zeros((0, 3)))
+    assert coords.shape == (0, 3) and coords.dtype == np.int32
+    assert feats.shape == (0, 3) and feats.dtype == np.float32
+
+
+def test_voxelize_matches_bruteforce_on_random_cloud():
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(-0.05, 0.05, (3000, 3))
+    coords, feats = voxelize(pts, 0.01)
+    cells = np.floor(pts / 0.01).astype(int)
+    expected = sorted({tuple(c) for c in cells})
+    np.testing.assert_array_equal(coords, expected)
+    for c, f in zip(coords[::37], feats[::37]):
+        np.testing.assert_allclose(f, pts[np.all(cells == c, axis=1)].mean(0), atol=1e-6)
+
+
+def _cube_with_inner_points(rng):
+    corners = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
+    inner = rng.uniform(0.3, 0.7, (200, 3))
+    return np.concatenate([inner[:100], corners, inner[100:]])
+
+
+def test_farthest_point_sampling_picks_cube_corners_first():
+    pts = _cube_with_inner_points(np.random.default_rng(0))
+    corner_ids = set(range(100, 108))
+    out, idx = farthest_point_sample(pts, 8, start=100, return_indices=True)
+    assert set(idx.tolist()) == corner_ids
+    assert idx[1] == 107  # the opposite corner of (0, 0, 0) is (1, 1, 1)
+    np.testing.assert_array_equal(out, pts[idx])
+    _, idx = farthest_point_sample(pts, 8, start=np.random.default_rng(3), return_indices=True)
+    assert len(corner_ids & set(idx.tolist())) >= 7  # a random (inner) start, then the corners
+
+
+def test_farthest_point_sampling_with_n_at_least_n_points():
+    pts = np.random.default_rng(0).normal(size=(10, 6))
+    out, idx = farthest_point_sample(pts, 25, return_indices=True)
+    assert out.shape == (25, 6)
+    assert sorted(idx[:10].tolist()) == list(range(10))  # every point once, then repeats
+    np.testing.assert_array_equal(idx[10:20], idx[:10])
+    with pytest.raises(ValueError, match="empty"):
+        farthest_point_sample(np.zeros((0, 3)), 4)
+
+
+def test_random_sample_with_and_without_replacement():
+    pts = np.arange(30.0).reshape(10, 3)
+    out, idx = random_sample(pts, 6, rng=0, return_indices=True)
+    assert out.shape == (6, 3) and len(set(idx.tolist())) == 6
+    np.testing.assert_array_equal(out, pts[idx])
+    _, idx = random_sample(pts, 25, rng=0, return_indices=True)
+    assert len(idx) == 25 and set(idx.tolist()) == set(range(10))  # all points kept, then repeats
+    a = random_sample(pts, 6, rng=np.random.default_rng(5))
+    b = random_sample(pts, 6, rng=np.random.default_rng(5))
+    np.testing.assert_array_equal(a, b)
+
+
+def test_point_cloud_config_validation():
+    cfg = PointCloudConfig()
+    assert cfg.crop_low == (0.0, -0.8, -0.2) and cfg.crop_high == (2.0, 0.8, 1.5) and cfg.voxel_size == 0.005
+    for bad in (
+        {"crop_low": (0.0, 0.0, 0.0), "crop_high": (1.0, 0.0, 1.0)},
+        {"crop_low": (0.0, 0.0)},
+        {"voxel_size": 0.0},
+        {"voxel_size": -1.0},
+        {"max_depth": 0.0},
+        {"depth_scale": -5.0},
+        {"pixel_stride": 0},
+    ):
+        with pytest.raises(ValueError):
+            PointCloudConfig(**bad)
+    with pytest.raises(ConfigError, match="crop_low"):
+        from_dict(PointCloudConfig, {"crop_low": [3, 0, 0]})
+    assert from_dict(PointCloudConfig, {"voxel_size": 0.01}).voxel_size == 0.01
+
+
+def test_process_depth_to_voxels_crops_in_the_base_frame():
+    depth = _plane_depth(PLANE_N, PLANE_D)
+    T = _T_base_cam()
+    cfg = PointCloudConfig(crop_low=(-5.0, -5.0, 0.0), crop_high=(5.0, 5.0, 0.6), voxel_size=0.02)
+    coords, feats = process_depth_to_voxels(depth, K, T, cfg)
+    pts = depth_to_base_points(depth, K, T)
+    inside = pts[(pts[:, 2] >= 0.0) & (pts[:, 2] <= 0.6)]
+    assert 0 < len(coords) <= len(inside) < len(pts)
+    assert feats[:, 2].min() >= 0.0 and feats[:, 2].max() <= 0.6 + 1e-6
+    np.testing.assert_array_equal(coords, voxelize(inside, 0.02)[0])
+    np.testing.assert_array_equal(coords, np.floor(feats / 0.02))
+
+
+def test_collate_keeps_empty_samples_aligned():
+    a = (np.array([[1, 2, 3], [4, 5, 6]]), np.ones((2, 3), np.float32))
+    empty = (np.zeros((0, 3), np.int32), np.zeros((0, 3), np.float32))
+    b = (torch.tensor([[7, 8, 9]]), torch.full((1, 3), 2.0))
+    batch = collate_voxels([empty, a, empty, b, empty])
+    assert batch.batch_size == 5
+    assert batch.coords.dtype == torch.int32 and batch.feats.dtype == torch.float32
+    assert batch.coords[:, 0].tolist() == [1, 1, 3]
+    assert batch.coords[:, 1:].tolist() == [[1, 2, 3], [4, 5, 6], [7, 8, 9]]
+    assert batch.feats[:, 0].tolist() == [1.0, 1.0, 2.0]
+    only_empty = collate_voxels([empty, empty])
+    assert only_empty.coords.shape == (0, 4) and only_empty.feats.shape == (0, 3)
+    assert only_empty.batch_size == 2
+
+
+def test_collate_rejects_inconsistent_samples():
+    with pytest.raises(ValueError, match="channel"):
+        collate_voxels([(np.zeros((1, 3), int), np.zeros((1, 3))), (np.zeros((1, 3), int), np.zeros((1, 6)))])
+    with pytest.raises(ValueError, match="coords"):
+        collate_voxels([(np.zeros((2, 3)), np.zeros((2, 3)))])
+    with pytest.raises(ValueError, match="feats"):
+        collate_voxels([(np.zeros((2, 3), int), np.zeros((3, 3)))])
+    with pytest.raises(ValueError, match="at least one"):
+        collate_voxels([])
