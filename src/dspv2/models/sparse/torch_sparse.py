@@ -1,0 +1,177 @@
+"""Pure-PyTorch sparse 3D convolution: the fallback backend and the tests' reference.
+
+A sparse tensor is a set of active voxels ``indices (M, 4) = [b, x, y, z]`` (non-negative, in the
+current level's units) with features ``(M, C)``. Rows are kept **sorted by a linear key and
+unique**, so a neighbour lookup is one ``torch.searchsorted``. Each operator is
+gather -> GEMM -> ``index_add_`` per kernel offset; autograd provides the backward pass.
+
+The operators, with exactly the semantics of the spconv layers that :mod:`.layers` uses:
+
+- :func:`subm_conv3d` — submanifold convolution, odd kernel k: outputs at the input sites,
+  ``out[o] = sum_d W[d] x[o + d]`` for d in {-k//2 .. k//2}^3 (cross-correlation, like
+  ``torch.nn.functional.conv3d`` with padding k//2 evaluated at the active sites; spconv's
+  ``SubMConv3d``).
+- :func:`down_conv3d` — kernel-2, stride-2 convolution: outputs at ``unique(floor(c / 2))``,
+  ``out[o] = sum_{k in {0,1}^3} W[k] x[2 o + k]`` (spconv's ``SparseConv3d(k=2, s=2, p=0)``).
+  Each input feeds exactly one output, so the output set is MinkowskiEngine's "sparse, not
+  generative" strided coordinate set.
+- :func:`sum_pool2` — the same coordinate map with an identity kernel: sums of the <= 8 children.
+
+Weights use spconv's KRSC layout ``(C_out, k, k, k, C_in)``, kernel axes in (x, y, z) order, so
+the two backends share one ``state_dict``.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+
+@dataclass
+class SparseTensor:
+    """Active voxels, rows sorted by :func:`linear_key` and unique (mirrors spconv's attribute names).
+
+    features (M, C); indices (M, 4) int64 [b, x, y, z] with 0 <= x < spatial_shape[0] etc.
+    """
+
+    features: Tensor
+    indices: Tensor
+    spatial_shape: tuple[int, int, int]
+    batch_size: int
+    pair_cache: dict = field(default_factory=dict)  # kernel size -> neighbour pairs (subm_pairs)
+
+    def replace_feature(self, features: Tensor) -> SparseTensor:
+        """Same sites (and cached neighbour pairs), new features."""
+        if features.shape[0] != self.features.shape[0]:
+            raise ValueError(f"features must keep {self.features.shape[0]} rows, got {features.shape[0]}")
+        return SparseTensor(features, self.indices, self.spatial_shape, self.batch_size, self.pair_cache)
+
+    @staticmethod
+    def from_unsorted(
+        features: Tensor, indices: Tensor, spatial_shape: tuple[int, int, int], batch_size: int
+    ) -> SparseTensor:
+        """Sort rows by key; duplicate coordinates are an error (merge them before)."""
+        indices = indices.long()
+        key = linear_key(indices, spatial_shape)
+        key, order = torch.sort(key)
+        if key.numel() > 1 and bool((key[1:] == key[:-1]).any()):
+            raise ValueError("indices contain duplicate coordinates; merge duplicates first")
+        return SparseTensor(features[order], indices[order], tuple(spatial_shape), batch_size)
+
+
+def linear_key(indices: Tensor, spatial_shape: tuple[int, int, int]) -> Tensor:
+    """int64 key per row, monotone in lexicographic (b, x, y, z) order.
+
+    Each axis gets one cell of margin on both sides (extent S + 2, coordinate + 1), so keys of
+    neighbours just outside the grid (-1 or S) never alias a real voxel.
+    """
+    sx, sy, sz = (int(s) + 2 for s in spatial_shape)
+    i = indices.long()
+    return ((i[:, 0] * sx + (i[:, 1] + 1)) * sy + (i[:, 2] + 1)) * sz + (i[:, 3] + 1)
+
+
+def kernel_offsets(kernel_size: int) -> Tensor:
+    """(k^3, 3) int64 offsets in the order of the KRSC weight's flattened kernel axes (x, y, z)."""
+    r = range(-(kernel_size // 2), kernel_size // 2 + 1)
+    return torch.tensor(list(itertools.product(r, r, r)), dtype=torch.int64)
+
+
+def downsample_indices(
+    indices: Tensor, spatial_shape: tuple[int, int, int]
+) -> tuple[Tensor, Tensor, tuple[int, int, int]]:
+    """Coordinate map of a stride-2 level: ``unique(floor(c / 2))`` (sorted by key).
+
+    Returns out_indices (M', 4) int64, inverse (M,) int64 (the output row of each input row) and
+    the output spatial shape ceil(S / 2).
+    """
+    i = indices.long()
+    half = torch.cat([i[:, :1], torch.div(i[:, 1:], 2, rounding_mode="floor")], dim=1)
+    out_shape = tuple((int(s) + 1) // 2 for s in spatial_shape)
+    key, inverse = torch.unique(linear_key(half, out_shape), sorted=True, return_inverse=True)
+    out = torch.empty((key.shape[0], 4), dtype=torch.int64, device=i.device)
+    out[inverse] = half
+    return out, inverse, out_shape  # type: ignore[return-value]
+
+
+def _check_weight(x: SparseTensor, weight: Tensor, kernel_size: int) -> None:
+    expect = (kernel_size,) * 3 + (x.features.shape[1],)
+    if weight.ndim != 5 or tuple(weight.shape[1:]) != expect:
+        raise ValueError(
+            f"weight must have shape (C_out, {', '.join(map(str, expect))}), got {tuple(weight.shape)}"
+        )
+
+
+def subm_pairs(x: SparseTensor, kernel_size: int) -> list[tuple[Tensor, Tensor] | None]:
+    """Per kernel offset, the (in_rows, out_rows) pairs with ``indices[in] = indices[out] + d``.
+
+    The centre offset is ``None`` (identity). Cached on the tensor (shared by ``replace_feature``)
+    so several submanifold convs at one resolution look neighbours up once.
+    """
+    cached = x.pair_cache.get(kernel_size)
+    if cached is not None:
+        return cached
+    keys = linear_key(x.indices, x.spatial_shape)
+    sy, sz = int(x.spatial_shape[1]) + 2, int(x.spatial_shape[2]) + 2
+    pairs: list[tuple[Tensor, Tensor] | None] = []
+    centre = kernel_size**3 // 2
+    for j, (dx, dy, dz) in enumerate(kernel_offsets(kernel_size).tolist()):
+        if j == centre or keys.numel() == 0:
+            pairs.append(None)
+            continue
+        # the key is linear in the coordinates (one cell of margin per side), so key(c + d) = key(c) + delta
+        qkey = keys + ((dx * sy + dy) * sz + dz)
+        pos = torch.searchsorted(keys, qkey).clamp_max(keys.shape[0] - 1)
+        out_rows = (keys[pos] == qkey).nonzero().squeeze(1)
+        pairs.append((pos[out_rows], out_rows))
+    x.pair_cache[kernel_size] = pairs
+    return pairs
+
+
+def subm_conv3d(x: SparseTensor, weight: Tensor, bias: Tensor | None = None) -> SparseTensor:
+    """Submanifold convolution; weight (C_out, k, k, k, C_in) with k odd. Output sites = input sites."""
+    k = weight.shape[1]
+    if k % 2 != 1:
+        raise ValueError(f"submanifold kernel size must be odd, got {k}")
+    _check_weight(x, weight, k)
+    feats = x.features
+    w = weight.reshape(weight.shape[0], k**3, weight.shape[-1])  # (C_out, K, C_in)
+    out = feats @ w[:, k**3 // 2].t()
+    for j, pair in enumerate(subm_pairs(x, k)):
+        if pair is not None and pair[1].numel():
+            in_rows, out_rows = pair
+            out.index_add_(0, out_rows, feats.index_select(0, in_rows) @ w[:, j].t())
+    if bias is not None:
+        out = out + bias
+    return x.replace_feature(out)
+
+
+def down_conv3d(x: SparseTensor, weight: Tensor, bias: Tensor | None = None) -> SparseTensor:
+    """Kernel-2 stride-2 convolution; weight (C_out, 2, 2, 2, C_in). Output sites unique(floor(c / 2))."""
+    _check_weight(x, weight, 2)
+    feats, idx = x.features, x.indices
+    out_idx, inverse, out_shape = downsample_indices(idx, x.spatial_shape)
+    w = weight.reshape(weight.shape[0], 8, weight.shape[-1])  # kernel index = 4 kx + 2 ky + kz
+    parity = idx[:, 1:] - 2 * torch.div(idx[:, 1:], 2, rounding_mode="floor")
+    kidx = parity[:, 0] * 4 + parity[:, 1] * 2 + parity[:, 2]
+    order = torch.argsort(kidx, stable=True)
+    counts = torch.bincount(kidx, minlength=8).tolist()
+    out = feats.new_zeros((out_idx.shape[0], weight.shape[0]))
+    for j, rows in enumerate(torch.split(order, counts)):
+        if rows.numel():
+            out.index_add_(0, inverse[rows], feats.index_select(0, rows) @ w[:, j].t())
+    if bias is not None:
+        out = out + bias
+    return SparseTensor(out, out_idx, out_shape, x.batch_size)
+
+
+def sum_pool2(features: Tensor, indices: Tensor, spatial_shape: tuple[int, int, int]):
+    """Sum pooling, kernel 2 stride 2 (ME's ``MinkowskiSumPooling``): backend-independent.
+
+    Returns (pooled features (M', C), out_indices (M', 4) int64 sorted by key, out spatial shape).
+    """
+    out_idx, inverse, out_shape = downsample_indices(indices, spatial_shape)
+    pooled = features.new_zeros((out_idx.shape[0], features.shape[1])).index_add(0, inverse, features)
+    return pooled, out_idx, out_shape

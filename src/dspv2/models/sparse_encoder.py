@@ -1,0 +1,305 @@
+"""Sparse 3D voxel encoder: 5 mm voxels -> at most ``max_tokens`` tokens of width D (reference §2).
+
+The authors use a MinkowskiEngine ResNet14 (stem conv3 + BN + ReLU + 2x sum pooling, then four
+BasicBlock stages of stride 2 with planes 64/128/256/512, then a 1x1 conv; total stride 32, so a
+token is a 16 cm cell). This module keeps that network's structure, widths, BN momenta and, most
+importantly, its **coordinate semantics** — a stride-2 level keeps exactly the cells
+``unique(floor(c / 2))`` of its input ("sparse, not generative"), so a 5 mm head-camera cloud
+yields a few hundred tokens — on backends that are easy to install (spconv, or pure PyTorch).
+
+Layer formulation (ours vs. the authors' ME ResNet14):
+
+==================  =====================================  ======================================
+                    authors (MinkowskiEngine)              here (spconv / pure PyTorch)
+==================  =====================================  ======================================
+stem                conv 3^3 s1 -> BN(0.02) -> ReLU        submanifold conv 3^3 -> BN(0.02) ->
+                    -> sum-pool k2 s2                      ReLU -> sum-pool k2 s2 (identical)
+block conv1         conv 3^3 **stride 2** (taps at         conv **kernel 2** stride 2 (taps at
+                    2o-1, 2o, 2o+1 per axis)               2o, 2o+1: each input feeds one output)
+block conv2         conv 3^3 s1 (outputs = inputs)         submanifold conv 3^3 (identical)
+shortcut            conv 1^3 stride 2 (reads only the      conv kernel 2 stride 2 (reads all
+                    even child of each output) + BN        <= 8 children) + BN
+output sites        unique(floor(c / 2)) per level         unique(floor(c / 2)) per level (same)
+final               conv 1^3 512 -> 512, bias              Linear 512 -> D per token (same op)
+==================  =====================================  ======================================
+
+Why kernel 2: spconv's strided kernel-3 conv is *generative* (an input at 2o+1 creates outputs o
+and o+1), which would change the token set; kernel 2 / stride 2 gives exactly MinkowskiEngine's
+output sites. In each stride-2 block the conv1 and shortcut convs read the same input with the
+same kernel, so they are computed as one conv with 2 x planes output channels (``down.weight``
+rows [:planes] = conv1, [planes:] = shortcut) — identical maths, and it guarantees both branches
+share spconv's output ordering. Parameters: 12.5 M at the paper's widths (ME ResNet14: 14.6 M).
+
+Tokens per sample are sorted lexicographically by their (x, y, z) cell, capped at ``max_tokens``
+(training: a random subset when over the cap, then sorted; eval: the first ones, deterministic),
+zero-padded, and returned with a 3D sine-cosine embedding of the cell's lower corner in input-voxel
+units (the authors' convention) and a padding mask (True = padding). A sample with no voxels gets
+one learned "empty" token (not masked), so attention downstream always has a key and the batch
+stays aligned.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from dspv2.models.positional import SinCosPositionEmbedding3D, axis_widths
+from dspv2.models.sparse.layers import (
+    BACKENDS,
+    Backend,
+    DownConv3d,
+    SparseBatchNorm,
+    SubMConv3d,
+    make_sparse_input,
+    require_backend,
+    sparse_sum_pool2,
+)
+from dspv2.models.sparse.torch_sparse import linear_key
+
+_MAX_GRID = 1 << 20  # voxels per axis; far beyond any crop box, keeps int64 keys safe
+
+
+@dataclass
+class SparseEncoderConfig:
+    """Sparse encoder settings (defaults = the paper's ResNet14). The width D comes from the policy.
+
+    ``blocks[i]`` BasicBlocks in stage i (the first has stride 2, the rest stride 1; ResNet14 = 1).
+    ``voxel_size`` must match the point-cloud config; it only converts cells to metres (centres).
+    ``pos_offset`` / ``pos_max``: token positions (input-voxel units) are shifted and clamped to
+    ``[0, pos_max - 1]`` before the sine-cosine embedding.
+    """
+
+    in_channels: int = 3
+    stem_channels: int = 64
+    planes: tuple[int, ...] = (64, 128, 256, 512)
+    blocks: tuple[int, ...] = (1, 1, 1, 1)
+    stem_bn_momentum: float = 0.02
+    bn_momentum: float = 0.1
+    max_tokens: int = 300
+    voxel_size: float = 0.005
+    pos_temperature: float = 10000.0
+    pos_offset: int = 400
+    pos_max: int = 800
+    backend: Backend = "spconv"
+
+    def __post_init__(self) -> None:
+        self.planes = tuple(self.planes)
+        self.blocks = tuple(self.blocks)
+        for name in ("in_channels", "stem_channels", "max_tokens", "pos_max"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        if not self.planes or any(not isinstance(p, int) or p < 1 for p in self.planes):
+            raise ValueError(f"planes must be a non-empty tuple of positive integers, got {self.planes}")
+        if len(self.blocks) != len(self.planes) or any(not isinstance(b, int) or b < 1 for b in self.blocks):
+            raise ValueError(
+                f"blocks must give >= 1 block for each of the {len(self.planes)} stages, got {self.blocks}"
+            )
+        for name in ("stem_bn_momentum", "bn_momentum"):
+            if not 0.0 < getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in (0, 1] (PyTorch convention), got {getattr(self, name)}")
+        if not self.voxel_size > 0:
+            raise ValueError(f"voxel_size must be > 0 metres, got {self.voxel_size}")
+        if not self.pos_temperature > 1:
+            raise ValueError(f"pos_temperature must be > 1, got {self.pos_temperature}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {list(BACKENDS)}, got {self.backend!r}")
+
+    @property
+    def total_stride(self) -> int:
+        """Input voxels per token cell edge: 2 (stem pooling) x 2 per stage = 32 by default."""
+        return 2 ** (1 + len(self.planes))
+
+
+@dataclass
+class VoxelTokens:
+    """Encoder output; T = max_tokens.
+
+    tokens (B, T, D) features, zeros at padding; pos (B, T, D) sine-cosine embedding of each token
+    cell, zeros at padding and for the empty token; padding_mask (B, T) bool, True = padding;
+    centers (B, T, 3) cell centres in metres in the input frame (zeros at padding);
+    num_tokens (B,) int64 cells the network produced before the cap (0 = empty cloud).
+    """
+
+    tokens: Tensor
+    pos: Tensor
+    padding_mask: Tensor
+    centers: Tensor
+    num_tokens: Tensor
+
+
+class DownBlock(nn.Module):
+    """BasicBlock with stride 2: relu(bn2(subm3(relu(bn1(down_a(x))))) + bn_s(down_s(x))).
+
+    ``down`` computes the conv1 branch (``down_a``) and the shortcut (``down_s``) as one kernel-2
+    stride-2 conv with 2 x planes outputs.
+    """
+
+    def __init__(self, in_channels: int, planes: int, bn_momentum: float) -> None:
+        super().__init__()
+        self.planes = planes
+        self.down = DownConv3d(in_channels, 2 * planes)
+        self.bn1 = SparseBatchNorm(planes, momentum=bn_momentum)
+        self.bn_shortcut = SparseBatchNorm(planes, momentum=bn_momentum)
+        self.conv2 = SubMConv3d(planes, planes, 3)
+        self.bn2 = SparseBatchNorm(planes, momentum=bn_momentum)
+
+    def forward(self, x):
+        x = self.down(x)
+        main, shortcut = x.features.split(self.planes, dim=1)
+        x = self.conv2(x.replace_feature(F.relu(self.bn1(main))))
+        return x.replace_feature(F.relu(self.bn2(x.features) + self.bn_shortcut(shortcut)))
+
+
+class BasicBlock(nn.Module):
+    """BasicBlock with stride 1 and identity shortcut: relu(x + bn2(subm3(relu(bn1(subm3(x))))))."""
+
+    def __init__(self, planes: int, bn_momentum: float) -> None:
+        super().__init__()
+        self.conv1 = SubMConv3d(planes, planes, 3)
+        self.bn1 = SparseBatchNorm(planes, momentum=bn_momentum)
+        self.conv2 = SubMConv3d(planes, planes, 3)
+        self.bn2 = SparseBatchNorm(planes, momentum=bn_momentum)
+
+    def forward(self, x):
+        y = self.conv1(x)
+        y = self.conv2(y.replace_feature(F.relu(self.bn1(y.features))))
+        return y.replace_feature(F.relu(x.features + self.bn2(y.features)))
+
+
+class SparseEncoder(nn.Module):
+    """Voxels of a batch of clouds -> padded, position-embedded tokens (see the module docstring)."""
+
+    def __init__(self, cfg: SparseEncoderConfig, dim_model: int) -> None:
+        super().__init__()
+        require_backend(cfg.backend)
+        axis_widths(dim_model)  # validates dim_model for the positional embedding
+        self.cfg, self.dim_model = cfg, dim_model
+        self.stem_conv = SubMConv3d(cfg.in_channels, cfg.stem_channels, 3)
+        self.stem_bn = SparseBatchNorm(cfg.stem_channels, momentum=cfg.stem_bn_momentum)
+        stages, channels = [], cfg.stem_channels
+        for planes, num_blocks in zip(cfg.planes, cfg.blocks):
+            blocks = [DownBlock(channels, planes, cfg.bn_momentum)]
+            blocks += [BasicBlock(planes, cfg.bn_momentum) for _ in range(num_blocks - 1)]
+            stages.append(nn.Sequential(*blocks))
+            channels = planes
+        self.stages = nn.ModuleList(stages)
+        self.proj = nn.Linear(channels, dim_model)
+        self.pos_embed = SinCosPositionEmbedding3D(
+            dim_model, cfg.pos_temperature, cfg.pos_offset, cfg.pos_max
+        )
+        self.empty_token = nn.Parameter(torch.randn(dim_model) * 0.02)
+
+    # ------------------------------------------------------------------ inputs
+
+    def _check_inputs(self, coords: Tensor, feats: Tensor, batch_size: int) -> None:
+        if not isinstance(coords, Tensor) or coords.ndim != 2 or coords.shape[1] != 4:
+            shape = tuple(coords.shape) if isinstance(coords, Tensor) else type(coords).__name__
+            raise ValueError(f"voxel_coords must be an (M, 4) integer tensor [batch, x, y, z], got {shape}")
+        if coords.dtype.is_floating_point or coords.dtype == torch.bool or coords.is_complex():
+            raise ValueError(f"voxel_coords must be integer voxel indices, got dtype {coords.dtype}")
+        c = self.cfg.in_channels
+        if not isinstance(feats, Tensor) or feats.ndim != 2 or tuple(feats.shape) != (coords.shape[0], c):
+            shape = tuple(feats.shape) if isinstance(feats, Tensor) else type(feats).__name__
+            raise ValueError(f"voxel_feats must have shape (M={coords.shape[0]}, {c}), got {shape}")
+        if not feats.dtype.is_floating_point:
+            raise ValueError(f"voxel_feats must be floating point, got dtype {feats.dtype}")
+        if coords.device != feats.device:
+            raise ValueError(
+                f"voxel_coords ({coords.device}) and voxel_feats ({feats.device}) differ in device"
+            )
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
+        if coords.shape[0]:
+            b = coords[:, 0]
+            if int(b.min()) < 0 or int(b.max()) >= batch_size:
+                got = f"{int(b.min())}..{int(b.max())}"
+                raise ValueError(f"voxel_coords batch column must lie in [0, {batch_size}), got {got}")
+            if not bool(torch.isfinite(feats).all()):
+                raise ValueError("voxel_feats contain NaN or inf")
+
+    def _sparse_input(self, coords: Tensor, feats: Tensor, batch_size: int):
+        """Shift coordinates to >= 0 by a multiple of the total stride (floor(c / s) keeps its
+        meaning), pad the grid to a multiple of the total stride (else spconv drops border voxels),
+        merge duplicate coordinates by averaging their features, sort rows by key."""
+        stride = self.cfg.total_stride
+        xyz = coords[:, 1:].long()
+        shift = torch.div(xyz.min(0).values, stride, rounding_mode="floor") * stride
+        xyz = xyz - shift
+        extent = xyz.max(0).values + 1
+        shape = tuple(int(v) for v in ((extent + stride - 1) // stride * stride).tolist())
+        if max(shape) > _MAX_GRID:
+            raise ValueError(
+                f"voxel_coords span {shape} voxels per axis (max {_MAX_GRID}); crop the cloud first"
+            )
+        idx = torch.cat([coords[:, :1].long(), xyz], dim=1)
+        key, inverse, counts = torch.unique(
+            linear_key(idx, shape), sorted=True, return_inverse=True, return_counts=True
+        )
+        uidx = idx.new_empty((key.shape[0], 4))
+        uidx[inverse] = idx
+        ufeats = feats.new_zeros((key.shape[0], feats.shape[1])).index_add(0, inverse, feats)
+        ufeats = ufeats / counts.to(feats.dtype)[:, None]
+        return make_sparse_input(ufeats, uidx, shape, batch_size, self.cfg.backend), shift
+
+    # ------------------------------------------------------------------ forward
+
+    def forward(self, voxel_coords: Tensor, voxel_feats: Tensor, batch_size: int) -> VoxelTokens:
+        """voxel_coords (M, 4) int [b, x, y, z], voxel_feats (M, C) -> :class:`VoxelTokens` (B, T, D)."""
+        self._check_inputs(voxel_coords, voxel_feats, batch_size)
+        feats = voxel_feats.to(self.proj.weight.dtype)
+        stride = self.cfg.total_stride
+        if voxel_coords.shape[0] == 0:
+            batch = voxel_coords.new_zeros((0,), dtype=torch.long)
+            cells = voxel_coords.new_zeros((0, 3), dtype=torch.long)
+            out = feats.new_zeros((0, self.dim_model))
+        else:
+            x, shift = self._sparse_input(voxel_coords, feats, batch_size)
+            x = x.replace_feature(F.relu(self.stem_bn(self.stem_conv(x).features)))
+            x = sparse_sum_pool2(x)
+            for stage in self.stages:
+                x = stage(x)
+            idx = x.indices.long()
+            batch = idx[:, 0]
+            cells = idx[:, 1:] + torch.div(shift, stride, rounding_mode="floor")  # token grid, unshifted
+            out = self.proj(x.features)
+        return self._pack(batch, cells, out, batch_size)
+
+    def _pack(self, batch: Tensor, cells: Tensor, feats: Tensor, batch_size: int) -> VoxelTokens:
+        """Sort per sample by cell, cap at max_tokens, pad; empty samples get the empty token."""
+        cap, stride, dev = self.cfg.max_tokens, self.cfg.total_stride, feats.device
+        n = feats.shape[0]
+        if n:
+            lo = cells.min(0).values
+            shape = tuple(int(v) for v in (cells.max(0).values - lo + 1).tolist())
+            order = torch.argsort(linear_key(torch.cat([batch[:, None], cells - lo], 1), shape))
+            batch, cells, feats = batch[order], cells[order], feats[order]
+        num_tokens = torch.bincount(batch, minlength=batch_size)
+        if self.training and n and bool((num_tokens > cap).any()):
+            # a uniformly random subset of each over-full sample: rank tokens by (sample, random key)
+            perm = torch.argsort(batch.to(torch.float64) + torch.rand(n, device=dev, dtype=torch.float64))
+            starts = torch.cumsum(num_tokens, 0) - num_tokens
+            rank = torch.empty_like(batch)
+            rank[perm] = torch.arange(n, device=dev) - starts[batch[perm]]
+        else:
+            rank = torch.arange(n, device=dev) - (torch.cumsum(num_tokens, 0) - num_tokens)[batch]
+        keep = rank < cap
+        batch, cells, feats = batch[keep], cells[keep], feats[keep]
+        kept = torch.bincount(batch, minlength=batch_size)
+        slot = torch.arange(batch.shape[0], device=dev) - (torch.cumsum(kept, 0) - kept)[batch]
+
+        corner = cells * stride  # lower corner of each token cell in input-voxel units
+        b, d = batch_size, self.dim_model
+        tokens = feats.new_zeros((b, cap, d)).index_put((batch, slot), feats)
+        pos = feats.new_zeros((b, cap, d)).index_put((batch, slot), self.pos_embed(corner).to(feats.dtype))
+        centers_m = (corner.to(feats.dtype) + stride / 2) * self.cfg.voxel_size
+        centers = feats.new_zeros((b, cap, 3)).index_put((batch, slot), centers_m)
+        padding_mask = torch.arange(cap, device=dev)[None, :] >= kept[:, None]
+        # an empty cloud -> one unmasked learned token in slot 0 (always in the graph: no unused params)
+        first = (kept == 0)[:, None] & (torch.arange(cap, device=dev) == 0)[None, :]
+        tokens = torch.where(first[..., None], self.empty_token.to(feats.dtype), tokens)
+        padding_mask = padding_mask & ~first
+        return VoxelTokens(tokens, pos, padding_mask, centers, num_tokens)
