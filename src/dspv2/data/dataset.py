@@ -96,6 +96,8 @@ class DatasetConfig:
         val_fraction: share of episodes held out for the validation loss (at least one when > 0
             and there are >= 2 episodes); ``val_episodes`` names them explicitly instead.
         max_episodes: use only the first N episodes (sorted by name), as the authors' NUM_DEMO.
+        stats_range_floor: minimum normalization range per dimension (robot units); the quantiles
+            themselves are the policy's ``normalization_quantiles``.
     """
 
     cache_dir: str = "data/cache"
@@ -115,8 +117,8 @@ class DatasetConfig:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.max_episodes is not None and self.max_episodes < 1:
             raise ValueError(f"max_episodes must be >= 1, got {self.max_episodes}")
-        if not 0 <= self.stats_low_quantile < self.stats_high_quantile <= 100:
-            raise ValueError("need 0 <= stats_low_quantile < stats_high_quantile <= 100")
+        if self.stats_range_floor <= 0:
+            raise ValueError(f"stats_range_floor must be > 0, got {self.stats_range_floor}")
 
 
 class CacheIndex:
@@ -181,8 +183,7 @@ class ChunkDataset(torch.utils.data.Dataset):
         self.spec: ObservationSpec = policy_config.observation
         self.embodiment: Embodiment = policy_config.embodiment
         self.n_obs = int(policy_config.n_obs_steps)
-        self.action_start = int(policy_config.action_start)
-        self.horizon = int(policy_config.chunk_size)
+        self.action_start, self.horizon = (int(v) for v in policy_config.action_window)
         self.keys = set(policy_config.input_keys)
         self._check_compatible()
         lengths = [cache.frames(n) for n in self.episodes]

@@ -74,6 +74,8 @@ class PolicyConfig(ChoiceRegistry):
             starts at the oldest observed frame (Diffusion Policy's convention), so the executed
             slice is ``[To - 1, To - 1 + Ta)``.
         normalization: how state and action are mapped before the network.
+        normalization_quantiles: the per-dimension percentiles mapped to the ends of that range
+            (authors: 5 / 95; diffusion heads that clip samples to [-1, 1] may prefer 0 / 100).
         observation: which cameras, image size, point cloud settings the method consumes; the same
             spec drives the training cache reader and live inference, and is saved with the weights.
         optimizer: the method's training preset.
@@ -84,6 +86,7 @@ class PolicyConfig(ChoiceRegistry):
     n_action_steps: int = 16
     n_obs_steps: int = 1
     normalization: NormMode = "min_max_01"
+    normalization_quantiles: tuple[float, float] = (5.0, 95.0)
     observation: ObservationSpec = field(default_factory=ObservationSpec)
     optimizer: OptimizerPreset = field(default_factory=OptimizerPreset)
 
@@ -92,6 +95,9 @@ class PolicyConfig(ChoiceRegistry):
             raise ValueError(f"chunk_size must be >= 1, got {self.chunk_size}")
         if self.n_obs_steps < 1:
             raise ValueError(f"n_obs_steps must be >= 1, got {self.n_obs_steps}")
+        lo, hi = self.normalization_quantiles
+        if not 0 <= lo < hi <= 100:
+            raise ValueError(f"normalization_quantiles must satisfy 0 <= lo < hi <= 100, got {(lo, hi)}")
         limit = self.chunk_size - self.first_executed
         if not 1 <= self.n_action_steps <= limit:
             raise ValueError(
@@ -108,6 +114,21 @@ class PolicyConfig(ChoiceRegistry):
     def action_start(self) -> int:
         """Offset of the chunk's first action relative to the current frame (<= 0)."""
         return -(self.n_obs_steps - 1)
+
+    @property
+    def action_window(self) -> tuple[int, int]:
+        """(start offset, length) of the ``action`` a training sample carries. Default: the chunk.
+
+        A method whose every observation step predicts its own chunk (WB-VIMA) asks for
+        ``(-(To - 1), To - 1 + T)`` and slices per step itself.
+        """
+        return self.action_start, self.chunk_size
+
+    @classmethod
+    def choice(cls, name: str) -> type:
+        import dspv2.policies  # noqa: F401  (registers the built-in methods before lookup)
+
+        return super().choice(name)
 
     @property
     def action_dim(self) -> int:
@@ -280,7 +301,7 @@ class Policy(nn.Module, abc.ABC):
             )
         if training:
             action = batch[ACTION]
-            b, t = state.shape[0], self.config.chunk_size
+            b, t = state.shape[0], self.config.action_window[1]
             if not isinstance(action, torch.Tensor) or tuple(action.shape) != (b, t, dim):
                 shape = tuple(action.shape) if hasattr(action, "shape") else type(action).__name__
                 raise ValueError(f"{self.name}: batch['{ACTION}'] must be ({b}, {t}, {dim}), got {shape}")

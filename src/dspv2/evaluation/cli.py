@@ -1,0 +1,48 @@
+"""``dspv2 eval``: evaluate a checkpoint in the simulator and print the success table.
+
+Example::
+
+    dspv2 eval --checkpoint runs/quickstart --task PickAndPlace --episodes 20
+    dspv2 eval --checkpoint runs/quickstart --task PickAndPlace --variant light --execution ensemble
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from dspv2.configs import ConfigError, load_config
+
+
+def main(argv: list[str]) -> int:
+    from dspv2.evaluation.rollout import EvalConfig, evaluate
+
+    p = argparse.ArgumentParser(
+        prog="dspv2 eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--checkpoint", required=True, help="pretrained folder, checkpoint folder, or run folder")
+    p.add_argument("--task", help="PickAndPlace, Deliver, Sort, Bowling, CartPushing")
+    p.add_argument("--variant", help="generalization variant (light, spatial, color, shape, scene)")
+    p.add_argument("--episodes", type=int)
+    p.add_argument("--seed", type=int, help="first episode seed")
+    p.add_argument("--execution", choices=["open_loop", "ensemble"])
+    p.add_argument("--videos", type=int)
+    p.add_argument("--out", help="output folder")
+    p.add_argument("--config", help="YAML with EvalConfig fields")
+    p.add_argument("overrides", nargs="*", help="dotted overrides, e.g. env_kwargs.control_hz=10")
+    args = p.parse_args(argv)
+    overrides = [f"checkpoint={args.checkpoint}", *args.overrides]
+    for key in ("task", "variant", "episodes", "seed", "execution", "videos", "out"):
+        if getattr(args, key) is not None:
+            overrides.append(f"{key}={getattr(args, key)}")
+    try:
+        cfg = load_config(EvalConfig, args.config, overrides)
+        summary = evaluate(cfg)
+    except (ConfigError, FileNotFoundError) as err:
+        print(f"dspv2 eval: {err}", file=sys.stderr)
+        return 2
+    from pathlib import Path
+
+    print((Path(summary["out"]) / "eval.md").read_text())
+    print(f"results: {summary['out']}")
+    return 0

@@ -1,0 +1,293 @@
+"""Episodes -> cache -> dataset -> trainer -> checkpoint, with a tiny policy so it runs in seconds."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from dspv2.configs import ConfigError, to_dict
+from dspv2.constants import ACTION, ACTION_IS_PAD, OBS_IMAGES, OBS_STATE, OBS_VOXEL_COORDS, OBS_VOXEL_FEATS
+from dspv2.data.dataset import DatasetConfig, build_datasets, collate_samples
+from dspv2.data.episode import write_episode
+from dspv2.data.preprocess import PreprocessConfig, preprocess
+from dspv2.data.synthetic import make_synthetic_episode
+from dspv2.observation import ObservationSpec
+from dspv2.pointcloud import PointCloudConfig
+from dspv2.policies.base import OptimizerPreset, Policy, PolicyConfig
+from dspv2.training.checkpoint import last_checkpoint
+from dspv2.training.config import TrainConfig
+from dspv2.training.trainer import train
+
+IMG = (16, 16)
+PC = PointCloudConfig(voxel_size=0.02)
+
+
+@PolicyConfig.register("toy_test")
+@dataclass
+class ToyConfig(PolicyConfig):
+    """State + pooled image + pooled voxels -> MLP -> chunk; dropout exercises the RNG handling."""
+
+    hidden: int = 32
+    dropout: float = 0.1
+    chunk_size: int = 4
+    n_action_steps: int = 4
+    observation: ObservationSpec = field(
+        default_factory=lambda: ObservationSpec(views=["head", "left_wrist"], image_size=IMG, pointcloud=PC)
+    )
+    optimizer: OptimizerPreset = field(default_factory=lambda: OptimizerPreset(lr=1e-2, warmup_steps=2))
+
+
+class ToyPolicy(Policy):
+    name = "toy_test"
+    config_class = ToyConfig
+
+    def __init__(self, config, stats=None):
+        super().__init__(config, stats)
+        d = self.embodiment.dim
+        self.net = nn.Sequential(
+            nn.Linear(len(self.embodiment.state_indices()) + 3 + 3, config.hidden),
+            nn.ReLU(),
+            nn.Dropout(config.dropout),
+            nn.Linear(config.hidden, config.chunk_size * d),
+        )
+
+    def _features(self, obs):
+        b = obs[OBS_STATE].shape[0]
+        img = obs[OBS_IMAGES].float().mean(dim=(1, 3, 4))
+        img = img / 255.0 if obs[OBS_IMAGES].dtype == torch.uint8 else img
+        pooled = torch.zeros(b, 3).index_add_(
+            0, obs[OBS_VOXEL_COORDS][:, 0].long(), obs[OBS_VOXEL_FEATS][:, :3]
+        )
+        return torch.cat([self.policy_state(obs[OBS_STATE]), img, pooled / 100.0], -1)
+
+    def compute_loss(self, batch):
+        pred = self.net(self._features(batch)).view(batch[ACTION].shape)
+        err = ((pred - batch[ACTION]) ** 2).mean(-1)
+        valid = ~batch[ACTION_IS_PAD]
+        loss = (err * valid).sum() / valid.sum()
+        return loss, {"mse": float(loss)}
+
+    def generate_actions(self, obs):
+        b = obs[OBS_STATE].shape[0]
+        return self.net(self._features(obs)).view(b, self.config.chunk_size, self.embodiment.dim)
+
+
+def _write_episodes(folder: Path, n: int, frames: int = 10) -> list[Path]:
+    return [
+        write_episode(folder / f"episode_{i:06d}.hdf5", make_synthetic_episode(frames, IMG, seed=i))
+        for i in range(n)
+    ]
+
+
+@pytest.fixture()
+def cache(tmp_path):
+    eps = tmp_path / "episodes"
+    _write_episodes(eps, 3)
+    cfg = PreprocessConfig(
+        episodes=str(eps),
+        out=str(tmp_path / "cache"),
+        image_size=IMG,
+        pointcloud=PC,
+        workers=1,
+        progress=False,
+    )
+    meta = preprocess(cfg)
+    return tmp_path, cfg, meta
+
+
+def test_preprocess_is_idempotent_and_refuses_mixed_settings(cache):
+    tmp_path, cfg, meta = cache
+    assert meta["counts"]["written"] == 3 and not meta["errors"]
+    files = sorted((tmp_path / "cache" / "episodes").glob("*.h5"))
+    before = {f: (f.stat().st_mtime_ns, f.read_bytes()) for f in files}
+    meta2 = preprocess(cfg)
+    assert meta2["counts"] == {"written": 0, "cached": 3, "skipped": 0, "error": 0}
+    assert {f: (f.stat().st_mtime_ns, f.read_bytes()) for f in files} == before, (
+        "re-running rewrote the cache"
+    )
+    import h5py
+
+    with h5py.File(files[0], "r") as f:
+        ep = make_synthetic_episode(10, IMG, seed=0)
+        np.testing.assert_array_equal(f["state"][:], ep.state)  # no transform applied twice
+        assert f["images/head"].shape == (10, 3, *IMG)
+        assert f["voxels/offsets"][-1] == len(f["voxels/coords"]) > 0
+    other = PreprocessConfig(**{**to_dict(cfg), "image_size": (24, 24), "pointcloud": PC})
+    with pytest.raises(ConfigError, match="other settings"):
+        preprocess(other)
+
+
+def test_preprocess_reports_corrupt_episode_and_keeps_others(tmp_path):
+    eps = tmp_path / "episodes"
+    paths = _write_episodes(eps, 3)
+    data = paths[1].read_bytes()
+    paths[1].write_bytes(data[: len(data) // 3])  # truncated file
+    cfg = PreprocessConfig(
+        episodes=str(eps),
+        out=str(tmp_path / "cache"),
+        image_size=IMG,
+        pointcloud=PC,
+        workers=1,
+        progress=False,
+    )
+    meta = preprocess(cfg)
+    assert meta["counts"]["written"] == 2 and list(meta["errors"]) == ["episode_000001"]
+    assert "episode_000001.hdf5" in meta["errors"]["episode_000001"]
+
+
+def test_windows_padding_and_sparse_collate(cache):
+    tmp_path, _, _ = cache
+    policy_cfg = ToyConfig()
+    ds_cfg = DatasetConfig(cache_dir=str(tmp_path / "cache"), val_fraction=0.0)
+    train_ds, val_ds, stats = build_datasets(ds_cfg, policy_cfg, seed=0)
+    assert val_ds is None and len(train_ds) == 30
+    ep = make_synthetic_episode(10, IMG, seed=0)
+    last = train_ds[9]  # episode 0, frame 9: the last frame
+    assert last[ACTION_IS_PAD].tolist() == [False, True, True, True]
+    np.testing.assert_allclose(last[ACTION][0], ep.action[9], rtol=1e-6)
+    assert np.all(last[ACTION][1:, :3] == 0), "padding must not move the chassis"
+    np.testing.assert_allclose(last[ACTION][1:, 3:], np.repeat(ep.action[9:, 3:], 3, 0), rtol=1e-6)
+    mid = train_ds[3]
+    np.testing.assert_allclose(mid[ACTION], ep.action[3:7], rtol=1e-6)
+    np.testing.assert_allclose(mid[OBS_STATE], ep.state[3], rtol=1e-6)
+    # an empty cloud in the middle of a batch must keep every sample aligned with its voxels
+    samples = [train_ds[i] for i in (0, 11, 25)]
+    samples[1] = {
+        **samples[1],
+        OBS_VOXEL_COORDS: np.zeros((0, 3), np.int32),
+        OBS_VOXEL_FEATS: np.zeros((0, 3), np.float32),
+    }
+    batch = collate_samples(samples)
+    counts = torch.bincount(batch[OBS_VOXEL_COORDS][:, 0].long(), minlength=3).tolist()
+    assert counts == [len(samples[0][OBS_VOXEL_COORDS]), 0, len(samples[2][OBS_VOXEL_COORDS])]
+    assert batch[OBS_IMAGES].shape == (3, 2, 3, *IMG) and batch[OBS_IMAGES].dtype == torch.uint8
+    # statistics come from the training split
+    assert len(stats.features[ACTION].low) == 33
+
+
+def test_dataset_rejects_incompatible_cache(cache):
+    tmp_path, _, _ = cache
+    cfg = ToyConfig(
+        observation=ObservationSpec(
+            views=["head"], image_size=IMG, pointcloud=PointCloudConfig(voxel_size=0.005)
+        )
+    )
+    with pytest.raises(ConfigError, match="point cloud settings"):
+        build_datasets(DatasetConfig(cache_dir=str(tmp_path / "cache")), cfg, seed=0)
+    cfg = ToyConfig(observation=ObservationSpec(views=["head", "nose"], image_size=IMG, pointcloud=PC))
+    with pytest.raises(ConfigError, match="lacks views"):
+        build_datasets(DatasetConfig(cache_dir=str(tmp_path / "cache")), cfg, seed=0)
+
+
+def _train_cfg(tmp_path, steps, run="run"):
+    return TrainConfig(
+        policy=ToyConfig(),
+        dataset=DatasetConfig(cache_dir=str(tmp_path / "cache"), val_fraction=0.34),
+        output_dir=str(tmp_path / "runs"),
+        run_name=run,
+        steps=steps,
+        batch_size=4,
+        num_workers=0,
+        log_freq=1,
+        save_freq=3,
+        val_freq=3,
+        val_batches=2,
+        progress=False,
+    )
+
+
+def _losses(run_dir: Path) -> list[float]:
+    rows = [json.loads(line) for line in (run_dir / "train_history.jsonl").read_text().splitlines()]
+    return [r["loss"] for r in rows if "loss" in r]
+
+
+def test_train_checkpoint_and_exact_resume(cache):
+    tmp_path, _, _ = cache
+    full = train(_train_cfg(tmp_path, 6, "full"))
+    ckpt = last_checkpoint(full)
+    assert ckpt is not None and ckpt.name == "000006"
+    for name in ("config.json", "model.safetensors", "normalization.json"):
+        assert (ckpt / "pretrained" / name).is_file()
+    assert (full / "checkpoints" / "last").resolve() == ckpt
+    policy = Policy.from_pretrained(ckpt / "pretrained")
+    assert isinstance(policy, ToyPolicy) and not policy.training
+
+    part = train(_train_cfg(tmp_path, 3, "part"))
+    assert last_checkpoint(part).name == "000003"
+    from dspv2.training.trainer import load_resume_config
+
+    resumed = train(load_resume_config(part, ["steps=6"]), resume=True)
+    assert resumed == part
+    assert _losses(full) == pytest.approx(_losses(part), rel=0, abs=0), (
+        "resume must reproduce the loss trajectory"
+    )
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(_train_cfg(tmp_path, 6, "full"))
+    with pytest.raises(ConfigError, match="cannot change"):
+        load_resume_config(part, ["batch_size=2"])
+
+
+def test_train_rejects_nan_state(cache):
+    tmp_path, _, _ = cache
+    policy = ToyPolicy(ToyConfig())
+    batch = collate_samples(
+        [build_datasets(DatasetConfig(cache_dir=str(tmp_path / "cache")), ToyConfig(), 0)[0][0]]
+    )
+    batch[OBS_STATE][0, 5] = float("nan")
+    with pytest.raises(ValueError, match=r"NaN/inf at samples \[0\], components \['torso'\]"):
+        policy(batch)
+    del batch[OBS_IMAGES]
+    with pytest.raises(KeyError, match="missing \\['images'\\]"):
+        policy(batch)
+
+
+def _ddp_worker(rank, world, tmp, port, out):
+    os.environ.update(
+        RANK=str(rank),
+        WORLD_SIZE=str(world),
+        LOCAL_RANK=str(rank),
+        MASTER_ADDR="127.0.0.1",
+        MASTER_PORT=str(port),
+    )
+    torch.set_num_threads(1)
+    cfg = _train_cfg(Path(tmp), 1, f"ddp{world}")
+    cfg = type(cfg)(**{**cfg.__dict__, "batch_size": 4 // world, "save_freq": 1})
+    cfg.policy.dropout = 0.0
+    run = train(cfg)
+    if rank == 0:
+        shutil.copy(run / "train_history.jsonl", out)
+
+
+def test_ddp_two_processes_match_one(cache):
+    """Two gloo processes with half the batch each: same first-step loss and same updated weights."""
+    import socket
+
+    import torch.multiprocessing as mp
+
+    tmp_path, _, _ = cache
+
+    def free_port():
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            return s.getsockname()[1]
+
+    results = {}
+    for world in (1, 2):
+        out = tmp_path / f"hist{world}.jsonl"
+        mp.spawn(_ddp_worker, args=(world, str(tmp_path), free_port(), str(out)), nprocs=world, join=True)
+        results[world] = json.loads(out.read_text().splitlines()[0])["loss"]
+    assert results[2] == pytest.approx(results[1], rel=1e-5)
+    from safetensors.torch import load_file
+
+    w1 = load_file(tmp_path / "runs/ddp1/checkpoints/000001/pretrained/model.safetensors")
+    w2 = load_file(tmp_path / "runs/ddp2/checkpoints/000001/pretrained/model.safetensors")
+    for k in w1:
+        torch.testing.assert_close(w1[k], w2[k], rtol=1e-4, atol=1e-6)
