@@ -108,8 +108,6 @@ class DatasetConfig:
     pointcloud_augmentation: PointCloudAugmentationConfig = field(
         default_factory=PointCloudAugmentationConfig
     )
-    stats_low_quantile: float = 5.0
-    stats_high_quantile: float = 95.0
     stats_range_floor: float = 1e-3
 
     def __post_init__(self) -> None:
@@ -383,11 +381,8 @@ def build_datasets(
     train_names, val_names = split_episodes(names, cfg, seed)
     states = np.concatenate([cache.arrays(n, "state") for n in train_names])
     actions = np.concatenate([cache.arrays(n, "action") for n in train_names])
-    q = {
-        "low_q": cfg.stats_low_quantile,
-        "high_q": cfg.stats_high_quantile,
-        "range_floor": cfg.stats_range_floor,
-    }
+    lo, hi = policy_config.normalization_quantiles
+    q = {"low_q": lo, "high_q": hi, "range_floor": cfg.stats_range_floor}
     stats = NormalizationStats({OBS_STATE: compute_stats(states, **q), ACTION: compute_stats(actions, **q)})
     train = ChunkDataset(cache, train_names, policy_config, cfg, seed, train=True)
     val = ChunkDataset(cache, val_names, policy_config, cfg, seed, train=False) if val_names else None
