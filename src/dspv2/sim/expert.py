@@ -1,0 +1,249 @@
+"""Scripted experts: demonstrators that act only through the 33-d embodiment action vector.
+
+An expert may *read* privileged ground truth (object poses from ``task.privileged``, the measured
+chassis pose) to plan, but everything it does goes through ``env.step(action)``: no joint writes,
+no object pose writes. A task's expert subclasses :class:`Expert` and writes :meth:`script` as a
+generator that sets commands and ``yield``s once per control step::
+
+    def script(self):
+        yield from self.move(1.5, left=T_left, right=T_right, torso=T_torso)   # smooth, in parallel
+        yield from self.drive_to(goal_xy_yaw)                                   # chassis, closed loop
+        yield from self.move(0.8, left_gripper=0.0, right_gripper=0.0)          # close both
+
+Commands persist between steps (``self.cmd``), component motions run concurrently (a ``plan``
+continues while the chassis drives), and ``look_at`` keeps the head pointed at a world point.
+Diversity comes from the caller's RNG (task-specific parameter jitter) and optional smooth action
+noise (``noise`` = scale of an AR(1) perturbation on the chassis and tool-point commands).
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from dspv2 import geometry
+from dspv2.sim import robot as R
+
+if TYPE_CHECKING:
+    from dspv2.sim.env import SimEnv
+
+POSE_COMPONENTS = ("torso", "left_arm", "right_arm", "head")
+GRIPPERS = ("left_gripper", "right_gripper")
+
+
+def min_jerk(s: float) -> float:
+    """Smooth 0 -> 1 profile with zero velocity and acceleration at both ends."""
+    s = min(max(s, 0.0), 1.0)
+    return s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
+
+
+def interpolate_pose(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
+    """Linear position + slerp orientation between 4x4 poses."""
+    qa = geometry.matrix_to_quat(a[:3, :3])
+    qb = geometry.matrix_to_quat(b[:3, :3])
+    dot = float(np.dot(qa, qb))
+    if dot < 0:
+        qb, dot = -qb, -dot
+    if dot > 0.9995:
+        q = qa + s * (qb - qa)
+    else:
+        theta = math.acos(min(dot, 1.0))
+        q = (math.sin((1 - s) * theta) * qa + math.sin(s * theta) * qb) / math.sin(theta)
+    out = np.eye(4)
+    out[:3, :3] = geometry.quat_to_matrix(geometry.quat_normalize(q))
+    out[:3, 3] = (1 - s) * a[:3, 3] + s * b[:3, 3]
+    return out
+
+
+def frame_from_x(x_axis: np.ndarray, up: tuple[float, float, float] = (0.0, 0.0, 1.0)) -> np.ndarray:
+    """Rotation whose x axis is ``x_axis`` and whose z axis is as close to ``up`` as possible."""
+    x = np.asarray(x_axis, float) / np.linalg.norm(x_axis)
+    y = np.cross(up, x)
+    if np.linalg.norm(y) < 1e-6:
+        y = np.array([0.0, 1.0, 0.0])
+    y /= np.linalg.norm(y)
+    return np.stack([x, y, np.cross(x, y)], axis=1)
+
+
+@dataclass
+class _Motion:
+    start: np.ndarray | float
+    goal: np.ndarray | float
+    t0: int
+    steps: int
+
+
+class Expert(abc.ABC):
+    """Base class of the scripted experts (see the module docstring).
+
+    Args:
+        env: the environment (possibly wrapped); the expert steps nothing itself.
+        rng: randomness for the task's plan jitter and the action noise.
+        noise: scale of the smooth action noise (0 = none; 1 = ~3 mm / 0.005 rad per step on the
+            chassis and ~3 mm on the tool points).
+    """
+
+    def __init__(self, env: SimEnv, rng: np.random.Generator, noise: float = 0.0) -> None:
+        self.env = env.unwrapped  # type: ignore[assignment]
+        self.sim = self.env.sim
+        self.task = self.env.task
+        self.kin = self.sim.controller.kin
+        self.rng = rng
+        self.noise = float(noise)
+        self.dt = self.sim.cfg.control_dt
+        self.slices = self.sim.controller.slices
+        self.done = False
+
+    # ------------------------------------------------------------------------------- driver
+    def reset(self, obs: dict[str, Any]) -> None:
+        """Start a new episode from its first observation."""
+        self.obs = obs
+        state = obs["state"]
+        self.cmd: dict[str, Any] = {
+            c: geometry.pose_to_matrix(state[self.slices[c]]) for c in POSE_COMPONENTS
+        }
+        for g in GRIPPERS:
+            self.cmd[g] = float(state[self.slices[g]][0])
+        self.chassis_cmd = np.zeros(3)
+        self.gaze: np.ndarray | None = None
+        self._motions: dict[str, _Motion] = {}
+        self._step = 0
+        self._noise_chassis = np.zeros(3)
+        self._noise_arms = {"left_arm": np.zeros(3), "right_arm": np.zeros(3)}
+        self.done = False
+        self._script = self.script()
+
+    def act(self, obs: dict[str, Any]) -> np.ndarray:
+        """The action for this observation (the script's next step; holds once it is finished)."""
+        self.obs = obs
+        if not self.done:
+            try:
+                next(self._script)
+            except StopIteration:
+                self.done = True
+                self.chassis_cmd = np.zeros(3)
+        self._advance_motions()
+        action = self._action()
+        self._step += 1
+        return action
+
+    @abc.abstractmethod
+    def script(self) -> Iterator[None]:
+        """The demonstration as a generator: set commands, ``yield`` once per control step."""
+
+    # ------------------------------------------------------------------------------- commands
+    def plan(self, duration: float, **targets: Any) -> None:
+        """Start smooth motions of components (poses 4x4 in the base frame, grippers in [0, 1])."""
+        steps = max(1, math.ceil(duration / self.dt - 1e-9))
+        for name, goal in targets.items():
+            name = {"left": "left_arm", "right": "right_arm"}.get(name, name)
+            if name not in self.cmd:
+                raise KeyError(f"unknown component {name!r}; known: {sorted(self.cmd)}")
+            start = self.cmd[name].copy() if isinstance(self.cmd[name], np.ndarray) else self.cmd[name]
+            self._motions[name] = _Motion(start, goal, self._step, steps)
+
+    def move(self, duration: float, **targets: Any) -> Iterator[None]:
+        """:meth:`plan`, then wait until the motions are done."""
+        self.plan(duration, **targets)
+        yield from self.wait_motions()
+
+    def wait(self, duration: float) -> Iterator[None]:
+        for _ in range(max(1, round(duration / self.dt))):
+            yield
+
+    def wait_motions(self) -> Iterator[None]:
+        while self._motions:
+            yield
+
+    def look_at(self, point_world: np.ndarray | None) -> None:
+        """Keep the head pointed at a world point (None = keep the current head command)."""
+        self.gaze = None if point_world is None else np.asarray(point_world, float)
+
+    def drive_to(
+        self,
+        goal: np.ndarray,
+        max_speed: float = 0.5,
+        max_yaw_rate: float = 0.8,
+        accel: float = 0.8,
+        yaw_accel: float = 1.5,
+        tol: tuple[float, float] = (0.008, 0.01),
+        timeout: float = 20.0,
+    ) -> Iterator[None]:
+        """Drive the chassis to a world pose (x, y, yaw) with a trapezoidal, closed-loop profile."""
+        goal = np.asarray(goal, float)
+        v_prev = np.zeros(3)
+        for _ in range(round(timeout / self.dt)):
+            err = geometry.se2_delta(self.sim.base_world(), goal)
+            dist = math.hypot(err[0], err[1])
+            if dist < tol[0] and abs(err[2]) < tol[1] and np.linalg.norm(v_prev[:2]) < 0.05:
+                break
+            speed = min(max_speed, math.sqrt(2 * accel * max(dist - tol[0] / 2, 0.0)))
+            lin = err[:2] / dist * speed if dist > 1e-9 else np.zeros(2)
+            yaw_rate = math.copysign(min(max_yaw_rate, math.sqrt(2 * yaw_accel * abs(err[2]))), err[2])
+            v = np.array([lin[0], lin[1], yaw_rate])
+            dv = np.array([accel, accel, yaw_accel]) * self.dt
+            v = v_prev + np.clip(v - v_prev, -dv, dv)
+            step = v * self.dt
+            # never step past the goal
+            if math.hypot(step[0], step[1]) > dist:
+                step[:2] = err[:2]
+            if abs(step[2]) > abs(err[2]):
+                step[2] = err[2]
+            v_prev = step / self.dt
+            self.chassis_cmd = step
+            yield
+        self.chassis_cmd = np.zeros(3)
+
+    # ------------------------------------------------------------------------------- helpers
+    def torso_pose(self, crouch: float = 0.0, lean: float = 0.0, yaw: float = 0.0) -> np.ndarray:
+        return R.torso_pose_for(self.kin, crouch, lean, yaw)
+
+    def world_to_base(self, T_world: np.ndarray) -> np.ndarray:
+        return self.sim.to_base(T_world)
+
+    # ------------------------------------------------------------------------------- internals
+    def _advance_motions(self) -> None:
+        for name in list(self._motions):
+            m = self._motions[name]
+            s = min_jerk((self._step + 1 - m.t0) / m.steps)
+            if isinstance(m.goal, np.ndarray):
+                self.cmd[name] = interpolate_pose(m.start, m.goal, s)  # type: ignore[arg-type]
+            else:
+                self.cmd[name] = float(m.start + s * (m.goal - m.start))  # type: ignore[operator]
+            if self._step + 1 - m.t0 >= m.steps:
+                del self._motions[name]
+        if self.gaze is not None:
+            head = self.cmd["head"].copy()
+            p_head = geometry.pose_to_matrix(self.obs["state"][self.slices["head"]])[:3, 3]
+            target = self.sim.to_base(np.block([[np.eye(3), self.gaze[:, None]], [np.zeros((1, 3)), 1]]))[
+                :3, 3
+            ]
+            head[:3, :3] = frame_from_x(target - p_head)
+            head[:3, 3] = p_head
+            self.cmd["head"] = head
+
+    def _action(self) -> np.ndarray:
+        a = np.zeros(self.sim.controller.emb.dim)
+        rho = 0.8
+        if self.noise > 0:
+            k = math.sqrt(1 - rho * rho) * self.noise
+            self._noise_chassis = rho * self._noise_chassis + k * self.rng.normal(0, [0.003, 0.003, 0.005])
+            for arm in self._noise_arms:
+                self._noise_arms[arm] = rho * self._noise_arms[arm] + k * self.rng.normal(0, 0.003, 3)
+        chassis = self.chassis_cmd.copy()
+        if np.any(chassis != 0):
+            chassis = chassis + self._noise_chassis
+        a[self.slices["chassis"]] = chassis
+        for c in POSE_COMPONENTS:
+            T = self.cmd[c].copy()
+            if c in self._noise_arms:
+                T[:3, 3] += self._noise_arms[c]
+            a[self.slices[c]] = geometry.matrix_to_pose(T)
+        for g in GRIPPERS:
+            a[self.slices[g]] = self.cmd[g]
+        return self.sim.controller.emb.standardize(a)

@@ -1,0 +1,209 @@
+"""A small MJCF scene builder: the robot, the room and each task add elements to one XML tree.
+
+Why a builder and not a template file: the robot's kinematic figures are named Python parameters
+(:mod:`dspv2.sim.robot`), tasks add their furniture and objects programmatically, and variants
+change numbers (table height, light intensity) before compilation, so one model per (task,
+variant) is compiled from code and nothing is patched after the fact.
+
+Collision filtering (``contype`` / ``conaffinity`` bits) used throughout the project:
+
+- robot geoms: contype ``ROBOT`` (2), conaffinity ``WORLD`` (1): they touch the world and objects
+  but never each other (self-collision is excluded wholesale; the controller keeps the arms apart);
+- world and object geoms: contype ``WORLD`` (1), conaffinity ``WORLD | ROBOT`` (3);
+- visual-only geoms: 0 / 0.
+"""
+
+from __future__ import annotations
+
+import copy
+import xml.etree.ElementTree as ET
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+WORLD_BIT = 1
+ROBOT_BIT = 2
+
+# geom "classes" as attribute dicts (explicit attributes instead of MJCF default classes, so a
+# fragment means the same wherever it is inserted)
+COLLIDE_WORLD = {"contype": str(WORLD_BIT), "conaffinity": str(WORLD_BIT | ROBOT_BIT)}
+COLLIDE_ROBOT = {"contype": str(ROBOT_BIT), "conaffinity": str(WORLD_BIT)}
+VISUAL = {"contype": "0", "conaffinity": "0", "group": "1"}
+
+
+def fmt(values: float | Iterable[float]) -> str:
+    """Numbers as an MJCF attribute string (compact, enough digits for millimetre geometry)."""
+    if isinstance(values, (int, float, np.floating, np.integer)):
+        return f"{float(values):.8g}"
+    return " ".join(f"{float(v):.8g}" for v in values)
+
+
+def sub(parent: ET.Element, tag: str, **attrs: object) -> ET.Element:
+    """``ET.SubElement`` with numbers and sequences formatted; ``None`` attributes are dropped."""
+    out = {}
+    for key, value in attrs.items():
+        if value is None:
+            continue
+        key = key.rstrip("_")  # class_ -> class
+        out[key] = value if isinstance(value, str) else fmt(value)  # type: ignore[arg-type]
+    return ET.SubElement(parent, tag, out)
+
+
+@dataclass
+class Lighting:
+    """Scene light levels; the ``light`` variant scales them down (DSPv2's "room lights off")."""
+
+    headlight_ambient: float = 0.35
+    headlight_diffuse: float = 0.45
+    ceiling_diffuse: float = 0.55
+    ceiling_ambient: float = 0.05
+
+    def scaled(self, factor: float) -> Lighting:
+        return Lighting(
+            *(
+                v * factor
+                for v in (
+                    self.headlight_ambient,
+                    self.headlight_diffuse,
+                    self.ceiling_diffuse,
+                    self.ceiling_ambient,
+                )
+            )
+        )
+
+
+class SceneBuilder:
+    """One MJCF document under construction. Sections are created up front, in MJCF order.
+
+    Args:
+        name: model name.
+        timestep: physics step in seconds.
+        offscreen_size: largest image that will be rendered (the offscreen buffer size).
+    """
+
+    def __init__(self, name: str, timestep: float = 0.002, offscreen_size: int = 256) -> None:
+        self.root = ET.Element("mujoco", {"model": name})
+        sub(self.root, "compiler", angle="radian", autolimits="true")
+        # implicitfast: actuator damping (kv) is integrated implicitly, so stiff servos stay stable
+        # at 2 ms; elliptic cones + impratio reduce slip of frictional grasps.
+        sub(
+            self.root,
+            "option",
+            timestep=timestep,
+            integrator="implicitfast",
+            cone="elliptic",
+            impratio=10,
+        )
+        vis = sub(self.root, "visual")
+        # shadows and MSAA off (reference/simulation_notes.md: 70-90 ms/camera and 1.3-1.9x)
+        sub(vis, "quality", shadowsize=0, offsamples=0)
+        sub(vis, "global", offwidth=offscreen_size, offheight=offscreen_size)
+        self.headlight = sub(vis, "headlight")
+        self.asset = sub(self.root, "asset")
+        self.worldbody = sub(self.root, "worldbody")
+        self.contact = sub(self.root, "contact")
+        self.equality = sub(self.root, "equality")
+        self.tendon = sub(self.root, "tendon")
+        self.actuator = sub(self.root, "actuator")
+        self.sensor = sub(self.root, "sensor")
+        self.keyframe: ET.Element | None = None
+        self._materials: set[str] = set()
+
+    # -- helpers -----------------------------------------------------------------------------
+    def material(self, name: str, rgba: Iterable[float], **attrs: object) -> str:
+        """Add a named material once; returns its name."""
+        if name not in self._materials:
+            sub(self.asset, "material", name=name, rgba=tuple(rgba), **attrs)
+            self._materials.add(name)
+        return name
+
+    def set_lighting(self, lighting: Lighting) -> None:
+        """Headlight plus one ceiling light; no shadows (they cost ~80 ms a camera on llvmpipe)."""
+        h = lighting.headlight_ambient
+        d = lighting.headlight_diffuse
+        self.headlight.attrib.update(
+            {"ambient": fmt((h, h, h)), "diffuse": fmt((d, d, d)), "specular": fmt((0.05, 0.05, 0.05))}
+        )
+        c, a = lighting.ceiling_diffuse, lighting.ceiling_ambient
+        sub(
+            self.worldbody,
+            "light",
+            name="ceiling",
+            pos=(0.0, 0.0, 4.0),
+            dir=(0.0, 0.0, -1.0),
+            directional="true",
+            castshadow="false",
+            diffuse=(c, c, c),
+            ambient=(a, a, a),
+            specular=(0.1, 0.1, 0.1),
+        )
+
+    def add_room(self, floor_half_size: float = 8.0, wall_distance: float | None = 6.0) -> None:
+        """Floor (coarse checker: a fine grid costs ~3x render time) and, optionally, four walls."""
+        sub(
+            self.asset,
+            "texture",
+            name="floor_tex",
+            type="2d",
+            builtin="checker",
+            rgb1=(0.62, 0.60, 0.56),
+            rgb2=(0.52, 0.50, 0.47),
+            width=64,
+            height=64,
+        )
+        sub(self.asset, "material", name="floor_mat", texture="floor_tex", texrepeat=(8, 8), reflectance=0)
+        sub(
+            self.asset,
+            "texture",
+            name="sky_tex",
+            type="skybox",
+            builtin="gradient",
+            rgb1=(0.75, 0.8, 0.85),
+            rgb2=(0.35, 0.4, 0.45),
+            width=32,
+            height=32,
+        )
+        sub(
+            self.worldbody,
+            "geom",
+            name="floor",
+            type="plane",
+            size=(floor_half_size, floor_half_size, 0.05),
+            material="floor_mat",
+            friction=(1.0, 0.005, 0.0001),
+            **COLLIDE_WORLD,
+        )
+        if wall_distance is not None:
+            wall = self.material("wall_mat", (0.80, 0.78, 0.72, 1.0))
+            d, h, t = wall_distance, 1.5, 0.05
+            for name, pos, size in (
+                ("wall_n", (d + t, 0, h), (t, d, h)),
+                ("wall_s", (-d - t, 0, h), (t, d, h)),
+                ("wall_e", (0, d + t, h), (d, t, h)),
+                ("wall_w", (0, -d - t, h), (d, t, h)),
+            ):
+                sub(
+                    self.worldbody, "geom", name=name, type="box", pos=pos, size=size, material=wall, **VISUAL
+                )
+
+    def exclude(self, body1: str, body2: str) -> None:
+        sub(self.contact, "exclude", body1=body1, body2=body2)
+
+    # -- output ------------------------------------------------------------------------------
+    def to_xml(self) -> str:
+        """The document as text (empty sections dropped; the builder itself is not changed)."""
+        root = copy.deepcopy(self.root)
+        for section in list(root):
+            if section.tag in ("contact", "equality", "tendon", "actuator", "sensor") and len(section) == 0:
+                root.remove(section)
+        ET.indent(root)
+        return ET.tostring(root, encoding="unicode")
+
+    def compile(self) -> mujoco.MjModel:
+        xml = self.to_xml()
+        try:
+            return mujoco.MjModel.from_xml_string(xml)
+        except ValueError as err:  # name the problem, keep the document for debugging
+            raise ValueError(f"MJCF of model {self.root.get('model')!r} does not compile: {err}") from err

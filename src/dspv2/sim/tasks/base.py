@@ -1,0 +1,101 @@
+"""The task framework: what one simulated task (scene elements, randomization, stage flags,
+variants, expert) must provide. Adding a task = one new module in ``dspv2/sim/tasks/`` with a
+``@register_task`` subclass of :class:`Task` (plus its expert); the environment id
+``dspv2/<Task.name>-v0`` appears automatically.
+
+Lifecycle (driven by :class:`dspv2.sim.env.SimEnv`)::
+
+    task = TaskCls(variant)             # validated variant (None = the original setup)
+    scene = SceneBuilder(...); scene.set_lighting(task.lighting()); scene.add_room()
+    add_robot(scene); task.build(scene)  # furniture and free objects into the MJCF
+    sim = Simulation(scene)              # compile once per (task, variant)
+    task.bind(sim)                       # cache ids
+    per episode:  task.reset(sim, rng)   # robot start pose + object poses (reset time only)
+                  sim.finish_reset()     # objects settle under physics
+    per step:     flags = task.evaluate(sim)   -> TaskStatus(stages, failure)
+
+Rules: objects are free bodies moved only by physics after reset (no welds, no equality
+constraints, no pose writes); stage flags are computed from the physics state (poses, contacts).
+The environment latches stage flags (once achieved, a stage stays achieved) and ends the episode
+when all stages are done or ``failure`` is set.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
+
+from dspv2.sim.mjcf import Lighting, SceneBuilder
+
+if TYPE_CHECKING:
+    from dspv2.sim.env import SimEnv
+    from dspv2.sim.expert import Expert
+    from dspv2.sim.simulation import Simulation
+
+
+@dataclass
+class TaskStatus:
+    """Stage flags at this step (before latching) and, if the episode cannot succeed any more, why."""
+
+    stages: dict[str, bool]
+    failure: str | None = None
+
+
+class Task(abc.ABC):
+    """Base class of a simulated task.
+
+    Class attributes a subclass sets:
+        name: environment name (``dspv2/<name>-v0``), CamelCase.
+        stages: ordered sub-stage names (the paper's metrics, e.g. ``("pick", "place")``).
+        variants: generalization variants this task supports (e.g. ``("light", "spatial")``).
+        max_steps: default episode length in control steps at 10 Hz.
+        dim_factor: light scale of the ``light`` variant ("main room lights turned off").
+    """
+
+    name: ClassVar[str] = ""
+    stages: ClassVar[tuple[str, ...]] = ()
+    variants: ClassVar[tuple[str, ...]] = ()
+    max_steps: ClassVar[int] = 400
+    dim_factor: ClassVar[float] = 0.25
+
+    def __init__(self, variant: str | None = None) -> None:
+        if variant is not None and variant not in self.variants:
+            raise ValueError(
+                f"task {self.name!r} has no variant {variant!r}; variants: {list(self.variants)} (or None)"
+            )
+        self.variant = variant
+
+    # -- build time --------------------------------------------------------------------------
+    def lighting(self) -> Lighting:
+        """Scene light levels; the ``light`` variant dims every light by ``dim_factor``."""
+        base = Lighting()
+        return base.scaled(self.dim_factor) if self.variant == "light" else base
+
+    @abc.abstractmethod
+    def build(self, scene: SceneBuilder) -> None:
+        """Add furniture, free objects, markers and materials to the scene (variant-aware)."""
+
+    def bind(self, sim: Simulation) -> None:  # noqa: B027 - optional hook
+        """Cache model ids once after compilation."""
+
+    # -- episode -----------------------------------------------------------------------------
+    @abc.abstractmethod
+    def reset(self, sim: Simulation, rng: np.random.Generator) -> None:
+        """Randomize the episode: robot start (``sim.set_robot_start``) and object poses
+        (``sim.set_free_body_pose``). Called after ``sim.reset_data()``; reset the task's own
+        per-episode memory here too."""
+
+    @abc.abstractmethod
+    def evaluate(self, sim: Simulation) -> TaskStatus:
+        """Stage flags and failure from the physics state; called after every control step."""
+
+    def privileged(self, sim: Simulation) -> dict[str, Any]:
+        """Ground-truth quantities an expert may plan with (object poses, goal positions)."""
+        return {}
+
+    @abc.abstractmethod
+    def make_expert(self, env: SimEnv, rng: np.random.Generator, **kwargs: Any) -> Expert:
+        """The scripted expert for this task (acts only through the action vector)."""

@@ -1,0 +1,444 @@
+"""Pick and Place (DSPv2 §Tasks): navigate to a cloth basket on a table, pick it up by its rim
+from above, and put it down in an open floor area (a round mat).
+
+Scene (randomized per episode, sizes from ``reference/robots_reference.md`` §4):
+
+- the robot starts near the origin (±0.1 m, ±0.25 rad);
+- the basket (0.44 x 0.32 x 0.25 m, 10 mm walls, 0.5 kg, free body) lies 1.5-2.5 m ahead with a
+  lateral offset of ±0.4 m and a yaw of ±0.4 rad relative to the robot's heading, 10-16 cm behind
+  the near edge of a 1.3 x 0.7 m table (top at 0.74 m, 0.79 m in the ``spatial`` variant) whose
+  yaw differs from the basket's by up to ±0.15 rad;
+- the goal mat (Ø 0.9 m, visual only) lies 0.2-0.7 m ahead and 1.1-1.5 m to the left or right.
+
+Stages (physics only):
+
+- ``pick``: the basket touches neither table nor floor, its lowest point is > 3 cm above the table
+  top, and both pads of at least one gripper touch it;
+- ``place`` (after ``pick``): the basket rests on the floor (touching it, speed < 5 cm/s), upright
+  (tilt < 15 deg), with its centre within 0.3 m of the mat centre, and no robot part touches it.
+
+Failures (episode ends): the basket reaches the floor before being picked; it is dropped (after the
+pick it touches nothing and hangs > 3 cm above the floor: released in mid-air); it tips over.
+
+Variants: ``light`` (all lights at 25 %), ``spatial`` (table 5 cm higher).
+
+Expert: drives up to face the basket, grasps the two short end walls with both grippers (approach
+tilted ~35 deg forward so the wrists stay within limits), lifts, backs away, turns and drives to
+the mat, crouches and leans to set the basket down, releases and withdraws.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from dspv2 import geometry
+from dspv2.sim.expert import Expert
+from dspv2.sim.mjcf import COLLIDE_WORLD, VISUAL, SceneBuilder, sub
+from dspv2.sim.simulation import Simulation
+from dspv2.sim.tasks import register_task
+from dspv2.sim.tasks.base import Task, TaskStatus
+
+
+@dataclass(frozen=True)
+class BasketSpec:
+    """Outer size (m) and mass (kg) of the basket; x = depth (facing the robot), y = length."""
+
+    depth: float = 0.32
+    length: float = 0.44
+    height: float = 0.25
+    wall: float = 0.010
+    bottom: float = 0.010
+    mass: float = 0.5
+
+
+@dataclass(frozen=True)
+class TableSpec:
+    length: float = 1.3
+    depth: float = 0.7
+    top_height: float = 0.74
+    thickness: float = 0.03
+    leg: float = 0.045
+    spatial_raise: float = 0.05  # DSPv2 Spatial Arrangement: table raised by 5 cm
+
+
+GOAL_RADIUS = 0.30  # basket centre within this distance of the mat centre
+MAT_RADIUS = 0.45
+
+
+@register_task
+class PickAndPlace(Task):
+    name = "PickAndPlace"
+    stages = ("pick", "place")
+    variants = ("light", "spatial")
+    max_steps = 450
+
+    basket = BasketSpec()
+    table = TableSpec()
+
+    @property
+    def table_height(self) -> float:
+        return self.table.top_height + (self.table.spatial_raise if self.variant == "spatial" else 0.0)
+
+    # ------------------------------------------------------------------------------- build
+    def build(self, scene: SceneBuilder) -> None:
+        t, b = self.table, self.basket
+        wood = scene.material("table_wood", (0.55, 0.38, 0.24, 1))
+        legs = scene.material("table_leg", (0.30, 0.22, 0.16, 1))
+        weave = scene.material("basket_weave", (0.80, 0.66, 0.45, 1))
+        rim = scene.material("basket_rim", (0.55, 0.42, 0.28, 1))
+        mat = scene.material("goal_mat", (0.25, 0.55, 0.35, 1))
+        h = self.table_height
+        # furniture and the mat are mocap bodies: static during the episode, placed at reset
+        table = sub(scene.worldbody, "body", name="table", mocap="true", pos=(0, 0, 0))
+        sub(
+            table,
+            "geom",
+            name="table_top",
+            type="box",
+            size=(t.depth / 2, t.length / 2, t.thickness / 2),
+            pos=(0, 0, h - t.thickness / 2),
+            material=wood,
+            friction=(0.8, 0.005, 0.0001),
+            **COLLIDE_WORLD,
+        )
+        lx, ly = t.depth / 2 - t.leg, t.length / 2 - t.leg
+        leg_h = (h - t.thickness) / 2
+        for i, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))):
+            sub(
+                table,
+                "geom",
+                name=f"table_leg{i}",
+                type="box",
+                size=(t.leg / 2, t.leg / 2, leg_h),
+                pos=(sx * lx, sy * ly, leg_h),
+                material=legs,
+                **COLLIDE_WORLD,
+            )
+        goal = sub(scene.worldbody, "body", name="goal_mat", mocap="true", pos=(0, 0, 0))
+        sub(
+            goal,
+            "geom",
+            name="goal_mat",
+            type="cylinder",
+            size=(MAT_RADIUS, 0.001),
+            pos=(0, 0, 0.0012),
+            material=mat,
+            **VISUAL,
+        )
+        sub(
+            goal,
+            "geom",
+            name="goal_ring",
+            type="cylinder",
+            size=(GOAL_RADIUS, 0.0012),
+            pos=(0, 0, 0.0016),
+            rgba=(0.85, 0.85, 0.3, 1),
+            **VISUAL,
+        )
+        # the basket: a free body, 4 thin walls + bottom; origin at the bottom centre
+        body = sub(scene.worldbody, "body", name="basket", pos=(0, 0, 0))
+        sub(body, "freejoint", name="basket")
+        wall_area = 2 * (b.length + b.depth) * b.height
+        bottom_area = b.length * b.depth
+        density = b.mass / (wall_area + bottom_area)
+        friction = (1.0, 0.005, 0.0001)
+        sub(
+            body,
+            "geom",
+            name="basket_bottom",
+            type="box",
+            size=(b.depth / 2 - b.wall, b.length / 2 - b.wall, b.bottom / 2),
+            pos=(0, 0, b.bottom / 2),
+            mass=density * bottom_area,
+            material=weave,
+            friction=friction,
+            **COLLIDE_WORLD,
+        )
+        for sx in (1, -1):
+            sub(
+                body,
+                "geom",
+                name=f"basket_side{'+' if sx > 0 else '-'}",
+                type="box",
+                size=(b.wall / 2, b.length / 2, b.height / 2),
+                pos=(sx * (b.depth - b.wall) / 2, 0, b.height / 2),
+                mass=density * b.length * b.height,
+                material=weave,
+                friction=friction,
+                **COLLIDE_WORLD,
+            )
+        for sy in (1, -1):
+            sub(
+                body,
+                "geom",
+                name=f"basket_end{'+' if sy > 0 else '-'}",
+                type="box",
+                size=(b.depth / 2 - b.wall, b.wall / 2, b.height / 2),
+                pos=(0, sy * (b.length - b.wall) / 2, b.height / 2),
+                mass=density * b.depth * b.height,
+                material=weave,
+                friction=friction,
+                **COLLIDE_WORLD,
+            )
+        # darker rim band (visual) so the graspable edge is visible to the cameras
+        for sx in (1, -1):
+            sub(
+                body,
+                "geom",
+                name=f"basket_rim_side{'+' if sx > 0 else '-'}",
+                type="box",
+                size=(b.wall / 2 + 0.001, b.length / 2 + 0.001, 0.012),
+                pos=(sx * (b.depth - b.wall) / 2, 0, b.height - 0.012),
+                material=rim,
+                **VISUAL,
+            )
+        for sy in (1, -1):
+            sub(
+                body,
+                "geom",
+                name=f"basket_rim_end{'+' if sy > 0 else '-'}",
+                type="box",
+                size=(b.depth / 2 + 0.001, b.wall / 2 + 0.001, 0.012),
+                pos=(0, sy * (b.length - b.wall) / 2, b.height - 0.012),
+                material=rim,
+                **VISUAL,
+            )
+
+    def bind(self, sim: Simulation) -> None:
+        m = sim.model
+        self.basket_geoms = sim.geoms_of("basket")
+        self.table_geoms = sim.geoms_of("table")
+        self.floor_geoms = frozenset({m.geom("floor").id})
+        self.robot_geoms = sim.geoms_of("base", subtree=True)
+        self.pads = {
+            side: (frozenset({m.geom(f"{side}_pad_a").id}), frozenset({m.geom(f"{side}_pad_b").id}))
+            for side in ("left", "right")
+        }
+        self.table_mocap = int(m.body_mocapid[m.body("table").id])
+        self.goal_mocap = int(m.body_mocapid[m.body("goal_mat").id])
+
+    # ------------------------------------------------------------------------------- episode
+    def reset(self, sim: Simulation, rng: np.random.Generator) -> None:
+        b, t = self.basket, self.table
+        start = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(-0.25, 0.25)])
+        sim.set_robot_start(start)
+        c, s = math.cos(start[2]), math.sin(start[2])
+        ahead, lateral = rng.uniform(1.5, 2.5), rng.uniform(-0.4, 0.4)
+        basket_xy = start[:2] + ahead * np.array([c, s]) + lateral * np.array([-s, c])
+        basket_yaw = start[2] + rng.uniform(-0.4, 0.4)
+        table_yaw = basket_yaw + rng.uniform(-0.15, 0.15)
+        margin = rng.uniform(0.10, 0.16)  # near wall of the basket -> near edge of the table
+        along = rng.uniform(-0.15, 0.15)  # basket position along the table
+        ct, st = math.cos(table_yaw), math.sin(table_yaw)
+        # basket centre in table coordinates (x towards the far edge), then the table centre
+        local = np.array([-t.depth / 2 + margin + b.depth / 2, along])
+        table_xy = basket_xy - (local[0] * np.array([ct, st]) + local[1] * np.array([-st, ct]))
+        sim.data.mocap_pos[self.table_mocap] = [table_xy[0], table_xy[1], 0.0]
+        sim.data.mocap_quat[self.table_mocap] = [math.cos(table_yaw / 2), 0, 0, math.sin(table_yaw / 2)]
+        sim.set_free_body_pose("basket", (basket_xy[0], basket_xy[1], self.table_height + 0.002), basket_yaw)
+        side = rng.choice((-1.0, 1.0))
+        g_ahead, g_side = rng.uniform(0.2, 0.7), side * rng.uniform(1.1, 1.5)
+        goal_xy = start[:2] + g_ahead * np.array([c, s]) + g_side * np.array([-s, c])
+        sim.data.mocap_pos[self.goal_mocap] = [goal_xy[0], goal_xy[1], 0.0]
+        self.goal_xy = goal_xy
+        self._picked = False
+
+    def privileged(self, sim: Simulation) -> dict[str, Any]:
+        return {
+            "basket": sim.body_pose("basket"),
+            "table_height": self.table_height,
+            "goal_xy": self.goal_xy.copy(),
+            "basket_spec": self.basket,
+        }
+
+    def evaluate(self, sim: Simulation) -> TaskStatus:
+        pairs = sim.contact_pairs()
+        touch = lambda g: sim.touching(pairs, self.basket_geoms, g)  # noqa: E731
+        on_table, on_floor, by_robot = (
+            touch(self.table_geoms),
+            touch(self.floor_geoms),
+            touch(self.robot_geoms),
+        )
+        T = sim.body_pose("basket")
+        lowest = self._lowest_point(T)
+        upright = T[2, 2]
+        held = any(touch(a) and touch(b) for a, b in self.pads.values())
+        pick = held and not on_table and not on_floor and lowest > self.table_height + 0.03
+        self._picked = self._picked or pick
+        speed = float(np.linalg.norm(sim.body_velocity("basket")[:3]))
+        in_goal = float(np.linalg.norm(T[:2, 3] - self.goal_xy)) <= GOAL_RADIUS
+        place = (
+            self._picked
+            and on_floor
+            and not on_table
+            and not by_robot
+            and upright > math.cos(math.radians(15))
+            and in_goal
+            and speed < 0.05
+        )
+        failure = None
+        if on_floor and not self._picked:
+            failure = "basket fell to the floor before it was picked"
+        elif self._picked and not (on_table or on_floor or by_robot) and lowest > 0.03:
+            failure = "basket dropped (released in mid-air)"
+        elif upright < math.cos(math.radians(45)):
+            failure = "basket tipped over"
+        return TaskStatus({"pick": pick, "place": place}, failure)
+
+    def _lowest_point(self, T: np.ndarray) -> float:
+        b = self.basket
+        corners = np.array(
+            [
+                [sx * b.depth / 2, sy * b.length / 2, z]
+                for sx in (-1, 1)
+                for sy in (-1, 1)
+                for z in (0.0, b.height)
+            ]
+        )
+        return float((corners @ T[:3, :3].T + T[:3, 3])[:, 2].min())
+
+    def make_expert(self, env: Any, rng: np.random.Generator, **kwargs: Any) -> PickAndPlaceExpert:
+        return PickAndPlaceExpert(env, rng, **kwargs)
+
+
+class PickAndPlaceExpert(Expert):
+    """Two-handed rim grasp; see the module docstring. Plans from the basket's true pose.
+
+    Args:
+        noise: smooth action-noise scale (see :class:`~dspv2.sim.expert.Expert`).
+        jitter: randomize the plan (stand-off, approach tilt, grasp depth, speeds, timing).
+        place_offset: (x, y) metres added to the placement target in the world (tests use it to
+            miss the goal on purpose).
+        release_height: height (m) of the basket bottom above the floor when the grippers open
+            (tests use a large value to drop it).
+    """
+
+    def __init__(
+        self,
+        env: Any,
+        rng: np.random.Generator,
+        noise: float = 0.5,
+        jitter: bool = True,
+        place_offset: tuple[float, float] = (0.0, 0.0),
+        release_height: float = 0.01,
+    ) -> None:
+        super().__init__(env, rng, noise)
+        u = (lambda lo, hi: float(rng.uniform(lo, hi))) if jitter else (lambda lo, hi: (lo + hi) / 2)
+        self.standoff = u(0.50, 0.55)  # basket centre ahead of the base when grasping
+        self.tilt = u(0.55, 0.70)  # approach tilt from vertical (rad)
+        self.depth = u(0.020, 0.030)  # pad centre below the rim top
+        self.speed = u(0.40, 0.55)
+        self.lift = u(0.10, 0.14)
+        self.backoff = u(0.65, 0.75)
+        self.grasp_lean = u(0.15, 0.25)
+        self.place_crouch = u(0.95, 1.05)
+        self.place_lean = u(0.70, 0.80)
+        self.place_offset = np.asarray(place_offset, float)
+        self.release_height = float(release_height)
+
+    # ------------------------------------------------------------------------------- geometry
+    def _grasp_poses(self, T_base_basket: np.ndarray, back: float = 0.0, up: float = 0.0):
+        """Tool poses (base frame) pinching the two end walls; ``back`` retreats along the approach."""
+        b: BasketSpec = self.task.basket
+        a = np.array([math.sin(self.tilt), 0.0, -math.cos(self.tilt)])  # approach in basket frame
+        y = np.array([0.0, 1.0, 0.0])
+        R_tool = np.stack([a, y, np.cross(a, y)], axis=1)
+        out = {}
+        for side, sy in (("left", 1.0), ("right", -1.0)):
+            pad = np.array([0.0, sy * (b.length - b.wall) / 2, b.height - self.depth])
+            tool = pad - (self.kin.pad_centre - self.kin.tool_offset) * a - back * a + np.array([0, 0, up])
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = R_tool, tool
+            out[side] = T_base_basket @ T
+        return out
+
+    def _basket_base(self) -> np.ndarray:
+        return self.world_to_base(self.task.privileged(self.sim)["basket"])
+
+    # ------------------------------------------------------------------------------- script
+    def script(self) -> Iterator[None]:
+        info = self.task.privileged(self.sim)
+        T_wb = info["basket"]
+        yaw_b = math.atan2(T_wb[1, 0], T_wb[0, 0])
+        centre = T_wb[:3, 3] + T_wb[:3, :3] @ np.array([0, 0, self.task.basket.height / 2])
+        self.look_at(centre)
+        # 1. arms to the pre-grasp posture relative to where the base will stop, then drive there
+        goal = np.array(
+            [
+                T_wb[0, 3] - self.standoff * math.cos(yaw_b),
+                T_wb[1, 3] - self.standoff * math.sin(yaw_b),
+                yaw_b,
+            ]
+        )
+        T_goal_basket = _planar(goal, self.kin.base_height, inverse=True) @ T_wb
+        pre = self._grasp_poses(T_goal_basket, back=0.10, up=0.06)
+        self.plan(2.0, left=pre["left"], right=pre["right"], torso=self.torso_pose(lean=self.grasp_lean))
+        yield from self.wait(0.5)
+        yield from self.drive_to(goal, max_speed=self.speed)
+        yield from self.wait_motions()
+        # 2. re-plan from the measured base pose: pre-grasp, descend, close
+        pre = self._grasp_poses(self._basket_base(), back=0.10, up=0.06)
+        yield from self.move(0.8, left=pre["left"], right=pre["right"])
+        grasp = self._grasp_poses(self._basket_base())
+        yield from self.move(1.2, left=grasp["left"], right=grasp["right"])
+        yield from self.move(0.8, left_gripper=0.0, right_gripper=0.0)
+        yield from self.wait(0.4)
+        # 3. lift
+        lifted = {s: _raised(T, self.lift) for s, T in grasp.items()}
+        yield from self.move(1.2, left=lifted["left"], right=lifted["right"], torso=self.torso_pose(lean=0.1))
+        # 4. back away from the table, turn towards the mat, drive up to it
+        self.look_at(None)
+        here = self.sim.base_world()
+        back = _compose(here, (-self.backoff, 0.0, 0.0))
+        yield from self.drive_to(back, max_speed=0.35)
+        goal_xy = info["goal_xy"] + self.place_offset
+        self.look_at(np.array([goal_xy[0], goal_xy[1], 0.0]))
+        here = self.sim.base_world()
+        heading = math.atan2(goal_xy[1] - here[1], goal_xy[0] - here[0])
+        yield from self.drive_to(np.array([here[0], here[1], heading]), max_yaw_rate=0.7)
+        T_bb = self._basket_base()
+        bx, by = T_bb[0, 3], T_bb[1, 3]
+        c, s = math.cos(heading), math.sin(heading)
+        place_base = np.array([goal_xy[0] - (c * bx - s * by), goal_xy[1] - (s * bx + c * by), heading])
+        yield from self.drive_to(place_base, max_speed=self.speed)
+        # 5. crouch and lean, lowering the basket straight down until its bottom is just above the floor
+        T_bb = self._basket_base()
+        floor_z = -self.kin.base_height
+        drop = (T_bb[2, 3] - floor_z) - self.release_height
+        lowered = {s: _raised(self.cmd[f"{s}_arm"], -drop) for s in ("left", "right")}
+        torso = self.torso_pose(crouch=self.place_crouch, lean=self.place_lean)
+        yield from self.move(3.0, left=lowered["left"], right=lowered["right"], torso=torso)
+        yield from self.wait(0.4)
+        # 6. release, withdraw along the approach, stand up
+        yield from self.move(0.8, left_gripper=1.0, right_gripper=1.0)
+        yield from self.wait(0.3)
+        away = {}
+        for side in ("left", "right"):
+            T = self.cmd[f"{side}_arm"].copy()
+            T[:3, 3] -= 0.10 * T[:3, 0]
+            T[2, 3] += 0.08
+            away[side] = T
+        yield from self.move(1.0, left=away["left"], right=away["right"])
+        yield from self.wait(1.0)
+
+
+def _planar(pose: np.ndarray, height: float, inverse: bool = False) -> np.ndarray:
+    """4x4 world pose of a base frame at planar pose (x, y, yaw), ``height`` above the floor."""
+    T = geometry.se2_to_matrix(np.asarray(pose, float))
+    T[2, 3] = height
+    return geometry.invert_transform(T) if inverse else T
+
+
+def _compose(pose: np.ndarray, delta: tuple[float, float, float]) -> np.ndarray:
+    return geometry.se2_compose(np.asarray(pose, float), np.asarray(delta, float))
+
+
+def _raised(T: np.ndarray, dz: float) -> np.ndarray:
+    out = T.copy()
+    out[2, 3] += dz
+    return out
