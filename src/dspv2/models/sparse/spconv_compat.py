@@ -18,7 +18,9 @@ The fix, installed by :func:`apply`:
 2. ``spconv.pytorch.ops.SpconvOps`` is replaced by a thin proxy that forwards every attribute to
    the real class except ``gather_cpu`` / ``scatter_add_cpu``, which are redone with
    ``torch.index_select`` / ``Tensor.index_add_`` on zero-copy torch views of spconv's tensorview
-   buffers (``torch.from_numpy(tv_tensor.numpy_view())`` shares the memory).
+   buffers (``torch.from_numpy(tv_tensor.numpy_view())`` shares the memory). In our tests the
+   wrong sums come from ``scatter_add_cpu`` (the race is timing dependent: it shows up in most,
+   not all, runs); ``gather_cpu`` is replaced too, as a precaution that costs nothing measurable.
 
 Both changes touch only CPU code paths: on CUDA, spconv uses its GPU kernels (implicit GEMM by
 default), which never call the two CPU functions, and the stream getter is unchanged. :func:`apply`
