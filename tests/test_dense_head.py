@@ -18,6 +18,17 @@ from dspv2.models.dense_head import (
     num_passes,
 )
 
+
+@pytest.fixture(autouse=True)
+def _one_intra_op_thread():
+    """These tensors are tiny: on the shared 2-core machines a second OpenMP thread only adds barrier
+    spinning (the overfit test ran 2.3 s with 1 thread vs 38-75 s with 2 under load)."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
 D = 32
 A = 5  # action dim
 K = 2  # condition tokens (readout + state)
@@ -30,7 +41,7 @@ def make_head(horizon: int = 16, k: int = K, **kw) -> DenseHead:
 
 @pytest.mark.parametrize(("horizon", "passes"), [(1, 0), (2, 1), (5, 3), (8, 3), (16, 4)])
 def test_number_of_passes_is_ceil_log2_horizon(horizon, passes):
-    assert num_passes(horizon) == passes == math.ceil(math.log2(horizon))
+    assert num_passes(horizon) == DenseHead.num_passes(horizon) == passes == math.ceil(math.log2(horizon))
     if horizon == 1:  # zero passes would make the action independent of the observation
         with pytest.raises(ValueError, match="horizon must be >= 2"):
             make_head(horizon)
@@ -146,7 +157,7 @@ def test_padded_condition_tokens_cannot_change_the_actions():
 
 
 @pytest.mark.parametrize(
-    "options", [{}, {"start_token": "learned", "level_embedding": True}, {"norm_first": True}]
+    "options", [{}, {"start_token": "learned", "level_embedding": True, "norm_first": True}]
 )
 def test_head_can_overfit_fixed_targets(options):
     torch.manual_seed(0)

@@ -15,6 +15,17 @@ from dspv2.models.vision import (
     default_lora_targets,
 )
 
+
+@pytest.fixture(autouse=True)
+def _one_intra_op_thread():
+    """These tensors are tiny: on the shared 2-core machines a second OpenMP thread only adds barrier
+    spinning (the overfit test ran 2.3 s with 1 thread vs 38-75 s with 2 under load)."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
 D = 24
 V = 2
 H, W = 28, 42  # 2 x 3 patches of 14 px
@@ -142,6 +153,21 @@ def test_lora_on_a_pretrained_folder(tmp_path):
     enc = VisionEncoder(D, tiny_cfg(pretrained=str(tmp_path), finetune="lora"))
     assert any("lora_" in n for n, p in enc.backbone.named_parameters() if p.requires_grad)
     assert enc(images())[0].shape == (2, V * L, D)
+
+
+def test_restore_without_the_pretrained_folder(tmp_path):
+    Dinov2Model(
+        Dinov2Config(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, patch_size=14, image_size=70)
+    ).save_pretrained(tmp_path / "dino")
+    enc = VisionEncoder(D, tiny_cfg(pretrained=str(tmp_path / "dino"), finetune="lora")).eval()
+    saved_config, state = enc.backbone.config.to_dict(), enc.state_dict()
+    for f in (tmp_path / "dino").iterdir():
+        f.unlink()
+    cfg = tiny_cfg(pretrained=str(tmp_path / "dino"), finetune="lora")
+    restored = VisionEncoder(D, cfg, backbone_config=Dinov2Config.from_dict(saved_config)).eval()
+    restored.load_state_dict(state, strict=True)  # same keys and shapes, incl. the 5x5 position table
+    x = images()
+    torch.testing.assert_close(restored(x)[0], enc(x)[0])
 
 
 def test_bad_inputs_name_the_expected_shape():

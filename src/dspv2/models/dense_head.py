@@ -106,6 +106,8 @@ def masked_mse(pred: Tensor, target: Tensor, valid: Tensor | None) -> Tensor:
 class DenseHead(nn.Module):
     """Condition tokens (B, K, D) [+ padding mask (B, K)] → actions (B, T, action_dim)."""
 
+    num_passes = staticmethod(num_passes)  # DenseHead.num_passes(T) == ceil(log2 T)
+
     def __init__(
         self,
         dim_model: int,

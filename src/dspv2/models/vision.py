@@ -5,7 +5,10 @@ patch features F_I, to which learnable positional embeddings Pos_I are added. We
 separately because the Q-former uses F_I + Pos_I as its keys and values.
 
 - ``pretrained`` is a hub id or a local folder loaded with ``Dinov2Model.from_pretrained``; ``None``
-  builds a randomly initialised backbone of the configured size (tests, CPU configs).
+  builds a randomly initialised backbone of the configured size (tests, CPU configs). To restore a
+  saved policy without the hub, pass the saved ``backbone.config`` as ``backbone_config``: the same
+  architecture (including the 518-px position table of the released checkpoints) is built with random
+  weights, ready for a strict ``load_state_dict``.
 - Fine-tuning: ``lora`` (peft adapters on the attention and MLP projections; the rest of the backbone
   frozen), ``full`` or ``frozen``. The backbone and the adapters stay in float32.
 - ImageNet mean/std normalization happens here, so callers pass images in [0, 1] (or uint8).
@@ -88,8 +91,14 @@ def check_patch_divisibility(image_size: tuple[int, int], patch_size: int) -> No
         raise ValueError(f"image_size={image_size} must be divisible by the patch size {patch_size}")
 
 
-def build_backbone(cfg: VisionEncoderConfig) -> Dinov2Model:
-    """Load ``cfg.pretrained`` (hub id or folder) in fp32, or build a random DINOv2 of the configured size."""
+def build_backbone(cfg: VisionEncoderConfig, backbone_config: Dinov2Config | None = None) -> Dinov2Model:
+    """Load ``cfg.pretrained`` (hub id or folder) in fp32, or build a random DINOv2 of the configured size.
+
+    ``backbone_config`` builds exactly that architecture with random weights instead (no download);
+    used when restoring a policy checkpoint whose state dict already holds the backbone weights.
+    """
+    if backbone_config is not None:
+        return Dinov2Model(backbone_config)
     if cfg.pretrained is not None:
         # transformers 5 defaults to the checkpoint's dtype; we keep the backbone in fp32.
         return Dinov2Model.from_pretrained(cfg.pretrained, dtype=torch.float32)
@@ -112,12 +121,17 @@ def default_lora_targets(backbone_config: Dinov2Config) -> tuple[str, ...]:
 class VisionEncoder(nn.Module):
     """images (B, V, 3, H, W) → features F_I (B, V·L, D) and Pos_I (1, V·L, D), L = (H/p)·(W/p)."""
 
-    def __init__(self, dim_model: int, cfg: VisionEncoderConfig | None = None) -> None:
+    def __init__(
+        self,
+        dim_model: int,
+        cfg: VisionEncoderConfig | None = None,
+        backbone_config: Dinov2Config | None = None,
+    ) -> None:
         super().__init__()
         cfg = cfg or VisionEncoderConfig()
         self.cfg = cfg
         self.dim_model = dim_model
-        self.backbone = build_backbone(cfg)
+        self.backbone = build_backbone(cfg, backbone_config)
         bcfg = self.backbone.config
         self.patch_size = int(bcfg.patch_size)
         check_patch_divisibility(cfg.image_size, self.patch_size)
