@@ -443,12 +443,29 @@ def test_encoder_pos_is_the_embedding_of_each_cells_corner():
     assert out.pos[1].abs().sum() == 0  # the empty token carries no position
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_encoder_runs_on_cuda_like_on_cpu():
+@needs_spconv
+def test_spconv_falls_back_to_torch_where_the_wheel_does_not_serve_the_device(monkeypatch):
+    import dspv2.models.sparse.layers as layers
+
+    assert layers.spconv_supports(torch.device("cpu")) == bool(layers.SPCONV_CPU_ONLY)
     batch = _batch()
-    enc = SparseEncoder(_small_cfg(backend="torch"), 48).double().eval()
+    enc = SparseEncoder(_small_cfg(backend="spconv"), 48).eval()
     with torch.no_grad():
-        cpu = enc(batch.coords, batch.feats.double(), batch.batch_size)
-        gpu = enc.cuda()(batch.coords.cuda(), batch.feats.double().cuda(), batch.batch_size)
-    torch.testing.assert_close(gpu.tokens.cpu(), cpu.tokens)
+        ref = enc(batch.coords, batch.feats, batch.batch_size)
+        monkeypatch.setattr(layers, "SPCONV_CPU_ONLY", False)  # pretend a CUDA wheel: CPU tensors -> torch
+        with pytest.warns(UserWarning, match="pure-torch"):
+            out = enc(batch.coords, batch.feats, batch.batch_size)
+    torch.testing.assert_close(out.tokens, ref.tokens, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_encoder_runs_on_cuda_like_on_cpu(backend):
+    batch = _batch()
+    enc = SparseEncoder(_small_cfg(backend="torch"), 48).eval()
+    with torch.no_grad():
+        cpu = enc(batch.coords, batch.feats, batch.batch_size)
+        enc.cfg = _small_cfg(backend=backend)
+        gpu = enc.cuda()(batch.coords.cuda(), batch.feats.cuda(), batch.batch_size)
+    torch.testing.assert_close(gpu.tokens.cpu(), cpu.tokens, rtol=1e-4, atol=1e-4)
     assert torch.equal(gpu.padding_mask.cpu(), cpu.padding_mask)

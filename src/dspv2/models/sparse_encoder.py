@@ -40,6 +40,7 @@ stays aligned.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -56,6 +57,7 @@ from dspv2.models.sparse.layers import (
     make_sparse_input,
     require_backend,
     sparse_sum_pool2,
+    spconv_supports,
 )
 from dspv2.models.sparse.torch_sparse import linear_key
 
@@ -192,6 +194,7 @@ class SparseEncoder(nn.Module):
             dim_model, cfg.pos_temperature, cfg.pos_offset, cfg.pos_max
         )
         self.empty_token = nn.Parameter(torch.randn(dim_model) * 0.02)
+        self._warned_fallback = False
 
     # ------------------------------------------------------------------ inputs
 
@@ -243,7 +246,22 @@ class SparseEncoder(nn.Module):
         uidx[inverse] = idx
         ufeats = feats.new_zeros((key.shape[0], feats.shape[1])).index_add(0, inverse, feats)
         ufeats = ufeats / counts.to(feats.dtype)[:, None]
-        return make_sparse_input(ufeats, uidx, shape, batch_size, self.cfg.backend), shift
+        return make_sparse_input(ufeats, uidx, shape, batch_size, self._backend_for(feats.device)), shift
+
+    def _backend_for(self, device: torch.device) -> str:
+        """``cfg.backend``, except that spconv falls back to the (identical) pure-torch operators on a
+        device the installed spconv wheel does not serve (CPU-only wheel with CUDA tensors, or a
+        CUDA wheel with CPU tensors); the weights are the same, only the speed differs."""
+        if self.cfg.backend == "spconv" and not spconv_supports(device):
+            if not self._warned_fallback:
+                warnings.warn(
+                    f"spconv as installed does not serve {device.type} tensors; the sparse encoder "
+                    "uses its pure-torch backend there (same results, slower)",
+                    stacklevel=3,
+                )
+                self._warned_fallback = True
+            return "torch"
+        return self.cfg.backend
 
     # ------------------------------------------------------------------ forward
 

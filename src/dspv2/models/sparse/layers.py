@@ -28,10 +28,25 @@ SPCONV_AVAILABLE = spconv_compat.apply()
 
 if SPCONV_AVAILABLE:
     import spconv.pytorch as spconv
+    from spconv.cppconstants import CPU_ONLY_BUILD as SPCONV_CPU_ONLY
     from spconv.pytorch.conv import SparseConvolutionBase
 else:  # pragma: no cover
     spconv = None
     SparseConvolutionBase = None
+    SPCONV_CPU_ONLY = True
+
+
+def spconv_supports(device: torch.device) -> bool:
+    """Whether the installed spconv runs (verified) on ``device``.
+
+    The CPU wheel (``spconv``) runs CPU tensors only, through the Python gather/GEMM/scatter path
+    that :mod:`.spconv_compat` fixes. A CUDA wheel (``spconv-cu12x``) runs CUDA tensors; its CPU
+    path is a different C++ routine that our tests have not checked, so CPU tensors count as
+    unsupported there and callers use the pure-torch operators instead.
+    """
+    if not SPCONV_AVAILABLE:
+        return False
+    return (device.type == "cpu") == bool(SPCONV_CPU_ONLY)
 
 
 def require_backend(backend: str) -> None:
