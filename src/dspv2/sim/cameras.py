@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 
 import mujoco
 import numpy as np
@@ -25,6 +26,28 @@ import numpy as np
 from dspv2 import geometry
 
 MJ_TO_CV = np.diag([1.0, -1.0, -1.0])
+
+
+def _gl_context(width: int, height: int):
+    """An offscreen GL context for ``MUJOCO_GL`` (default ``egl``), even if mujoco was imported first.
+
+    ``mujoco.GLContext`` is fixed when mujoco is imported; a process that imported mujoco before
+    setting ``MUJOCO_GL`` would get GLFW, which needs a display. Pick the backend explicitly.
+    """
+    backend = os.environ.setdefault("MUJOCO_GL", "egl").lower()
+    try:
+        if backend == "egl":
+            from mujoco.egl import GLContext
+        elif backend == "osmesa":
+            from mujoco.osmesa import GLContext
+        else:
+            GLContext = mujoco.GLContext  # noqa: N806
+        return GLContext(width, height)
+    except Exception as err:  # noqa: BLE001 - name the backend and the fix
+        raise RuntimeError(
+            f"cannot create an offscreen OpenGL context with MUJOCO_GL={backend!r}: {err}. Headless machines "
+            "need EGL (Debian: libegl1 libgl1-mesa-dri libegl-mesa0) or MUJOCO_GL=osmesa (libosmesa6)."
+        ) from err
 
 
 def intrinsics(model: mujoco.MjModel, camera: str, width: int, height: int) -> np.ndarray:
@@ -91,7 +114,7 @@ class CameraRenderer:
         model.vis.map.znear = znear / extent
         model.vis.map.zfar = zfar / extent
         self.znear, self.zfar = znear, zfar
-        self._gl = mujoco.GLContext(self.width, self.height)
+        self._gl = _gl_context(self.width, self.height)
         self._gl.make_current()
         self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)

@@ -24,7 +24,7 @@ Observation (exactly this layout; the evaluation and collection code rely on it)
      "state": float64 (33,),                 # embodiment vector (chassis = measured delta into t)
      "chassis_world": float64 (3,)}          # x, y, yaw of the base in the world
 
-With ``render=False`` the ``rgb`` and ``depth`` dicts are empty (everything else is unchanged).
+With ``render=False`` there are no ``rgb`` / ``depth`` entries (everything else is unchanged).
 Reward: sparse, the fraction of the task's stages achieved so far. ``terminated``: all stages
 done or an unrecoverable failure (``info["failure"]`` says which); ``truncated``: ``max_steps``.
 ``info = {"stages": {name: bool}, "success": bool, "failure": str | None, "step": int}``.
@@ -139,6 +139,7 @@ class SimEnv(gym.Env):
         scene.add_room()
         R.add_robot(scene)
         self.task.build(scene)
+        scene.add_overview_camera()
         self.sim = Simulation(scene, SimConfig(cfg.control_hz, cfg.physics_dt, controller=cfg.controller))
         self.task.bind(self.sim)
         self.embodiment = self.sim.controller.emb
@@ -158,25 +159,20 @@ class SimEnv(gym.Env):
     # ------------------------------------------------------------------------------- spaces
     def _make_observation_space(self) -> spaces.Dict:
         n = self.config.image_size
-        img = {c: spaces.Box(0, 255, (n, n, 3), np.uint8) for c in self.cameras} if self.config.render else {}
-        depth = (
-            {c: spaces.Box(0.0, np.inf, (n, n), np.float32) for c in self.depth_cameras}
-            if self.config.render
-            else {}
-        )
         big = np.inf
-        return spaces.Dict(
-            {
-                "rgb": spaces.Dict(img),
-                "depth": spaces.Dict(depth),
-                "intrinsics": spaces.Dict({c: spaces.Box(0.0, big, (4,), np.float64) for c in self.cameras}),
-                "T_base_cam": spaces.Dict(
-                    {c: spaces.Box(-big, big, (4, 4), np.float64) for c in self.cameras}
-                ),
-                "state": spaces.Box(-big, big, (self.embodiment.dim,), np.float64),
-                "chassis_world": spaces.Box(-big, big, (3,), np.float64),
-            }
+        parts: dict[str, spaces.Space] = {}
+        if self.config.render:
+            parts["rgb"] = spaces.Dict({c: spaces.Box(0, 255, (n, n, 3), np.uint8) for c in self.cameras})
+            parts["depth"] = spaces.Dict(
+                {c: spaces.Box(0.0, big, (n, n), np.float32) for c in self.depth_cameras}
+            )
+        parts["intrinsics"] = spaces.Dict({c: spaces.Box(0.0, big, (4,), np.float64) for c in self.cameras})
+        parts["T_base_cam"] = spaces.Dict(
+            {c: spaces.Box(-big, big, (4, 4), np.float64) for c in self.cameras}
         )
+        parts["state"] = spaces.Box(-big, big, (self.embodiment.dim,), np.float64)
+        parts["chassis_world"] = spaces.Box(-big, big, (3,), np.float64)
+        return spaces.Dict(parts)
 
     def _make_action_space(self) -> spaces.Box:
         """Bounds: chassis = the controller's per-step speed limits; poses = within 3 m; grippers 0..1.
@@ -239,7 +235,7 @@ class SimEnv(gym.Env):
         from dspv2.sim.render import tile_frame
 
         obs = self._last_obs if self._last_obs is not None else self._observe()
-        if not obs["rgb"]:
+        if "rgb" not in obs:
             rgb, _ = self._get_renderer().render(self.sim.data)
             obs = {**obs, "rgb": rgb}
         return tile_frame(obs["rgb"], list(self.cameras))
@@ -279,17 +275,13 @@ class SimEnv(gym.Env):
 
     def _observe(self) -> dict[str, Any]:
         sim = self.sim
-        T_wb = sim.T_world_base()
-        obs: dict[str, Any] = {
-            "rgb": {},
-            "depth": {},
-            "intrinsics": {c: k.copy() for c, k in self._intrinsics.items()},
-            "T_base_cam": C.T_base_cams(sim.model, sim.data, self.cameras, T_wb),
-            "state": sim.controller.read_state(),
-            "chassis_world": sim.base_world(),
-        }
+        obs: dict[str, Any] = {}
         if self.config.render:
             obs["rgb"], obs["depth"] = self._get_renderer().render(sim.data)
+        obs["intrinsics"] = {c: k.copy() for c, k in self._intrinsics.items()}
+        obs["T_base_cam"] = C.T_base_cams(sim.model, sim.data, self.cameras, sim.T_world_base())
+        obs["state"] = sim.controller.read_state()
+        obs["chassis_world"] = sim.base_world()
         self._last_obs = obs
         return obs
 

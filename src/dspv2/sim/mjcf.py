@@ -188,6 +188,18 @@ class SceneBuilder:
                     self.worldbody, "geom", name=name, type="box", pos=pos, size=size, material=wall, **VISUAL
                 )
 
+    def add_overview_camera(self, target: str = "torso_link3") -> None:
+        """A world camera that follows ``target`` from behind-left (for videos, not observations)."""
+        sub(
+            self.worldbody,
+            "camera",
+            name="overview",
+            mode="targetbody",
+            target=target,
+            pos=(-1.6, 2.4, 2.8),
+            fovy=60,
+        )
+
     def exclude(self, body1: str, body2: str) -> None:
         sub(self.contact, "exclude", body1=body1, body2=body2)
 

@@ -1,0 +1,101 @@
+"""Success rate of a task's scripted expert over many seeds (state-only rollouts), as JSON.
+
+    python benchmarks/expert_success.py --task PickAndPlace --seeds 50 [--variants original light spatial]
+        [--out benchmarks/results/expert_success_PickAndPlace.json]
+
+Every episode uses the expert's default randomization and action noise (what ``dspv2 collect``
+records). Rendering is off: the expert does not look at images, and physics does not depend on them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+from tqdm import tqdm
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def run_episode(env, seed: int) -> dict:
+    t0 = time.perf_counter()
+    obs, info = env.reset(seed=seed)
+    expert = env.make_expert()
+    expert.reset(obs)
+    first = dict.fromkeys(info["stages"])
+    while True:
+        obs, _, terminated, truncated, info = env.step(expert.act(obs))
+        for s, done in info["stages"].items():
+            if done and first[s] is None:
+                first[s] = info["step"]
+        if terminated or truncated:
+            break
+    return {
+        "seed": seed,
+        "success": info["success"],
+        "stages": info["stages"],
+        "failure": info["failure"],
+        "steps": info["step"],
+        "stage_steps": first,
+        "wall_s": round(time.perf_counter() - t0, 3),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--task", default="PickAndPlace")
+    parser.add_argument("--seeds", type=int, default=50, help="seeds 0 .. N-1")
+    parser.add_argument("--variants", nargs="+", default=["original"], help="'original' = no variant")
+    parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    args = parser.parse_args(argv)
+
+    import dspv2.sim  # noqa: F401  (registers tasks)
+    from dspv2.sim.env import make_env
+
+    report = {
+        "task": args.task,
+        "date": dt.datetime.now().isoformat(timespec="seconds"),
+        "machine": {"cpu": cpu_model(), "cores": os.cpu_count(), "python": platform.python_version()},
+        "seeds": args.seeds,
+        "variants": {},
+    }
+    for variant in args.variants:
+        env = make_env(args.task, None if variant == "original" else variant, render=False)
+        episodes = [run_episode(env, s) for s in tqdm(range(args.seeds), desc=f"{args.task}/{variant}")]
+        env.close()
+        n_ok = sum(e["success"] for e in episodes)
+        stage_rates = {s: sum(e["stages"][s] for e in episodes) / len(episodes) for s in env.task.stages}
+        report["variants"][variant] = {
+            "success": f"{n_ok}/{len(episodes)}",
+            "success_rate": n_ok / len(episodes),
+            "stage_rates": stage_rates,
+            "mean_steps": sum(e["steps"] for e in episodes) / len(episodes),
+            "mean_wall_s": round(sum(e["wall_s"] for e in episodes) / len(episodes), 3),
+            "failures": [e for e in episodes if not e["success"]],
+            "episodes": episodes,
+        }
+    text = json.dumps(report, indent=2)
+    print(text)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,152 @@
+"""``dspv2 collect``: record scripted-expert demonstrations in the simulator as episode files.
+
+    dspv2 collect --task PickAndPlace --episodes 100 --out data/pick_and_place [--variant light]
+        [--image-size 96] [--seed-start 0] [--noise 0.5] [--keep-failures]
+
+Each episode is seeded by its index (``seed = seed_start + i``) and written to
+``<out>/episode_<seed>.hdf5`` (DESIGN §3; see :mod:`dspv2.data.episode`), so parallel collectors
+with disjoint seed ranges never collide and a run can be resumed (existing files are skipped).
+Frame ``t`` holds the observation before action ``t`` and action ``t``; the observation after the
+last action is not stored. Head depth is stored as uint16 millimetres (0 = invalid). Per-step stage
+flags go to ``extras/stage_<name>`` (the flags as of frame ``t``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from dspv2.data.episode import CameraData, Episode, episode_filename, write_episode
+
+
+def depth_to_mm(depth: np.ndarray) -> np.ndarray:
+    """float32 metres (0 = invalid) -> uint16 millimetres (0 = invalid, clipped at 65.535 m)."""
+    mm = np.round(np.nan_to_num(depth, nan=0.0, posinf=0.0) * 1000.0)
+    return np.clip(mm, 0, 65535).astype(np.uint16)
+
+
+def record_episode(env: Any, seed: int, expert_kwargs: dict[str, Any] | None = None) -> Episode:
+    """Roll out the task's expert for one seed and return the episode (rendering must be on)."""
+    obs, info = env.reset(seed=seed)
+    expert = env.make_expert(**(expert_kwargs or {}))
+    expert.reset(obs)
+    states, actions, chassis, stage_rows = [], [], [], []
+    rgb: dict[str, list[np.ndarray]] = {c: [] for c in env.cameras}
+    depth: dict[str, list[np.ndarray]] = {c: [] for c in env.depth_cameras}
+    extr: dict[str, list[np.ndarray]] = {c: [] for c in env.cameras}
+    intrinsics = {c: obs["intrinsics"][c] for c in env.cameras}
+    for _ in range(env.max_steps):
+        action = expert.act(obs)
+        states.append(obs["state"])
+        actions.append(action)
+        chassis.append(obs["chassis_world"])
+        stage_rows.append([info["stages"][s] for s in env.task.stages])
+        for c in env.cameras:
+            rgb[c].append(obs["rgb"][c])
+            extr[c].append(obs["T_base_cam"][c])
+        for c in env.depth_cameras:
+            depth[c].append(depth_to_mm(obs["depth"][c]))
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+    cameras = {
+        c: CameraData(
+            rgb=np.stack(rgb[c]),
+            intrinsics=np.asarray(intrinsics[c], np.float64),
+            T_base_cam=np.stack(extr[c]),
+            depth=np.stack(depth[c]) if c in depth else None,
+        )
+        for c in env.cameras
+    }
+    stages = np.asarray(stage_rows, dtype=bool)
+    extras = {f"stage_{s}": stages[:, i] for i, s in enumerate(env.task.stages)}
+    final = np.asarray([info["stages"][s] for s in env.task.stages], dtype=bool)
+    extras["final_stages"] = final
+    return Episode(
+        embodiment=env.embodiment.name,
+        fps=float(env.config.control_hz),
+        state=np.stack(states).astype(np.float64),
+        action=np.stack(actions).astype(np.float64),
+        chassis_world=np.stack(chassis).astype(np.float64),
+        cameras=cameras,
+        task=env.task.name,
+        variant=env.variant or "",
+        success=bool(info["success"]),
+        seed=int(seed),
+        source="sim",
+        extras=extras,
+        metadata={
+            "failure": info["failure"] or "",
+            "image_size": int(env.config.image_size),
+            "expert": type(expert).__name__,
+            "expert_kwargs": json.dumps(expert_kwargs or {}),
+        },
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="dspv2 collect", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--task", required=True, help="task name, e.g. PickAndPlace")
+    parser.add_argument("--variant", default=None, help="generalization variant (default: original)")
+    parser.add_argument("--episodes", type=int, default=10, help="number of seeds to run")
+    parser.add_argument("--seed-start", type=int, default=0)
+    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--image-size", type=int, default=96)
+    parser.add_argument(
+        "--noise", type=float, default=None, help="expert action-noise scale (default: the expert's)"
+    )
+    parser.add_argument("--keep-failures", action="store_true", help="also write unsuccessful episodes")
+    parser.add_argument("--overwrite", action="store_true", help="replace existing episode files")
+    args = parser.parse_args(argv)
+    if args.episodes < 1:
+        parser.error("--episodes must be >= 1")
+
+    import dspv2.sim  # noqa: F401  (registers tasks, selects EGL)
+    from dspv2.sim.env import make_env
+    from dspv2.sim.tasks import get_task
+
+    try:
+        task_cls = get_task(args.task)
+        if args.variant is not None and args.variant not in task_cls.variants:
+            raise ValueError(
+                f"task {args.task!r} has no variant {args.variant!r}; variants: {list(task_cls.variants)}"
+            )
+    except ValueError as err:
+        parser.error(str(err))
+    env = make_env(args.task, args.variant, image_size=args.image_size, render=True)
+    expert_kwargs = {} if args.noise is None else {"noise": args.noise}
+    written = skipped = failed = 0
+    try:
+        for i in tqdm(range(args.episodes), desc=f"collect {args.task}"):
+            seed = args.seed_start + i
+            path = args.out / episode_filename(seed)
+            if path.exists() and not args.overwrite:
+                skipped += 1
+                continue
+            episode = record_episode(env, seed, expert_kwargs)
+            if not episode.success:
+                failed += 1
+                if not args.keep_failures:
+                    continue
+            write_episode(path, episode, overwrite=args.overwrite)
+            written += 1
+    finally:
+        env.close()
+    print(
+        json.dumps(
+            {
+                "task": args.task,
+                "variant": args.variant,
+                "written": written,
+                "skipped_existing": skipped,
+                "unsuccessful": failed,
+                "out": str(args.out),
+            }
+        )
+    )
+    return 0

@@ -1,0 +1,53 @@
+"""Collector -> episode file -> renderer, on a tiny episode (small images, a few steps)."""
+
+import numpy as np
+import pytest
+
+import dspv2.sim  # noqa: F401
+from dspv2.data.episode import read_episode
+from dspv2.sim import collect, render
+from dspv2.sim.env import make_env
+
+
+def test_tile_and_annotate_shapes():
+    rgb = {c: np.full((20, 30, 3), i * 40, np.uint8) for i, c in enumerate(render.VIEW_ORDER[1:])}
+    tile = render.tile_frame(rgb)
+    assert tile.shape == (40, 60, 3)
+    assert (tile[:20, :30] == 0).all() and (tile[20:, 30:] == 120).all()  # head first, torso last
+    out = render.annotate(tile, ["step 3", "pick:Y place:-"], scale=2)
+    assert out.shape == (80, 120, 3) and out.dtype == np.uint8
+    with pytest.raises(ValueError, match="expected"):
+        render.tile_frame({"head": np.zeros((4, 4, 3), np.uint8), "torso": np.zeros((5, 4, 3), np.uint8)})
+
+
+def test_collect_writes_a_valid_episode_and_render_reads_it(tmp_path):
+    env = make_env("PickAndPlace", image_size=32, max_steps=6)
+    episode = collect.record_episode(env, seed=1)
+    env.close()
+    assert episode.num_frames == 6 and not episode.success
+    path = tmp_path / "episode_000001.hdf5"
+    from dspv2.data.episode import write_episode
+
+    write_episode(path, episode)
+    back = read_episode(path)
+    assert back.task == "PickAndPlace" and back.seed == 1 and back.source == "sim"
+    assert set(back.cameras) == {"head", "left_wrist", "right_wrist", "torso"}
+    head = back.cameras["head"]
+    assert head.depth is not None and head.depth.dtype == np.uint16 and head.depth.max() > 0
+    np.testing.assert_array_equal(back.state, episode.state)
+    # the action of frame t is what the expert sent; the state is the observation before it
+    np.testing.assert_allclose(back.state[0, 3:], back.action[0, 3:], atol=0.05)
+
+    out = tmp_path / "render"
+    assert render.main(["--episode", str(path), "--out", str(out), "--frames", "3"]) == 0
+    assert (out / "episode_000001.png").stat().st_size > 1000
+    assert (out / "episode_000001.mp4").stat().st_size > 1000
+
+
+def test_collect_cli_rejects_unknown_task_and_variant(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        collect.main(["--task", "Juggle", "--out", str(tmp_path)])
+    assert "unknown task" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        collect.main(["--task", "PickAndPlace", "--variant", "scene", "--out", str(tmp_path)])
+    assert "no variant" in capsys.readouterr().err
