@@ -35,8 +35,9 @@ def test_collect_writes_a_valid_episode_and_render_reads_it(tmp_path):
     head = back.cameras["head"]
     assert head.depth is not None and head.depth.dtype == np.uint16 and head.depth.max() > 0
     np.testing.assert_array_equal(back.state, episode.state)
-    # the action of frame t is what the expert sent; the state is the observation before it
-    np.testing.assert_allclose(back.state[0, 3:], back.action[0, 3:], atol=0.05)
+    # frame 0: the state before the first action; the expert's first arm/torso command starts there
+    # (its head command turns straight towards the basket, so the head is left out)
+    np.testing.assert_allclose(back.state[0, 3:26], back.action[0, 3:26], atol=0.05)
 
     out = tmp_path / "render"
     assert render.main(["--episode", str(path), "--out", str(out), "--frames", "3"]) == 0
