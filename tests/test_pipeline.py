@@ -71,8 +71,8 @@ class ToyPolicy(Policy):
     def compute_loss(self, batch):
         pred = self.net(self._features(batch)).view(batch[ACTION].shape)
         err = ((pred - batch[ACTION]) ** 2).mean(-1)
-        valid = ~batch[ACTION_IS_PAD]
-        loss = (err * valid).sum() / valid.sum()
+        valid = (~batch[ACTION_IS_PAD]).float()
+        loss = ((err * valid).sum(1) / valid.sum(1).clamp_min(1)).mean()  # every sample weighs the same
         return loss, {"mse": float(loss)}
 
     def generate_actions(self, obs):
@@ -220,11 +220,13 @@ def test_train_checkpoint_and_exact_resume(cache):
     policy = Policy.from_pretrained(ckpt / "pretrained")
     assert isinstance(policy, ToyPolicy) and not policy.training
 
-    part = train(_train_cfg(tmp_path, 3, "part"))
-    assert last_checkpoint(part).name == "000003"
+    interrupted = _train_cfg(tmp_path, 6, "part")
+    interrupted.stop_at_step = 4  # as if the job's time slot ended after step 4
+    part = train(interrupted)
+    assert last_checkpoint(part).name == "000004"
     from dspv2.training.trainer import load_resume_config
 
-    resumed = train(load_resume_config(part, ["steps=6"]), resume=True)
+    resumed = train(load_resume_config(part, ["stop_at_step=null"]), resume=True)
     assert resumed == part
     assert _losses(full) == pytest.approx(_losses(part), rel=0, abs=0), (
         "resume must reproduce the loss trajectory"
@@ -260,7 +262,8 @@ def _ddp_worker(rank, world, tmp, port, out):
     torch.set_num_threads(1)
     cfg = _train_cfg(Path(tmp), 1, f"ddp{world}")
     cfg = type(cfg)(**{**cfg.__dict__, "batch_size": 4 // world, "save_freq": 1})
-    cfg.policy.dropout = 0.0
+    cfg.policy.dropout = 0.0  # randomness on the model/augmentation side differs per rank by design
+    cfg.dataset.image_augmentation.enabled = False
     run = train(cfg)
     if rank == 0:
         shutil.copy(run / "train_history.jsonl", out)

@@ -95,12 +95,18 @@ def keyframe_indices(horizon: int, level: int) -> list[int]:
 
 
 def masked_mse(pred: Tensor, target: Tensor, valid: Tensor | None) -> Tensor:
-    """Mean squared error over the valid steps: pred/target (B, n, A), valid (B, n) bool (None = all)."""
+    """Mean squared error over the valid steps: pred/target (B, n, A), valid (B, n) bool (None = all).
+
+    Averaged per sample first, then over the batch, so every sample weighs the same however many of
+    its steps are padding; that also makes the loss of a batch split across DDP ranks equal the
+    mean of the ranks' losses (and the averaged gradients equal the single-process gradients).
+    """
     err = (pred - target).pow(2).mean(dim=-1)  # (B, n)
     if valid is None:
         return err.mean()
     w = valid.to(err.dtype)
-    return (err * w).sum() / w.sum().clamp_min(1.0)
+    per_sample = (err * w).sum(dim=1) / w.sum(dim=1).clamp_min(1.0)
+    return per_sample.mean()
 
 
 class DenseHead(nn.Module):

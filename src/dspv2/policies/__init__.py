@@ -1,5 +1,23 @@
 """Policies behind one API (DESIGN §4). Importing this package registers the built-in methods."""
 
 from dspv2.policies.base import OptimizerPreset, Policy, PolicyConfig, get_policy_class, make_policy
+from dspv2.policies.dp import DPConfig, DPPolicy
+from dspv2.policies.dp3 import DP3Config, DP3Policy
+from dspv2.policies.dspv2 import DSPv2Config, DSPv2Policy
+from dspv2.policies.wbvima import WBVIMAConfig, WBVIMAPolicy
 
-__all__ = ["OptimizerPreset", "Policy", "PolicyConfig", "get_policy_class", "make_policy"]
+__all__ = [
+    "DP3Config",
+    "DP3Policy",
+    "DPConfig",
+    "DPPolicy",
+    "DSPv2Config",
+    "DSPv2Policy",
+    "OptimizerPreset",
+    "Policy",
+    "PolicyConfig",
+    "WBVIMAConfig",
+    "WBVIMAPolicy",
+    "get_policy_class",
+    "make_policy",
+]

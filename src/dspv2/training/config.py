@@ -42,6 +42,8 @@ class TrainConfig:
         val_freq / val_batches: validation loss on held-out episodes every ``val_freq`` steps.
         save_freq: checkpoint every ``save_freq`` steps (and always at the end).
         keep_last: keep only the newest N checkpoints (None = all).
+        stop_at_step: end this invocation (with a checkpoint) once this step is reached, e.g. to fit
+            a job's time slot; ``--resume`` continues to ``steps`` on the same schedule.
     """
 
     policy: PolicyConfig = field(default_factory=_default_policy)
@@ -62,6 +64,7 @@ class TrainConfig:
     val_batches: int = 20
     keep_last: int | None = 3
     find_unused_parameters: bool = False
+    stop_at_step: int | None = None
     progress: bool = True
 
     def __post_init__(self) -> None:

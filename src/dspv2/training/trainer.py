@@ -148,7 +148,8 @@ def prepare_run_dir(cfg: TrainConfig, resume: bool) -> Path:
 
 
 def load_resume_config(run_dir: str | Path, overrides: list[str]) -> TrainConfig:
-    """The saved config of a run, with only ``steps`` (and logging knobs) allowed to change."""
+    """The saved config of a run; only logging knobs and ``stop_at_step`` may change (changing
+    ``steps`` would change the learning-rate schedule, so the resumed run would not be exact)."""
     run_dir = Path(run_dir)
     cfg_file = run_dir / "config.yaml"
     if not cfg_file.is_file():
@@ -157,7 +158,7 @@ def load_resume_config(run_dir: str | Path, overrides: list[str]) -> TrainConfig
     saved = load_config(TrainConfig, cfg_file, where)
     cfg = load_config(TrainConfig, cfg_file, [*where, *overrides])
     allowed = {
-        "steps",
+        "stop_at_step",
         "log_freq",
         "save_freq",
         "val_freq",
@@ -249,11 +250,15 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
                 pin_memory=device.type == "cuda",
                 drop_last=True,
                 persistent_workers=False,
+                # its own generator: creating a loader must not draw from the global RNG (exact resume)
+                generator=torch.Generator().manual_seed(cfg.seed * 1000 + epoch),
             )
             yield from loader
             epoch, offset = epoch + 1, 0
 
-    augment = train_ds.batch_augmentation().to(device) if hasattr(train_ds, "batch_augmentation") else None
+    augment = train_ds.batch_augmentation()
+    if augment is not None:
+        augment = augment.to(device)
     data_iter = batches_from(step)
     bar = tqdm(
         total=cfg.steps,
@@ -264,7 +269,8 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
     t_log, samples_since = time.perf_counter(), 0
     history: list[dict[str, float]] = []
     policy.train()
-    while step < cfg.steps:
+    end = min(cfg.steps, cfg.stop_at_step or cfg.steps)
+    while step < end:
         batch = _to_device(next(data_iter), device)
         if augment is not None:
             batch = augment(batch)
@@ -312,7 +318,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
             history.append({"step": step, "val_loss": val_loss})
             bar.set_postfix(loss=f"{loss_value:.4f}", val=f"{val_loss:.4f}")
 
-        if step % cfg.save_freq == 0 or step == cfg.steps:
+        if step % cfg.save_freq == 0 or step == end:
             states = _gather_rng(d)
             if d.is_main:
                 save_checkpoint(

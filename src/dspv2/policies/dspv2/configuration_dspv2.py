@@ -1,0 +1,111 @@
+"""DSPv2's typed config. Defaults reproduce the paper (and the authors' code where the paper is silent)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from dspv2.models.dense_head import DenseHeadConfig
+from dspv2.models.qformer import QFormerConfig
+from dspv2.models.readout import ReadoutConfig
+from dspv2.models.sparse_encoder import SparseEncoderConfig
+from dspv2.models.state_encoder import StateEncoderConfig
+from dspv2.models.vision import VisionEncoderConfig
+from dspv2.observation import ObservationSpec
+from dspv2.pointcloud import PointCloudConfig
+from dspv2.policies.base import OptimizerPreset, PolicyConfig
+
+
+def _paper_optimizer() -> OptimizerPreset:
+    # authors: AdamW lr 3e-4, betas (0.95, 0.999), wd 1e-6, 2000 linear warm-up steps, cosine to 0
+    return OptimizerPreset(lr=3e-4, betas=(0.95, 0.999), weight_decay=1e-6, warmup_steps=2000)
+
+
+@PolicyConfig.register("dspv2")
+@dataclass
+class DSPv2Config(PolicyConfig):
+    """DSPv2: one observation frame -> a whole-body action chunk of T = 16 steps.
+
+    Inputs: ``images (B, V, 3, H, W)`` of the ``observation.views``, the head-camera voxels in the
+    base frame (``voxel_coords`` / ``voxel_feats``), and ``state (B, D)`` (the chassis entries are
+    not shown to the network). Output: ``(B, T, D)`` actions.
+
+    Args:
+        dim_model: the width shared by every module (paper: 512).
+        vision: DINOv2 backbone and fine-tuning; ``image_size`` and ``num_views`` follow ``observation``.
+        sparse: the sparse 3D encoder; ``max_tokens`` voxel tokens per sample (paper: 300).
+        qformer: the 3D-queries-2D fusion (``num_queries`` follows ``sparse.max_tokens``).
+        readout: ``detr`` (authors: one pooled token) or ``all_tokens`` (the head attends to all).
+        state_encoder: 30 % masking in training, MLP to one token.
+        head: the Dense Head (coarse-to-fine, ceil(log2 T) passes).
+        vision_backbone: the DINOv2 architecture (``Dinov2Config.to_dict()``), recorded when the policy
+            is first built so that a saved checkpoint is rebuilt offline, without the hub.
+    """
+
+    dim_model: int = 512
+    vision: VisionEncoderConfig = field(default_factory=VisionEncoderConfig)
+    sparse: SparseEncoderConfig = field(default_factory=SparseEncoderConfig)
+    qformer: QFormerConfig = field(default_factory=QFormerConfig)
+    readout: ReadoutConfig = field(default_factory=ReadoutConfig)
+    state_encoder: StateEncoderConfig = field(default_factory=StateEncoderConfig)
+    head: DenseHeadConfig = field(default_factory=DenseHeadConfig)
+    optimizer: OptimizerPreset = field(default_factory=_paper_optimizer)
+    vision_backbone: dict[str, Any] | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        obs = self.observation
+        if not obs.use_voxels or obs.pointcloud is None:
+            raise ValueError("dspv2: observation.use_voxels must be true with a pointcloud config")
+        if not obs.views:
+            raise ValueError("dspv2: observation.views must name at least one RGB camera")
+        if self.n_obs_steps != 1:
+            raise ValueError(
+                f"dspv2 uses one observation frame; n_obs_steps must be 1, got {self.n_obs_steps}"
+            )
+        if self.dim_model < 8:
+            raise ValueError(f"dim_model must be >= 8, got {self.dim_model}")
+        # one source of truth: sizes that must agree are derived, not repeated
+        self.vision.image_size = tuple(obs.image_size)
+        self.vision.num_views = len(obs.views)
+        self.qformer.num_queries = self.sparse.max_tokens
+        self.sparse.voxel_size = obs.pointcloud.voxel_size
+        expected_channels = 6 if obs.voxel_colors else 3
+        if self.sparse.in_channels != expected_channels:
+            raise ValueError(
+                f"sparse.in_channels={self.sparse.in_channels} but voxel features have {expected_channels} "
+                f"channels (observation.voxel_colors={obs.voxel_colors})"
+            )
+        for name in ("qformer", "readout", "head"):
+            getattr(self, name).check_dim(self.dim_model)
+        if self.chunk_size < 2:
+            raise ValueError("dspv2: chunk_size must be >= 2 (the Dense Head needs at least one pass)")
+
+
+def paper_config(**overrides) -> DSPv2Config:
+    """The paper's model: ViT-B/14 DINOv2 (LoRA) at 224 px, 4 views, width 512, 300 tokens, T = 16, 5 mm."""
+    return DSPv2Config(**overrides)
+
+
+def small_config(**overrides) -> DSPv2Config:
+    """A CPU-sized DSPv2 that trains in minutes on 2 cores: a tiny random-init ViT at 84 px, width 128,
+    1 cm voxels, 96 tokens, shallow fusion and head. Same architecture, fewer and narrower layers."""
+    obs = ObservationSpec(
+        views=["head", "left_wrist", "right_wrist", "torso"],
+        image_size=(84, 84),
+        pointcloud=PointCloudConfig(voxel_size=0.01),
+    )
+    defaults = dict(
+        dim_model=128,
+        observation=obs,
+        vision=VisionEncoderConfig(
+            pretrained=None, finetune="full", hidden_size=96, num_layers=3, num_heads=3, patch_size=14
+        ),
+        sparse=SparseEncoderConfig(stem_channels=16, planes=(16, 32, 64, 128), max_tokens=96),
+        qformer=QFormerConfig(num_layers=1, num_heads=4),
+        readout=ReadoutConfig(num_layers=1, num_heads=4),
+        head=DenseHeadConfig(num_layers=2, num_heads=4),
+        optimizer=OptimizerPreset(lr=5e-4, betas=(0.95, 0.999), weight_decay=1e-6, warmup_steps=100),
+    )
+    defaults.update(overrides)
+    return DSPv2Config(**defaults)

@@ -1,0 +1,151 @@
+"""DSPv2 policy (Su et al. 2025, arXiv 2509.16063), reimplemented from the paper and the reference notes.
+
+Data flow for one observation frame (shapes for the paper config, B = batch)::
+
+    voxels (head depth, base frame) --SparseEncoder--> F_P, Pos_P (B, 300, 512), padding mask
+    images (B, 4, 3, 224, 224)      --VisionEncoder--> F_I (B, 1024, 512), Pos_I (1, 1024, 512)
+    Q-former: Q = Q_learn + Pos_P attends to F_I + Pos_I;  F_V = Q-former(Q) + F_P   (paper eq. 1-2)
+    readout:  DETR encoder (4) + decoder (1, one learned query) -> (B, 1, 512)      (authors' code)
+    state (chassis excluded, 30 % masked in training) --MLP--> F_S (B, 1, 512)
+    Dense Head on [readout, F_S]: 1 -> 2 -> 4 -> 8 -> 16 latents, 4 bidirectional passes -> (B, 16, 33)
+
+Changes from the authors' code (each deliberate, see docs/dspv2.md): bidirectional Q-former self-
+attention with an explicit padding mask instead of causal BERT; deterministic token order; a
+learned token for empty clouds; state masking only in training with a learned mask value; fixed
+condition-slot positions in the head; plain transformer layers (no unused BERT embeddings).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+from transformers import Dinov2Config
+
+from dspv2.constants import ACTION, ACTION_IS_PAD, OBS_IMAGES, OBS_STATE, OBS_VOXEL_COORDS, OBS_VOXEL_FEATS
+from dspv2.models.dense_head import DenseHead
+from dspv2.models.qformer import QFormer
+from dspv2.models.readout import build_readout
+from dspv2.models.sparse_encoder import SparseEncoder
+from dspv2.models.state_encoder import StateEncoder
+from dspv2.models.vision import VisionEncoder
+from dspv2.normalization import NormalizationStats
+from dspv2.policies.base import Policy
+from dspv2.policies.dspv2.configuration_dspv2 import DSPv2Config
+
+
+class DSPv2Model(nn.Module):
+    """The network alone: normalized observation -> normalized action chunk. No I/O, no units."""
+
+    def __init__(
+        self,
+        cfg: DSPv2Config,
+        state_dim: int,
+        action_dim: int,
+        state_names: list[str] | None = None,
+        backbone_config: Dinov2Config | None = None,
+    ):
+        super().__init__()
+        d = cfg.dim_model
+        self.cfg = cfg
+        self.sparse_encoder = SparseEncoder(cfg.sparse, d)
+        self.vision_encoder = VisionEncoder(d, cfg.vision, backbone_config=backbone_config)
+        self.qformer = QFormer(d, cfg.qformer)
+        self.readout = build_readout(d, cfg.readout)
+        self.state_encoder = StateEncoder(state_dim, d, cfg.state_encoder, entry_names=state_names)
+        readout_tokens = (
+            cfg.readout.num_readout_queries if cfg.readout.mode == "detr" else cfg.sparse.max_tokens
+        )
+        self.head = DenseHead(d, action_dim, cfg.chunk_size, readout_tokens + 1, cfg.head)
+
+    def encode(self, obs: dict[str, Any], state: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Condition tokens (B, K, D) for the head and their padding mask (None for the DETR readout)."""
+        batch_size = state.shape[0]
+        with torch.autocast(device_type=state.device.type, enabled=False):  # sparse conv in fp32
+            voxels = self.sparse_encoder(
+                obs[OBS_VOXEL_COORDS], obs[OBS_VOXEL_FEATS].float(), batch_size=batch_size
+            )
+        image_feats, image_pos = self.vision_encoder(obs[OBS_IMAGES])
+        fused = self.qformer(voxels.tokens, voxels.pos, voxels.padding_mask, image_feats, image_pos)
+        readout, readout_mask = self.readout(fused, voxels.pos, voxels.padding_mask)
+        state_token = self.state_encoder(state)
+        cond = torch.cat([readout, state_token], dim=1)
+        if readout_mask is None:
+            return cond, None
+        no_pad = torch.zeros(batch_size, 1, dtype=torch.bool, device=cond.device)
+        return cond, torch.cat([readout_mask, no_pad], dim=1)
+
+    def compute_loss(
+        self, obs: dict[str, Any], state: Tensor, target: Tensor, action_is_pad: Tensor | None
+    ) -> tuple[Tensor, dict[str, float]]:
+        cond, mask = self.encode(obs, state)
+        return self.head.compute_loss(cond, target, action_is_pad, mask)
+
+    def generate(self, obs: dict[str, Any], state: Tensor) -> Tensor:
+        cond, mask = self.encode(obs, state)
+        return self.head(cond, mask)
+
+
+class DSPv2Policy(Policy):
+    """DSPv2 behind the common policy API (DESIGN §4)."""
+
+    name = "dspv2"
+    config_class = DSPv2Config
+
+    def __init__(
+        self, config: DSPv2Config, stats: NormalizationStats | None = None, restore: bool = False
+    ) -> None:
+        """``restore=True`` (from_pretrained) rebuilds the recorded backbone architecture with random
+        weights instead of fetching ``vision.pretrained``: the checkpoint holds the weights."""
+        super().__init__(config, stats)
+        emb = self.embodiment
+        names = []
+        for comp in emb.components:
+            if comp.name != emb.chassis:
+                names += [f"{comp.name}[{i}]" for i in range(comp.dim)]
+        backbone = None
+        if restore and config.vision_backbone is not None:
+            backbone = Dinov2Config(**config.vision_backbone)
+        self.model = DSPv2Model(config, len(emb.state_indices()), emb.dim, names, backbone)
+        config.vision_backbone = self.model.vision_encoder.backbone.config.to_dict()
+
+    @classmethod
+    def build_for_loading(cls, config: DSPv2Config, stats: NormalizationStats) -> DSPv2Policy:
+        return cls(config, stats, restore=True)
+
+    def validate_observation(self, batch: dict[str, Any]) -> None:
+        cfg = self.config
+        imgs = batch[OBS_IMAGES]
+        b = batch[OBS_STATE].shape[0]
+        want = (b, len(cfg.observation.views), 3, *cfg.observation.image_size)
+        if not isinstance(imgs, Tensor) or tuple(imgs.shape) != want:
+            got = tuple(imgs.shape) if hasattr(imgs, "shape") else type(imgs).__name__
+            raise ValueError(
+                f"dspv2: batch['{OBS_IMAGES}'] must be {want} (views {cfg.observation.views}), got {got}"
+            )
+        coords, feats = batch[OBS_VOXEL_COORDS], batch[OBS_VOXEL_FEATS]
+        if coords.ndim != 2 or coords.shape[1] != 4:
+            raise ValueError(
+                f"dspv2: batch['{OBS_VOXEL_COORDS}'] must be (M, 4) [batch, x, y, z], "
+                f"got {tuple(coords.shape)}"
+            )
+        if feats.ndim != 2 or feats.shape[0] != coords.shape[0] or feats.shape[1] != cfg.sparse.in_channels:
+            raise ValueError(
+                f"dspv2: batch['{OBS_VOXEL_FEATS}'] must be ({coords.shape[0]}, {cfg.sparse.in_channels}), "
+                f"got {tuple(feats.shape)}"
+            )
+        if coords.shape[0] and (int(coords[:, 0].min()) < 0 or int(coords[:, 0].max()) >= b):
+            raise ValueError(
+                f"dspv2: voxel batch indices must lie in [0, {b}), got {coords[:, 0].unique().tolist()}"
+            )
+        if not torch.isfinite(feats).all():
+            raise ValueError(f"dspv2: batch['{OBS_VOXEL_FEATS}'] contains NaN/inf")
+
+    def compute_loss(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
+        state = self.policy_state(batch[OBS_STATE])
+        loss, metrics = self.model.compute_loss(batch, state, batch[ACTION], batch.get(ACTION_IS_PAD))
+        return loss, {"loss": float(loss.detach()), **metrics}
+
+    def generate_actions(self, obs: dict[str, Any]) -> Tensor:
+        return self.model.generate(obs, self.policy_state(obs[OBS_STATE]))
