@@ -18,7 +18,7 @@ from __future__ import annotations
 import copy
 import xml.etree.ElementTree as ET
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import mujoco
 import numpy as np
@@ -61,17 +61,7 @@ class Lighting:
     ceiling_ambient: float = 0.05
 
     def scaled(self, factor: float) -> Lighting:
-        return Lighting(
-            *(
-                v * factor
-                for v in (
-                    self.headlight_ambient,
-                    self.headlight_diffuse,
-                    self.ceiling_diffuse,
-                    self.ceiling_ambient,
-                )
-            )
-        )
+        return Lighting(**{f.name: getattr(self, f.name) * factor for f in fields(self)})
 
 
 class SceneBuilder:

@@ -44,6 +44,8 @@ import math
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from dspv2.sim.mjcf import COLLIDE_ROBOT, VISUAL, SceneBuilder, sub
 
 ARMS = ("left", "right")
@@ -667,9 +669,8 @@ def build_ik_model(kin: S1Kinematics | None = None):
     return scene.compile()
 
 
-def torso_frame_pose(kin: S1Kinematics, j1: float, j2: float, j3: float, j4: float):
+def torso_frame_pose(kin: S1Kinematics, j1: float, j2: float, j3: float, j4: float) -> np.ndarray:
     """Closed-form FK of the torso frame in the base frame (4x4): the planar 3R chain + waist yaw."""
-    import numpy as np
 
     def ry(t: float) -> np.ndarray:
         c, s = math.cos(t), math.sin(t)
@@ -686,6 +687,6 @@ def torso_frame_pose(kin: S1Kinematics, j1: float, j2: float, j3: float, j4: flo
     return T
 
 
-def torso_pose_for(kin: S1Kinematics, crouch: float = 0.0, lean: float = 0.0, yaw: float = 0.0):
+def torso_pose_for(kin: S1Kinematics, crouch: float = 0.0, lean: float = 0.0, yaw: float = 0.0) -> np.ndarray:
     """Torso frame for a knee-fold ``crouch`` (j1 = a, j2 = -2a, j3 = a) plus a forward ``lean``."""
     return torso_frame_pose(kin, crouch, -2.0 * crouch, crouch + lean, yaw)

@@ -336,8 +336,11 @@ class PickAndPlaceExpert(Expert):
         self.lift = u(0.10, 0.14)
         self.backoff = u(0.65, 0.75)
         self.grasp_lean = u(0.15, 0.25)
-        self.place_crouch = u(0.95, 1.05)
-        self.place_lean = u(0.70, 0.80)
+        self.carry_reach = u(0.57, 0.60)  # basket centre ahead of the base while carrying / placing
+        # a shallow knee-fold keeps the knee (0.38 sin(crouch) ahead of the base) clear of the
+        # basket; the deep lean brings the hands to the floor (crouch + lean ~ 1.85 rad of j3)
+        self.place_crouch = u(0.50, 0.70)
+        self.place_lean = 1.85 - self.place_crouch + u(-0.03, 0.05)
         self.place_offset = np.asarray(place_offset, float)
         self.release_height = float(release_height)
 
@@ -388,9 +391,12 @@ class PickAndPlaceExpert(Expert):
         yield from self.move(1.2, left=grasp["left"], right=grasp["right"])
         yield from self.move(0.8, left_gripper=0.0, right_gripper=0.0)
         yield from self.wait(0.4)
-        # 3. lift
+        # 3. lift, then hold the basket a little further out (clear of the knee when crouching)
         lifted = {s: _raised(T, self.lift) for s, T in grasp.items()}
         yield from self.move(1.2, left=lifted["left"], right=lifted["right"], torso=self.torso_pose(lean=0.1))
+        forward = self.carry_reach - self._basket_base()[0, 3]
+        carried = {s: _shifted(T, forward) for s, T in lifted.items()}
+        yield from self.move(0.8, left=carried["left"], right=carried["right"])
         # 4. back away from the table, turn towards the mat, drive up to it
         self.look_at(None)
         here = self.sim.base_world()
@@ -412,7 +418,7 @@ class PickAndPlaceExpert(Expert):
         drop = (T_bb[2, 3] - floor_z) - self.release_height
         lowered = {s: _raised(self.cmd[f"{s}_arm"], -drop) for s in ("left", "right")}
         torso = self.torso_pose(crouch=self.place_crouch, lean=self.place_lean)
-        yield from self.move(3.0, left=lowered["left"], right=lowered["right"], torso=torso)
+        yield from self.move(3.5, left=lowered["left"], right=lowered["right"], torso=torso)
         yield from self.wait(0.4)
         # 6. release, withdraw along the approach, stand up
         yield from self.move(0.8, left_gripper=1.0, right_gripper=1.0)
@@ -436,6 +442,12 @@ def _planar(pose: np.ndarray, height: float, inverse: bool = False) -> np.ndarra
 
 def _compose(pose: np.ndarray, delta: tuple[float, float, float]) -> np.ndarray:
     return geometry.se2_compose(np.asarray(pose, float), np.asarray(delta, float))
+
+
+def _shifted(T: np.ndarray, dx: float) -> np.ndarray:
+    out = T.copy()
+    out[0, 3] += dx
+    return out
 
 
 def _raised(T: np.ndarray, dz: float) -> np.ndarray:
