@@ -17,3 +17,12 @@ def _seed():
     torch.manual_seed(0)
     np.random.seed(0)
     yield
+
+
+@pytest.fixture()
+def single_thread():
+    """Tiny models run much faster (and steadier on a loaded machine) with one intra-op thread."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)

@@ -1,0 +1,73 @@
+# DSPv2 as in the paper: DINOv2-base (LoRA) at 224 px, 4 views, width 512, 300 voxel tokens, T=16, 5 mm voxels.
+# Use as the policy of a training run: `dspv2 train --config <train.yaml>` with `policy:` set to this.
+type: dspv2
+embodiment: s1
+chunk_size: 16
+n_action_steps: 16
+n_obs_steps: 1
+normalization: min_max_01
+normalization_quantiles: [5.0, 95.0]
+observation:
+  views: [head, left_wrist, right_wrist, torso]
+  image_size: [224, 224]
+  pointcloud:
+    crop_low: [0.0, -0.8, -0.2]
+    crop_high: [2.0, 0.8, 1.5]
+    voxel_size: 0.005
+    max_depth: 3.0
+    depth_scale: 1000.0
+    pixel_stride: 1
+  depth_camera: head
+  voxel_colors: false
+  use_voxels: true
+  num_points: null
+  point_sampling: fps
+optimizer:
+  lr: 0.0003
+  betas: [0.95, 0.999]
+  weight_decay: 1.0e-06
+  warmup_steps: 2000
+  schedule: cosine
+  grad_clip_norm: null
+dim_model: 512
+vision:
+  pretrained: facebook/dinov2-base
+  finetune: lora
+  num_views: 4
+  image_size: [224, 224]
+  hidden_size: 768
+  num_layers: 12
+  num_heads: 12
+  mlp_ratio: 4
+  patch_size: 14
+  lora_r: 16
+  lora_alpha: 16.0
+  lora_dropout: 0.1
+  lora_use_rslora: true
+  lora_target_modules: null
+  pos_init_std: 1.0
+sparse:
+  in_channels: 3
+  stem_channels: 64
+  planes: [64, 128, 256, 512]
+  blocks: [1, 1, 1, 1]
+  stem_bn_momentum: 0.02
+  bn_momentum: 0.1
+  max_tokens: 300
+  voxel_size: 0.005
+  pos_temperature: 10000.0
+  pos_offset: 400
+  pos_max: 800
+  backend: spconv
+qformer: {num_layers: 2, num_heads: 8, dim_feedforward: null, dropout: 0.1, activation: gelu,
+  norm_first: false, layer_norm_eps: 1.0e-05, num_queries: 300, query_init_std: 1.0}
+readout: {num_layers: 4, num_heads: 8, dim_feedforward: null, dropout: 0.1, activation: relu,
+  norm_first: false, layer_norm_eps: 1.0e-05, mode: detr, num_decoder_layers: 1, num_readout_queries: 1,
+  all_tokens_add_pos: true}
+state_encoder:
+  mask_prob: 0.3
+  hidden_dims: []
+  activation: gelu
+head: {num_layers: 4, num_heads: 8, dim_feedforward: null, dropout: 0.1, activation: gelu,
+  norm_first: false, layer_norm_eps: 1.0e-05, start_token: zeros, level_embedding: false,
+  loss: final}
