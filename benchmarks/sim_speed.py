@@ -54,39 +54,38 @@ def physics_rate(env, seconds: float = 3.0) -> dict:
 
 
 def control_rate(env, steps: int) -> dict:
-    """Expert-driven env.step rate; render time measured separately from the whole step."""
+    """Expert-driven ``env.step`` rate (including the env's own rendering when it is on)."""
     obs, _ = env.reset(seed=1)
     expert = env.make_expert()
     expert.reset(obs)
     env.sim.controller.ik_time_ms.clear()
-    render_ms = []
-    done, n = 0, 0
+    episodes = 0
     t0 = time.perf_counter()
-    while n < steps:
-        action = expert.act(obs)
-        obs, _, terminated, truncated, _ = env.step(action)
-        n += 1
-        if env.config.render:
-            t = time.perf_counter()
-            env._get_renderer().render(env.sim.data)
-            render_ms.append((time.perf_counter() - t) * 1e3)
+    for _ in range(steps):
+        obs, _, terminated, truncated, _ = env.step(expert.act(obs))
         if terminated or truncated:
-            done += 1
-            obs, _ = env.reset(seed=1 + done)
+            episodes += 1
+            obs, _ = env.reset(seed=1 + episodes)
             expert = env.make_expert()
             expert.reset(obs)
-    elapsed = time.perf_counter() - t0 - sum(render_ms) / 1e3  # the extra timing renders excluded
+    elapsed = time.perf_counter() - t0
     ik = np.array(env.sim.controller.ik_time_ms)
     out = {
-        "control_steps_per_s": round(n / elapsed, 1),
-        "realtime_factor": round(n / env.config.control_hz / elapsed, 2),
+        "control_steps_per_s": round(steps / elapsed, 1),
+        "realtime_factor": round(steps / env.config.control_hz / elapsed, 2),
         "ik_ms_mean": round(float(ik.mean()), 3),
         "ik_ms_p95": round(float(np.percentile(ik, 95)), 3),
         "ik_iterations_per_step": env.config.controller.ik_iterations,
     }
-    if render_ms:
-        out["render_4_cameras_ms_mean"] = round(float(np.mean(render_ms)), 2)
-        out["render_4_cameras_ms_p95"] = round(float(np.percentile(render_ms, 95)), 2)
+    if env.config.render:  # the four cameras alone, RGB + head depth in one pass each
+        renderer = env._get_renderer()
+        times = []
+        for _ in range(30):
+            t = time.perf_counter()
+            renderer.render(env.sim.data)
+            times.append((time.perf_counter() - t) * 1e3)
+        out["render_4_cameras_ms_mean"] = round(float(np.mean(times)), 2)
+        out["render_4_cameras_ms_p95"] = round(float(np.percentile(times, 95)), 2)
     return out
 
 

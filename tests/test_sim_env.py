@@ -161,3 +161,11 @@ def test_objects_are_free_bodies_never_welded():
         assert m.joint(int(m.eq_obj2id[i])).name in robot_joints
     assert m.body("basket").mocapid[0] == -1
     e.close()
+
+
+def test_render_mode_rgb_array_tiles_the_cameras():
+    e = make_env("PickAndPlace", image_size=32, render=False, render_mode="rgb_array")
+    e.reset(seed=0)
+    frame = e.render()
+    assert frame.shape == (64, 64, 3) and frame.dtype == np.uint8 and frame.std() > 1.0
+    e.close()

@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import mink
@@ -166,7 +167,6 @@ class WholeBodyController:
 
         jid = lambda name: model.joint(name).id  # noqa: E731
         self.chassis_qadr = np.array([model.jnt_qposadr[jid(j)] for j in R.CHASSIS_JOINTS])
-        self.chassis_dadr = np.array([model.jnt_dofadr[jid(j)] for j in R.CHASSIS_JOINTS])
         self.chassis_act = np.array([model.actuator(f"act_{j}").id for j in R.CHASSIS_JOINTS])
         self.head_qadr = np.array([model.jnt_qposadr[jid(j)] for j in R.HEAD_JOINTS])
         self.head_act = np.array([model.actuator(f"act_{j}").id for j in R.HEAD_JOINTS])
@@ -189,7 +189,7 @@ class WholeBodyController:
         self.ik_joints = [self.ik_model.joint(j).name for j in range(self.ik_model.njnt)]
         self.ik_sim_qadr = np.array([model.jnt_qposadr[jid(j)] for j in self.ik_joints])
         self.ik_act = np.array([model.actuator(f"act_{j}").id for j in self.ik_joints])
-        self.config = mink.Configuration(self.ik_model)
+        self.ik_config = mink.Configuration(self.ik_model)
         cfg = self.cfg
         self.torso_task = mink.FrameTask(
             R.TORSO_SITE,
@@ -220,7 +220,7 @@ class WholeBodyController:
             mink.VelocityLimit(self.ik_model, {j: self.kin.limits[j].vmax for j in self.ik_joints}),
         ]
         self.ik_top_body = self.ik_model.body("torso_link4").id
-        self.ik_time_ms: list[float] = []  # last control steps' IK solve times (benchmarks)
+        self.ik_time_ms: deque[float] = deque(maxlen=5000)  # recent IK times per control step
         self.reset()
 
     # ------------------------------------------------------------------------------- state
@@ -260,7 +260,7 @@ class WholeBodyController:
         d = self.data
         q = np.zeros(self.ik_model.nq)
         q[self.ik_model.jnt_qposadr] = d.qpos[self.ik_sim_qadr]
-        self.config.update(q)
+        self.ik_config.update(q)
         self.q_prev = q[self.ik_model.jnt_qposadr].copy()
         self.q_goal = self.q_prev.copy()
         self.head_prev = d.qpos[self.head_qadr].copy()
@@ -269,6 +269,8 @@ class WholeBodyController:
         self._world_at_step_start = world
         self.chassis_start = world.copy()
         self.chassis_goal = world.copy()
+        self._chassis_diff = np.zeros(3)
+        self._chassis_ff = np.zeros(3)
         self.finger_ctrl = {s: float(d.qpos[self.finger_qadr[s]].mean()) for s in R.ARMS}
         self.finger_goal = dict(self.finger_ctrl)
         self._write_ctrl(0.0)
@@ -306,6 +308,9 @@ class WholeBodyController:
         delta = np.clip(a[s["chassis"]], -limit, limit)
         self.chassis_start = self.chassis_goal.copy()
         self.chassis_goal = geometry.se2_compose(self.chassis_start, delta)
+        self._chassis_diff = self.chassis_goal - self.chassis_start
+        self._chassis_diff[2] = geometry.wrap_angle(self._chassis_diff[2])
+        self._chassis_ff = self._chassis_diff / dt
 
         # torso + arms: whole-body differential IK on the fixed-base copy
         T_torso = project_torso_pose(geometry.pose_to_matrix(a[s["torso"]]))
@@ -319,18 +324,18 @@ class WholeBodyController:
         t0 = time.perf_counter()
         for _ in range(cfg.ik_iterations):
             try:
-                v = mink.solve_ik(self.config, self.tasks, sub_dt, "daqp", damping=1e-6, limits=self.limits)
+                v = mink.solve_ik(
+                    self.ik_config, self.tasks, sub_dt, "daqp", damping=1e-6, limits=self.limits
+                )
             except mink.NoSolutionFound:
                 break
-            self.config.integrate_inplace(v, sub_dt)
+            self.ik_config.integrate_inplace(v, sub_dt)
         self.ik_time_ms.append((time.perf_counter() - t0) * 1e3)
-        if len(self.ik_time_ms) > 10000:
-            del self.ik_time_ms[:5000]
-        self.q_goal = self.config.q[self.ik_model.jnt_qposadr].copy()
+        self.q_goal = self.ik_config.q[self.ik_model.jnt_qposadr].copy()
 
         # head: closed-form pan/tilt for the commanded pointing direction, given the solved torso
         self.head_prev = self.head_goal.copy()
-        R_top = self.config.data.xmat[self.ik_top_body].reshape(3, 3)
+        R_top = self.ik_config.data.xmat[self.ik_top_body].reshape(3, 3)
         angles = head_angles(R_top, geometry.quat_to_matrix(a[s["head"]][3:7]))
         if angles is not None:
             step = self.head_vmax * dt
@@ -342,21 +347,19 @@ class WholeBodyController:
             self.finger_goal[side] = opening * self.kin.finger_travel
 
     def apply_substep(self, frac: float, sub_dt: float) -> None:
-        """Actuator commands at fraction ``frac`` in (0, 1] of the control step."""
+        """Actuator commands at fraction ``frac`` in (0, 1] of the control step (hot path: scalar math)."""
         self._write_ctrl(frac)
+        ctrl = self.data.ctrl
+        step = self.cfg.finger_speed * sub_dt
         for side in R.ARMS:
-            step = self.cfg.finger_speed * sub_dt
             cur = self.finger_ctrl[side]
-            self.finger_ctrl[side] = cur + float(np.clip(self.finger_goal[side] - cur, -step, step))
-            self.data.ctrl[self.gripper_act[side]] = self.finger_ctrl[side]
+            cur += min(max(self.finger_goal[side] - cur, -step), step)
+            self.finger_ctrl[side] = cur
+            ctrl[self.gripper_act[side]] = cur
         # chassis: feed-forward planned velocity + feedback on the planned pose (world axes)
-        start, goal = self.chassis_start, self.chassis_goal
-        diff = goal - start
-        diff[2] = geometry.wrap_angle(diff[2])
-        planned = start + frac * diff
-        err = planned - self.data.qpos[self.chassis_qadr]
-        err[2] = geometry.wrap_angle(err[2])
-        self.data.ctrl[self.chassis_act] = diff / self.control_dt + self.cfg.chassis_feedback * err
+        err = self.chassis_start + frac * self._chassis_diff - self.data.qpos[self.chassis_qadr]
+        err[2] = (err[2] + math.pi) % (2 * math.pi) - math.pi
+        ctrl[self.chassis_act] = self._chassis_ff + self.cfg.chassis_feedback * err
 
     def _write_ctrl(self, frac: float) -> None:
         d = self.data

@@ -33,7 +33,6 @@ done or an unrecoverable failure (``info["failure"]`` says which); ``truncated``
 from __future__ import annotations
 
 import dataclasses
-import os
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -266,7 +265,6 @@ class SimEnv(gym.Env):
 
     def _get_renderer(self) -> C.CameraRenderer:
         if self._renderer is None:
-            os.environ.setdefault("MUJOCO_GL", "egl")
             n = self.config.image_size
             self._renderer = C.CameraRenderer(
                 self.sim.model, self.cameras, n, n, self.depth_cameras, depth_max=self.config.depth_max
