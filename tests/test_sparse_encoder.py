@@ -329,6 +329,8 @@ def test_all_empty_batch(train):
     assert out.padding_mask[:, 0].tolist() == [False, False] and out.padding_mask[:, 1:].all()
     out.tokens.sum().backward()
     assert torch.isfinite(enc.empty_token.grad).all()
+    # every parameter is in the graph (zero gradient), so DDP without find_unused_parameters works
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in enc.parameters())
 
 
 def test_single_voxel_batch_trains_without_batchnorm_errors():

@@ -40,6 +40,7 @@ stays aligned.
 
 from __future__ import annotations
 
+import numbers
 import warnings
 from dataclasses import dataclass
 
@@ -214,7 +215,7 @@ class SparseEncoder(nn.Module):
             raise ValueError(
                 f"voxel_coords ({coords.device}) and voxel_feats ({feats.device}) differ in device"
             )
-        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        if isinstance(batch_size, bool) or not isinstance(batch_size, numbers.Integral) or batch_size < 1:
             raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
         if coords.shape[0]:
             b = coords[:, 0]
@@ -269,11 +270,14 @@ class SparseEncoder(nn.Module):
         """voxel_coords (M, 4) int [b, x, y, z], voxel_feats (M, C) -> :class:`VoxelTokens` (B, T, D)."""
         self._check_inputs(voxel_coords, voxel_feats, batch_size)
         feats = voxel_feats.to(self.proj.weight.dtype)
+        batch_size = int(batch_size)
         stride = self.cfg.total_stride
         if voxel_coords.shape[0] == 0:
             batch = voxel_coords.new_zeros((0,), dtype=torch.long)
             cells = voxel_coords.new_zeros((0, 3), dtype=torch.long)
             out = feats.new_zeros((0, self.dim_model))
+            if torch.is_grad_enabled():  # keep every parameter in the graph (zero grads) for DDP
+                out = out + 0.0 * sum(p.sum() for p in self.parameters() if p is not self.empty_token)
         else:
             x, shift = self._sparse_input(voxel_coords, feats, batch_size)
             x = x.replace_feature(F.relu(self.stem_bn(self.stem_conv(x).features)))

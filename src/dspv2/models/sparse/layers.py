@@ -24,7 +24,11 @@ from dspv2.models.sparse.torch_sparse import SparseTensor, down_conv3d, subm_con
 Backend = Literal["spconv", "torch"]
 BACKENDS: tuple[str, ...] = ("spconv", "torch")
 
-SPCONV_AVAILABLE = spconv_compat.apply()
+try:
+    SPCONV_AVAILABLE = spconv_compat.apply()
+    _SPCONV_PROBLEM = "" if SPCONV_AVAILABLE else "spconv is not installed"
+except Exception as err:  # a broken or incompatible spconv must not take the torch backend down with it
+    SPCONV_AVAILABLE, _SPCONV_PROBLEM = False, f"spconv failed to load ({type(err).__name__}: {err})"
 
 if SPCONV_AVAILABLE:
     import spconv.pytorch as spconv
@@ -55,8 +59,8 @@ def require_backend(backend: str) -> None:
         raise ValueError(f"backend must be one of {list(BACKENDS)}, got {backend!r}")
     if backend == "spconv" and not SPCONV_AVAILABLE:
         raise ImportError(
-            "backend 'spconv' needs spconv (pip install 'dspv2[sparse]', or spconv-cu12x on CUDA); "
-            "or use backend 'torch' (pure PyTorch, slower, same weights)"
+            f"backend 'spconv' is unavailable: {_SPCONV_PROBLEM}. Install it (pip install 'dspv2[sparse]', "
+            "or spconv-cu12x on CUDA) or use backend 'torch' (pure PyTorch, slower, same weights)"
         )
 
 
