@@ -111,6 +111,7 @@ def main(argv: list[str] | None = None) -> int:
             "mujoco": mujoco.__version__,
             "gl": os.environ.get("MUJOCO_GL"),
             "note": "shared 2-core development machine; other jobs may load the cores",
+            "load_average_1min_at_start": round(os.getloadavg()[0], 2),
         },
         "task": args.task,
         "physics_dt": EnvConfig().physics_dt,
@@ -124,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         env = make_env(args.task, render=True, image_size=size)
         report[f"control_render_{size}px"] = control_rate(env, max(60, args.steps // 3))
         env.close()
+    report["machine"]["load_average_1min_at_end"] = round(os.getloadavg()[0], 2)
     text = json.dumps(report, indent=2)
     print(text)
     if args.out is not None:
