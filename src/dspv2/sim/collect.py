@@ -89,6 +89,105 @@ def record_episode(env: Any, seed: int, expert_kwargs: dict[str, Any] | None = N
     )
 
 
+def _collect_worker(job: dict[str, Any]) -> dict[str, Any]:
+    """Run a slice of seeds in one process with its own environment; returns per-seed outcomes."""
+    import dspv2.sim  # noqa: F401  (registers tasks, selects EGL)
+    from dspv2.sim.env import make_env
+
+    out = Path(job["out"])
+    env = make_env(job["task"], job["variant"], image_size=job["image_size"], render=True)
+    results = []
+    try:
+        for seed in job["seeds"]:
+            path = out / episode_filename(seed)
+            if path.exists() and not job["overwrite"]:
+                results.append({"seed": seed, "status": "skipped"})
+                continue
+            episode = record_episode(env, seed, job["expert_kwargs"])
+            if not episode.success and not job["keep_failures"]:
+                results.append({"seed": seed, "status": "unsuccessful"})
+                continue
+            write_episode(path, episode, overwrite=job["overwrite"])
+            results.append({"seed": seed, "status": "written" if episode.success else "written_unsuccessful"})
+            if job.get("queue") is not None:
+                job["queue"].put(1)
+    finally:
+        env.close()
+    return {"results": results}
+
+
+def collect(
+    task: str,
+    episodes: int,
+    out: str | Path,
+    variant: str | None = None,
+    seed_start: int = 0,
+    image_size: int = 96,
+    noise: float | None = None,
+    keep_failures: bool = False,
+    overwrite: bool = False,
+    workers: int = 1,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Record ``episodes`` seeds (``seed_start + i``) of ``task``'s expert into ``out``.
+
+    Existing files are skipped (resumable) unless ``overwrite``; unsuccessful demonstrations are
+    dropped unless ``keep_failures``. ``workers`` processes each run their own environment on an
+    interleaved share of the seeds, so the set of files does not depend on the worker count.
+    """
+    from dspv2.sim.tasks import get_task
+
+    task_cls = get_task(task)
+    if variant is not None and variant not in task_cls.variants:
+        raise ValueError(f"task {task!r} has no variant {variant!r}; variants: {list(task_cls.variants)}")
+    if episodes < 1 or workers < 1:
+        raise ValueError("episodes and workers must be >= 1")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = [seed_start + i for i in range(episodes)]
+    base = {
+        "task": task,
+        "variant": variant,
+        "out": str(out),
+        "image_size": image_size,
+        "expert_kwargs": {} if noise is None else {"noise": noise},
+        "keep_failures": keep_failures,
+        "overwrite": overwrite,
+    }
+    workers = min(workers, episodes)
+    outcomes: list[dict[str, Any]] = []
+    if workers == 1:
+        bar = tqdm(seeds, desc=f"collect {task}", disable=not progress)
+        for seed in bar:
+            outcomes += _collect_worker({**base, "seeds": [seed]})["results"]
+    else:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        with ctx.Manager() as manager, ctx.Pool(workers) as pool:
+            queue = manager.Queue()
+            jobs = [{**base, "seeds": seeds[w::workers], "queue": queue} for w in range(workers)]
+            pending = pool.map_async(_collect_worker, jobs)
+            bar = tqdm(total=episodes, desc=f"collect {task} ({workers} workers)", disable=not progress)
+            done_before = sum((out / episode_filename(s)).exists() for s in seeds) if not overwrite else 0
+            bar.update(done_before)
+            while not pending.ready():
+                pending.wait(0.5)
+                while not queue.empty():
+                    queue.get()
+                    bar.update(1)
+            for res in pending.get():
+                outcomes += res["results"]
+            bar.n = episodes
+            bar.refresh()
+            bar.close()
+    counts = {
+        k: sum(o["status"] == k for o in outcomes)
+        for k in ("written", "written_unsuccessful", "skipped", "unsuccessful")
+    }
+    return {"task": task, "variant": variant, "out": str(out), **counts}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="dspv2 collect", description=__doc__.split("\n\n")[0])
     parser.add_argument("--task", required=True, help="task name, e.g. PickAndPlace")
@@ -102,51 +201,24 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--keep-failures", action="store_true", help="also write unsuccessful episodes")
     parser.add_argument("--overwrite", action="store_true", help="replace existing episode files")
+    parser.add_argument("--workers", type=int, default=1, help="parallel processes (one environment each)")
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error("--episodes must be >= 1")
-
-    import dspv2.sim  # noqa: F401  (registers tasks, selects EGL)
-    from dspv2.sim.env import make_env
-    from dspv2.sim.tasks import get_task
-
     try:
-        task_cls = get_task(args.task)
-        if args.variant is not None and args.variant not in task_cls.variants:
-            raise ValueError(
-                f"task {args.task!r} has no variant {args.variant!r}; variants: {list(task_cls.variants)}"
-            )
+        summary = collect(
+            args.task,
+            args.episodes,
+            args.out,
+            variant=args.variant,
+            seed_start=args.seed_start,
+            image_size=args.image_size,
+            noise=args.noise,
+            keep_failures=args.keep_failures,
+            overwrite=args.overwrite,
+            workers=args.workers,
+        )
     except ValueError as err:
         parser.error(str(err))
-    env = make_env(args.task, args.variant, image_size=args.image_size, render=True)
-    expert_kwargs = {} if args.noise is None else {"noise": args.noise}
-    written = skipped = failed = 0
-    try:
-        for i in tqdm(range(args.episodes), desc=f"collect {args.task}"):
-            seed = args.seed_start + i
-            path = args.out / episode_filename(seed)
-            if path.exists() and not args.overwrite:
-                skipped += 1
-                continue
-            episode = record_episode(env, seed, expert_kwargs)
-            if not episode.success:
-                failed += 1
-                if not args.keep_failures:
-                    continue
-            write_episode(path, episode, overwrite=args.overwrite)
-            written += 1
-    finally:
-        env.close()
-    print(
-        json.dumps(
-            {
-                "task": args.task,
-                "variant": args.variant,
-                "written": written,
-                "skipped_existing": skipped,
-                "unsuccessful": failed,
-                "out": str(args.out),
-            }
-        )
-    )
+    print(json.dumps(summary))
     return 0
