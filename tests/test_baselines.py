@@ -37,12 +37,7 @@ UNET = UNetConfig(down_dims=(16, 32), diffusion_step_embed_dim=16)
 PC = PointCloudConfig()
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("single_thread")  # tiny ops: far faster on 1 thread
 
 
 def tiny_config(method: str, **kw) -> PolicyConfig:

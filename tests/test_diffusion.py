@@ -18,13 +18,7 @@ from dspv2.models.diffusion import (
 TINY = UNetConfig(down_dims=(16, 32), diffusion_step_embed_dim=16)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny ops run far faster single-threaded on a shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("single_thread")  # tiny ops: far faster on 1 thread
 
 
 def n_params(m: nn.Module) -> int:

@@ -4,6 +4,7 @@ from dspv2.policies.base import OptimizerPreset, Policy, PolicyConfig, get_polic
 from dspv2.policies.dp import DPConfig, DPPolicy
 from dspv2.policies.dp3 import DP3Config, DP3Policy
 from dspv2.policies.dspv2 import DSPv2Config, DSPv2Policy
+from dspv2.policies.dspv2_diffusion import DSPv2DiffusionConfig, DSPv2DiffusionPolicy
 from dspv2.policies.wbvima import WBVIMAConfig, WBVIMAPolicy
 
 __all__ = [
@@ -12,6 +13,8 @@ __all__ = [
     "DPConfig",
     "DPPolicy",
     "DSPv2Config",
+    "DSPv2DiffusionConfig",
+    "DSPv2DiffusionPolicy",
     "DSPv2Policy",
     "OptimizerPreset",
     "Policy",
