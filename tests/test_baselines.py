@@ -34,7 +34,7 @@ D = 33  # the s1 layout
 METHODS = ["dp", "dp3", "wbvima"]
 K = 4  # inference steps in the tiny configs
 UNET = UNetConfig(down_dims=(16, 32), diffusion_step_embed_dim=16)
-PC = PointCloudConfig()
+PC = PointCloudConfig(voxel_size=0.02)
 
 
 pytestmark = pytest.mark.usefixtures("single_thread")  # tiny ops: far faster on 1 thread
@@ -527,3 +527,65 @@ def test_small_configs_build():
         assert isinstance(policy, Policy) and policy.name == method
     assert isinstance(make_policy(tiny_config("dp"), stats()), DPPolicy)
     assert isinstance(make_policy(tiny_config("wbvima"), stats()), WBVIMAPolicy)
+
+
+# ------------------------------------------------------------------------ cache -> trainer -> checkpoint
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    from dspv2.data.episode import write_episode
+    from dspv2.data.preprocess import PreprocessConfig, preprocess
+    from dspv2.data.synthetic import make_synthetic_episode
+
+    root = tmp_path_factory.mktemp("baselines")
+    for i in range(3):
+        write_episode(
+            root / "episodes" / f"episode_{i:06d}.hdf5", make_synthetic_episode(10, (40, 44), seed=i)
+        )
+    cfg = PreprocessConfig(
+        episodes=str(root / "episodes"),
+        out=str(root / "cache"),
+        image_size=(40, 44),
+        pointcloud=PC,
+        voxel_colors=True,
+        workers=1,
+        progress=False,
+    )
+    assert not preprocess(cfg)["errors"]
+    return root
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_trains_from_a_cache_and_restores(method, cache, tmp_path):
+    """The trainer, the dataset windows (WB-VIMA's per-step chunks) and from_pretrained fit together."""
+    from dspv2.data.dataset import DatasetConfig, build_datasets, collate_samples
+    from dspv2.training.checkpoint import last_checkpoint
+    from dspv2.training.config import TrainConfig
+    from dspv2.training.trainer import train
+
+    policy_cfg = tiny_config(method)
+    data = DatasetConfig(cache_dir=str(cache / "cache"), val_fraction=0.34)
+    data.image_augmentation.enabled = False  # DP's only augmentation is its own random crop
+    cfg = TrainConfig(
+        policy=policy_cfg,
+        dataset=data,
+        output_dir=str(tmp_path),
+        run_name=method,
+        steps=2,
+        batch_size=4,
+        num_workers=0,
+        save_freq=2,
+        val_freq=2,
+        val_batches=1,
+        progress=False,
+    )
+    ckpt = last_checkpoint(train(cfg))
+    policy = Policy.from_pretrained(ckpt / "pretrained")
+    assert policy.name == method
+    train_ds, _, _ = build_datasets(data, policy.config, seed=0)
+    batch = collate_samples([train_ds[i] for i in (0, 9)])  # first and last frame of an episode
+    assert batch[ACTION].shape == (2, policy.config.action_window[1], D)
+    assert (
+        batch[ACTION_IS_PAD][1].sum() == policy.config.action_window[1] - 1 + policy.config.action_window[0]
+    )
+    obs = {k: batch[k] for k in policy.config.input_keys}
+    assert policy.predict_action_chunk(obs).shape == (2, policy.config.chunk_size, D)
