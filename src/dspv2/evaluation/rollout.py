@@ -181,7 +181,10 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     name = cfg.task + (f"-{cfg.variant}" if cfg.variant else "")
     out = Path(cfg.out) if cfg.out else default_output_dir(ckpt) / name
     out.mkdir(parents=True, exist_ok=True)
-    env_kwargs = {"image_size": tuple(spec.image_size), **cfg.env_kwargs}
+    h, w = spec.image_size
+    if h != w:
+        raise ValueError(f"the simulator renders square images; policy image_size is {spec.image_size}")
+    env_kwargs = {"image_size": int(h), **cfg.env_kwargs}  # render at the policy's size: no resize
     if cfg.variant:
         env_kwargs["variant"] = cfg.variant
     env = gym.make(f"dspv2/{cfg.task}-v0", **env_kwargs)
