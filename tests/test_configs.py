@@ -110,3 +110,26 @@ def test_bad_file_errors(tmp_path):
     (tmp_path / "list.yaml").write_text("- 1\n- 2\n")
     with pytest.raises(ConfigError, match="top level must be a mapping"):
         load_config(Run, tmp_path / "list.yaml")
+
+
+@dataclass
+class Method(ChoiceRegistry):
+    optim: Optim = field(default_factory=Optim)
+
+
+@Method.register("tuned")
+@dataclass
+class TunedMethod(Method):
+    optim: Optim = field(default_factory=lambda: Optim(lr=0.3, betas=(0.5, 0.6)))
+
+
+@dataclass
+class Experiment:
+    method: Method = field(default_factory=TunedMethod)
+
+
+def test_partial_nested_mapping_refines_the_field_default():
+    cfg = load_config(Experiment, None, ["method.optim.lr=0.01"])
+    assert cfg.method.optim.lr == 0.01 and cfg.method.optim.betas == (0.5, 0.6), "kept the method's betas"
+    cfg = from_dict(Experiment, {"method": {"type": "tuned", "optim": {"betas": [0.1, 0.2]}}})
+    assert cfg.method.optim.lr == 0.3

@@ -184,13 +184,37 @@ def from_dict(cls: type[T], data: Mapping[str, Any] | None, where: str | None = 
     unknown = sorted(set(data) - set(fields))
     if unknown:
         raise ConfigError(f"{where}: unknown config field(s) {unknown}; known fields: {sorted(fields)}")
-    kwargs = {name: _convert(value, hints[name], f"{where}.{name}") for name, value in data.items()}
+    kwargs = {}
+    for name, value in data.items():
+        if isinstance(value, Mapping):
+            value = _over_default(fields[name], value)
+        kwargs[name] = _convert(value, hints[name], f"{where}.{name}")
     try:
         return cls(**kwargs)
     except ConfigError:
         raise
     except (ValueError, TypeError) as err:
         raise ConfigError(f"{where}: {err}") from err
+
+
+def _over_default(f: dataclasses.Field, value: Mapping[str, Any]) -> Mapping[str, Any]:
+    """A partial mapping for a field whose default is a dataclass refines that default.
+
+    So ``optimizer: {lr: 1e-3}`` keeps the method's other optimizer defaults instead of falling back
+    to the optimizer class's generic ones. A registry field given another ``type`` starts afresh.
+    """
+    if f.default_factory is not dataclasses.MISSING:
+        default = f.default_factory()
+    elif f.default is not dataclasses.MISSING:
+        default = f.default
+    else:
+        return value
+    if not (dataclasses.is_dataclass(default) and not isinstance(default, type)):
+        return value
+    base = to_dict(default)
+    if "type" in value and base.get("type") != value["type"]:
+        return value
+    return merge(base, value)
 
 
 def to_dict(obj: Any) -> Any:
