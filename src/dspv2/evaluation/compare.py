@@ -1,0 +1,257 @@
+"""``dspv2 compare``: the paper's comparison on your tasks — several methods, each task, original and
+generalization settings, one table.
+
+For every task: collect expert demonstrations once (or reuse them), build one training cache per
+distinct observation setting the methods need (shared between methods that need the same), train
+each method (or reuse a finished run, resume an unfinished one), evaluate it on the original
+setting and on the task's generalization variant(s), and write ``comparison.md`` (the paper's
+format: ``original → generalized`` per sub-stage) and ``comparison.json`` with the run folders the
+numbers came from.
+
+    dspv2 compare --tasks PickAndPlace Sort --policies dspv2 dp dp3 --size small
+    dspv2 compare --tasks CartPushing --policies dspv2 wbvima --size paper steps=20000 eval_episodes=20
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import importlib
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from dspv2.configs import ConfigError, load_config, to_dict
+from dspv2.evaluation.report import write_json
+
+# the paper's generalization test of each task (Table "Generalization Tests")
+PAPER_VARIANTS: dict[str, list[str]] = {
+    "PickAndPlace": ["spatial", "light"],
+    "Deliver": ["color"],
+    "Sort": ["shape"],
+    "CartPushing": ["scene"],
+    "Bowling": [],
+}
+
+
+@dataclass
+class CompareConfig:
+    """A comparison campaign.
+
+    Args:
+        tasks / policies: what to compare (policy names as in ``--policy``).
+        size: ``small`` (CPU presets) or ``paper`` (each method's paper-size preset).
+        variants: task -> generalization variants to evaluate (default: the paper's).
+        policy_overrides: method -> dotted overrides of its preset, e.g. {"dp": ["n_action_steps=4"]}.
+        demos / steps / batch_size / eval_episodes: campaign sizes (the paper: 100 demos, 20 trials).
+    """
+
+    tasks: list[str] = field(default_factory=lambda: ["PickAndPlace"])
+    policies: list[str] = field(default_factory=lambda: ["dspv2", "dspv2_diffusion", "dp", "dp3", "wbvima"])
+    size: Literal["small", "paper"] = "small"
+    variants: dict[str, list[str]] | None = None
+    policy_overrides: dict[str, list[str]] = field(default_factory=dict)
+    out: str = "runs/compare"
+    demos: int = 50
+    image_size: int | None = None
+    workers: int = 2
+    steps: int = 2000
+    batch_size: int = 16
+    num_workers: int = 1
+    eval_episodes: int = 20
+    videos: int = 1
+    seed: int = 233
+
+    def __post_init__(self) -> None:
+        if not self.tasks or not self.policies:
+            raise ValueError("compare needs at least one task and one policy")
+        unknown = sorted(set(self.policy_overrides) - set(self.policies))
+        if unknown:
+            raise ValueError(f"policy_overrides for policies not compared: {unknown}")
+        if self.demos < 2 or self.eval_episodes < 1 or self.steps < 1:
+            raise ValueError("demos must be >= 2, eval_episodes and steps >= 1")
+
+    def variants_of(self, task: str) -> list[str]:
+        return (self.variants or PAPER_VARIANTS).get(task, [])
+
+
+def policy_preset(name: str, size: str, overrides: list[str]):
+    """A method's ``paper_config()`` / ``small_config()`` with dotted overrides applied."""
+    from dspv2.policies.base import PolicyConfig, get_policy_class
+
+    get_policy_class(name)  # clear error for unknown methods
+    module = importlib.import_module(f"dspv2.policies.{name}.configuration_{name}")
+    base = getattr(module, f"{size}_config")()
+    if not overrides:
+        return base
+    return load_config(PolicyConfig, None, overrides, base=base)
+
+
+def cache_settings(policy_cfg: Any) -> dict[str, Any]:
+    """The preprocessing a method needs (methods with equal settings share one cache)."""
+    obs = policy_cfg.observation
+    return {
+        "views": list(obs.views),
+        "image_size": list(obs.image_size),
+        "pointcloud": to_dict(obs.pointcloud) if obs.pointcloud is not None else None,
+        "voxel_colors": bool(obs.voxel_colors),
+    }
+
+
+def _key(settings: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:10]
+
+
+def run_compare(cfg: CompareConfig) -> dict[str, Any]:
+    from dspv2.data.dataset import DatasetConfig
+    from dspv2.data.preprocess import PreprocessConfig, preprocess
+    from dspv2.evaluation.rollout import EvalConfig, evaluate
+    from dspv2.pointcloud import PointCloudConfig
+    from dspv2.sim.collect import collect
+    from dspv2.training.checkpoint import last_checkpoint
+    from dspv2.training.config import TrainConfig
+    from dspv2.training.trainer import train
+
+    out = Path(cfg.out)
+    presets = {p: policy_preset(p, cfg.size, cfg.policy_overrides.get(p, [])) for p in cfg.policies}
+    sizes = {tuple(c.observation.image_size) for c in presets.values() if c.observation.views}
+    image_size = cfg.image_size or (max(s[0] for s in sizes) if sizes else 96)
+    results: dict[str, Any] = {"config": to_dict(cfg), "tasks": {}}
+    for task in cfg.tasks:
+        episodes = out / task / "episodes"
+        print(f"== {task}: {cfg.demos} demonstrations -> {episodes}")
+        collect(task, cfg.demos, episodes, image_size=image_size, workers=cfg.workers)
+        task_result: dict[str, Any] = {}
+        for name, pcfg in presets.items():
+            settings = cache_settings(pcfg)
+            cache = out / task / f"cache-{_key(settings)}"
+            pc = settings["pointcloud"]
+            preprocess(
+                PreprocessConfig(
+                    episodes=str(episodes),
+                    out=str(cache),
+                    views=settings["views"] or None,
+                    image_size=tuple(settings["image_size"]),
+                    pointcloud=PointCloudConfig(**pc) if pc is not None else None,
+                    voxel_colors=settings["voxel_colors"],
+                    workers=cfg.workers,
+                )
+            )
+            run_name = f"{name}-{cfg.size}"
+            run_dir = out / task / run_name
+            tcfg = TrainConfig(
+                policy=pcfg,
+                dataset=DatasetConfig(cache_dir=str(cache), val_fraction=0.1),
+                output_dir=str(out / task),
+                run_name=run_name,
+                seed=cfg.seed,
+                steps=cfg.steps,
+                batch_size=cfg.batch_size,
+                num_workers=cfg.num_workers,
+                save_freq=max(100, cfg.steps // 5),
+                val_freq=max(100, cfg.steps // 5),
+                val_batches=5,
+            )
+            ckpt = last_checkpoint(run_dir)
+            finished = (
+                ckpt is not None
+                and json.loads((ckpt / "training_state" / "state.json").read_text())["step"] >= cfg.steps
+            )
+            if not finished:
+                print(f"== {task}: training {name} ({cfg.size}) for {cfg.steps} steps -> {run_dir}")
+                train(tcfg, resume=ckpt is not None)
+            evals = {}
+            for variant in [None, *cfg.variants_of(task)]:
+                label = variant or "original"
+                summary = evaluate(
+                    EvalConfig(
+                        checkpoint=str(run_dir),
+                        task=task,
+                        variant=variant,
+                        episodes=cfg.eval_episodes,
+                        videos=cfg.videos,
+                        out=str(run_dir / "eval" / label),
+                    )
+                )
+                evals[label] = {"stages": summary["stages"], "out": summary["out"]}
+            task_result[name] = {"run": str(run_dir), "cache": str(cache), "evals": evals}
+        results["tasks"][task] = task_result
+    write_json(results, out / "comparison.json")
+    (out / "comparison.md").write_text(comparison_markdown(results))
+    return results
+
+
+def _pct(stage: dict[str, Any]) -> str:
+    return f"{100 * stage['rate']:.0f}"
+
+
+def comparison_markdown(results: dict[str, Any]) -> str:
+    """Two tables in the paper's format: original setting, and original → generalized."""
+    tasks = results["tasks"]
+    lines = ["# Comparison", "", "## Original setting", ""]
+    cols = [(t, s) for t, r in tasks.items() for s in next(iter(r.values()))["evals"]["original"]["stages"]]
+    lines.append("| method | " + " | ".join(f"{t} {s} (%)" for t, s in cols) + " |")
+    lines.append("|---|" + "---|" * len(cols))
+    methods = list(next(iter(tasks.values())))
+    for m in methods:
+        cells = [_pct(tasks[t][m]["evals"]["original"]["stages"][s]) for t, s in cols]
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    gen_cols = [
+        (t, v, s)
+        for t, r in tasks.items()
+        for v in next(iter(r.values()))["evals"]
+        if v != "original"
+        for s in next(iter(r.values()))["evals"][v]["stages"]
+    ]
+    if gen_cols:
+        lines += ["", "## Generalization (original → generalized)", ""]
+        lines.append("| method | " + " | ".join(f"{t} {v} {s} (%)" for t, v, s in gen_cols) + " |")
+        lines.append("|---|" + "---|" * len(gen_cols))
+        for m in methods:
+            cells = []
+            for t, v, s in gen_cols:
+                ev = tasks[t][m]["evals"]
+                cells.append(f"{_pct(ev['original']['stages'][s])} → {_pct(ev[v]['stages'][s])}")
+            lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    n = {
+        r["stages"][s]["trials"]
+        for t in tasks.values()
+        for m in t.values()
+        for r in m["evals"].values()
+        for s in r["stages"]
+    }
+    lines += [
+        "",
+        f"Success rates in %, {', '.join(map(str, sorted(n)))} episodes per cell; per-cell 95 % Wilson "
+        "intervals and the run folders are in comparison.json.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(
+        prog="dspv2 compare", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--tasks", nargs="+")
+    p.add_argument("--policies", nargs="+")
+    p.add_argument("--size", choices=["small", "paper"])
+    p.add_argument("--out")
+    p.add_argument("--config", help="YAML with CompareConfig fields")
+    p.add_argument("overrides", nargs="*", help="dotted overrides, e.g. steps=500 eval_episodes=10")
+    args = p.parse_args(argv)
+    data: dict[str, Any] = {
+        k: getattr(args, k) for k in ("tasks", "policies", "size", "out") if getattr(args, k)
+    }
+    try:
+        cfg = load_config(
+            CompareConfig, args.config, [f"{k}={json.dumps(v)}" for k, v in data.items()] + args.overrides
+        )
+        results = run_compare(cfg)
+    except (ConfigError, FileNotFoundError, ValueError, KeyError) as err:
+        print(f"dspv2 compare: {err}", file=sys.stderr)
+        return 2
+    print(comparison_markdown(results))
+    print(f"results: {Path(cfg.out) / 'comparison.json'}")
+    return 0
