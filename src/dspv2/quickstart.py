@@ -43,6 +43,7 @@ class QuickstartConfig:
         policy: the DSPv2 configuration to train (default: ``small_config()``).
         steps / batch_size: training length.
         eval_episodes: evaluation rollouts (seeds 100000+, disjoint from the demonstrations).
+        eval_max_steps: cut evaluation episodes short (default: the task's time limit).
         torch_threads: intra-op threads for training and evaluation (None = torch's default).
     """
 
@@ -55,6 +56,7 @@ class QuickstartConfig:
     batch_size: int = 16
     num_workers: int = 1
     eval_episodes: int = 10
+    eval_max_steps: int | None = None
     videos: int = 2
     # one intra-op thread + one loader worker keeps both cores busy without oversubscription
     # (small models run several times slower when threads contend for cores)
@@ -135,6 +137,7 @@ def run(cfg: QuickstartConfig) -> dict:
             checkpoint=str(run_dir),
             task=cfg.task,
             episodes=cfg.eval_episodes,
+            max_steps=cfg.eval_max_steps,
             videos=cfg.videos,
             out=str(out / "eval"),
         )

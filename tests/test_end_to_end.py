@@ -1,0 +1,44 @@
+"""The README's main job in miniature: simulator demos -> cache -> training -> checkpoint -> evaluation."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from dspv2.policies import Policy
+from dspv2.quickstart import QuickstartConfig, run
+
+pytestmark = pytest.mark.usefixtures("single_thread")
+
+
+def test_quickstart_two_episodes_few_steps(tmp_path):
+    from tests_helpers import tiny_dspv2_config
+
+    cfg = QuickstartConfig(
+        out=str(tmp_path / "qs"),
+        episodes=2,
+        workers=1,
+        policy=tiny_dspv2_config(image=28),
+        steps=3,
+        batch_size=4,
+        num_workers=0,
+        eval_episodes=1,
+        eval_max_steps=10,
+        videos=0,
+    )
+    report = run(cfg)
+    qs = tmp_path / "qs"
+    assert len(list((qs / "episodes").glob("episode_*.hdf5"))) == 2
+    ckpt = qs / "run" / "checkpoints" / "last" / "pretrained"
+    policy = Policy.from_pretrained(ckpt)
+    assert policy.name == "dspv2" and report["frames"] > 100
+    assert set(report["eval"]["stages"]) == {"pick", "place"}
+    saved = json.loads((qs / "quickstart.json").read_text())
+    assert saved["config"]["steps"] == 3
+    # running it again finds every stage done: nothing is collected, rebuilt or retrained
+    mtimes = {p: p.stat().st_mtime_ns for p in qs.rglob("*.hdf5")} | {
+        p: p.stat().st_mtime_ns for p in qs.rglob("*.h5")
+    }
+    run(cfg)
+    assert {p: p.stat().st_mtime_ns for p in mtimes} == mtimes

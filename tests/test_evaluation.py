@@ -1,0 +1,88 @@
+"""Success statistics, reports, temporal ensembling, and a real rollout campaign in the simulator."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from dspv2.evaluation.compare import comparison_markdown
+from dspv2.evaluation.metrics import success_rate, wilson_interval
+from dspv2.evaluation.report import markdown_table, stage_rates
+from dspv2.evaluation.rollout import EvalConfig, TemporalEnsembler, evaluate
+
+pytestmark = pytest.mark.usefixtures("single_thread")
+
+
+@pytest.mark.parametrize(
+    "k, n, lo, hi",
+    [(0, 10, 0.0, 0.2775), (10, 10, 0.7225, 1.0), (5, 10, 0.2366, 0.7634), (18, 20, 0.6990, 0.9721)],
+)
+def test_wilson_interval_known_values(k, n, lo, hi):
+    low, high = wilson_interval(k, n)
+    assert low == pytest.approx(lo, abs=1e-4) and high == pytest.approx(hi, abs=1e-4)
+    with pytest.raises(ValueError):
+        wilson_interval(3, 2)
+
+
+def test_stage_rates_and_tables():
+    rates = stage_rates(
+        [{"pick": True, "place": False}, {"pick": True, "place": True}, {"pick": False, "place": False}]
+    )
+    assert (rates["pick"].successes, rates["place"].successes, rates["pick"].trials) == (2, 1, 3)
+    md = markdown_table({"dspv2": rates})
+    assert "| dspv2 | 67 [21-94] | 33 [6-79] |" in md
+    assert success_rate([]).percent() == "n/a"
+    stage = {"rate": 0.5, "trials": 4}
+    results = {
+        "tasks": {
+            "PickAndPlace": {
+                "dspv2": {
+                    "evals": {
+                        "original": {"stages": {"pick": {**stage, "rate": 0.75}}},
+                        "light": {"stages": {"pick": stage}},
+                    }
+                }
+            }
+        }
+    }
+    md = comparison_markdown(results)
+    assert "| dspv2 | 75 |" in md and "| dspv2 | 75 → 50 |" in md
+
+
+def test_temporal_ensembler_weights_older_predictions_more():
+    ens = TemporalEnsembler(decay=0.5, horizon=4)
+    a0 = ens.step(0, torch.tensor([[0.0], [1.0], [2.0], [3.0]]))
+    assert a0.item() == 0.0
+    a1 = ens.step(1, torch.tensor([[10.0], [11.0], [12.0], [13.0]]))
+    w = np.exp(-0.5 * np.arange(2))
+    assert a1.item() == pytest.approx((w[0] * 1.0 + w[1] * 10.0) / w.sum())
+
+
+def test_evaluate_one_episode_writes_reports_and_resumes(tmp_path):
+    from tests_helpers import tiny_dspv2_policy
+
+    policy = tiny_dspv2_policy(image=28)
+    policy.save_pretrained(tmp_path / "ckpt")
+    cfg = EvalConfig(
+        checkpoint=str(tmp_path / "ckpt"),
+        episodes=1,
+        max_steps=12,
+        videos=1,
+        out=str(tmp_path / "eval"),
+        progress=False,
+    )
+    summary = evaluate(cfg)
+    ep = summary["episodes"][0]
+    assert ep["steps"] == 12 and set(ep["stages"]) == {"pick", "place"} and ep["inference_ms_mean"] > 0
+    for name in ("eval.json", "eval.md", "success.png", "videos/episode_100000.mp4"):
+        assert (tmp_path / "eval" / name).is_file(), name
+    again = evaluate(cfg)  # resumes: the finished episode is not re-run
+    assert again["episodes"][0]["wall_s"] == ep["wall_s"]
+    ensemble = evaluate(
+        EvalConfig(**{**cfg.__dict__, "execution": "ensemble", "videos": 0, "out": str(tmp_path / "ens")})
+    )
+    assert ensemble["episodes"][0]["steps"] == 12
+    assert json.loads((tmp_path / "eval" / "eval.json").read_text())["checkpoint"].endswith("ckpt")

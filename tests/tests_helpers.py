@@ -1,0 +1,37 @@
+"""Small builders shared by several test files."""
+
+from __future__ import annotations
+
+from dspv2.models.dense_head import DenseHeadConfig
+from dspv2.models.qformer import QFormerConfig
+from dspv2.models.readout import ReadoutConfig
+from dspv2.models.sparse_encoder import SparseEncoderConfig
+from dspv2.models.vision import VisionEncoderConfig
+from dspv2.observation import ObservationSpec
+from dspv2.pointcloud import PointCloudConfig
+from dspv2.policies.dspv2 import DSPv2Config, DSPv2Policy
+
+
+def tiny_dspv2_config(image: int = 28, views: tuple[str, ...] = ("head", "left_wrist"), **kw) -> DSPv2Config:
+    """A DSPv2 of a few hundred thousand parameters: same code paths, milliseconds per step."""
+    base = dict(
+        dim_model=32,
+        chunk_size=8,
+        n_action_steps=8,
+        observation=ObservationSpec(
+            views=list(views), image_size=(image, image), pointcloud=PointCloudConfig(voxel_size=0.02)
+        ),
+        vision=VisionEncoderConfig(
+            pretrained=None, finetune="full", hidden_size=32, num_layers=1, num_heads=2
+        ),
+        sparse=SparseEncoderConfig(stem_channels=8, planes=(8, 16, 16, 32), max_tokens=24),
+        qformer=QFormerConfig(num_layers=1, num_heads=4),
+        readout=ReadoutConfig(num_layers=1, num_heads=4),
+        head=DenseHeadConfig(num_layers=1, num_heads=4),
+    )
+    base.update(kw)
+    return DSPv2Config(**base)
+
+
+def tiny_dspv2_policy(image: int = 28, **kw) -> DSPv2Policy:
+    return DSPv2Policy(tiny_dspv2_config(image, **kw))
