@@ -52,3 +52,18 @@ def test_collect_cli_rejects_unknown_task_and_variant(tmp_path, capsys):
     with pytest.raises(SystemExit):
         collect.main(["--task", "PickAndPlace", "--variant", "scene", "--out", str(tmp_path)])
     assert "no variant" in capsys.readouterr().err
+
+
+def test_parallel_collection_is_reproducible_and_never_overwrites(tmp_path):
+    """Two workers produce the same files as one; a second run skips them; nothing is replaced."""
+    serial = collect.collect("PickAndPlace", 2, tmp_path / "a", image_size=24, workers=1, progress=False)
+    parallel = collect.collect("PickAndPlace", 2, tmp_path / "b", image_size=24, workers=2, progress=False)
+    assert serial["written"] == parallel["written"] == 2
+    for name in ("episode_000000.hdf5", "episode_000001.hdf5"):
+        a, b = read_episode(tmp_path / "a" / name), read_episode(tmp_path / "b" / name)
+        np.testing.assert_array_equal(a.state, b.state)
+        np.testing.assert_array_equal(a.cameras["head"].rgb, b.cameras["head"].rgb)
+    before = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "a").iterdir()}
+    again = collect.collect("PickAndPlace", 3, tmp_path / "a", image_size=24, workers=1, progress=False)
+    assert again["skipped"] == 2 and again["written"] == 1
+    assert all((tmp_path / "a" / n).stat().st_mtime_ns == t for n, t in before.items())
