@@ -45,7 +45,7 @@ class DPConfig(PolicyConfig):
         pooling: ``spatial_softmax`` (DP paper / robomimic, 64-d per view) or ``avg`` (DP's
             "image" variant: global average pooling, 512-d per view).
         num_keypoints: spatial-softmax keypoints (32 -> 64 numbers).
-        image_feature_dim: per-view feature after the spatial softmax (64).
+        image_feature_dim: per-view feature after the spatial softmax (64; ``avg`` keeps all 512).
         share_image_encoder: one ResNet for all views (False: one per camera, as DP).
         unet: the denoiser (DP real-robot hybrid: 256, 512, 1024, k 5, 8 groups, dsed 128).
         diffusion: 100 DDPM training steps, cosine schedule, epsilon target, DDIM sampling with
