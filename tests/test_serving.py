@@ -1,0 +1,86 @@
+"""Policy server + robot client over a real websocket on localhost."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import subprocess
+import sys
+import threading
+import urllib.request
+
+import numpy as np
+import pytest
+
+from dspv2.serving.client import ChunkExecutor, PolicyClient
+from dspv2.serving.protocol import pack, unpack
+
+pytestmark = pytest.mark.usefixtures("single_thread")
+
+
+def test_protocol_roundtrip_and_refuses_objects():
+    msg = {"rgb": {"head": np.arange(12, dtype=np.uint8).reshape(2, 2, 3)}, "state": np.ones(33), "n": 3}
+    back = unpack(pack(msg))
+    assert back["n"] == 3 and back["rgb"]["head"].dtype == np.uint8
+    np.testing.assert_array_equal(back["rgb"]["head"], msg["rgb"]["head"])
+    with pytest.raises(TypeError):
+        pack({"x": np.array([object()])})
+
+
+def test_client_imports_without_torch():
+    code = "import sys, dspv2.serving.client; assert 'torch' not in sys.modules, 'client pulled in torch'"
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+@pytest.fixture()
+def server(tmp_path):
+    from dspv2.serving.server import PolicyRuntime, serve
+    from tests_helpers import tiny_dspv2_policy
+
+    tiny_dspv2_policy(image=28).save_pretrained(tmp_path / "ckpt")
+    runtime = PolicyRuntime(tmp_path / "ckpt")
+    ready = threading.Event()
+    loop = asyncio.new_event_loop()
+
+    async def run():
+        with contextlib.suppress(asyncio.CancelledError):
+            await serve(runtime, "127.0.0.1", 0, ready)
+
+    task = loop.create_task(run())
+    thread = threading.Thread(target=loop.run_until_complete, args=(task,), daemon=True)
+    thread.start()
+    assert ready.wait(30)
+    yield f"127.0.0.1:{ready.port}"
+    loop.call_soon_threadsafe(task.cancel)
+    thread.join(10)
+
+
+def observation(rng):
+    from dspv2.sim.env import make_env
+
+    env = make_env("PickAndPlace", image_size=28)
+    obs, _ = env.reset(seed=3)
+    env.close()
+    return obs
+
+
+def test_serve_metadata_inference_errors_and_health(server):
+    obs = observation(np.random.default_rng(0))
+    with PolicyClient(f"ws://{server}") as client:
+        meta = client.metadata
+        assert (
+            meta["policy"] == "dspv2" and meta["chunk_size"] == 8 and meta["views"] == ["head", "left_wrist"]
+        )
+        chunk = client.infer(obs)
+        assert chunk.shape == (8, 33) and np.isfinite(chunk).all()
+        assert np.allclose(np.linalg.norm(chunk[:, 6:10], axis=1), 1, atol=1e-5)
+        with pytest.raises(RuntimeError, match="lacks rgb for views"):
+            client.infer({"state": obs["state"]})
+        assert client.infer(obs).shape == (8, 33), "a bad request must not break the connection"
+        ex = ChunkExecutor(client, mode="ensemble")
+        assert ex.act(obs).shape == (33,) and ex.act(obs).shape == (33,)
+        ol = ChunkExecutor(client, mode="open_loop")
+        first = [ol.act(obs) for _ in range(8)]
+        np.testing.assert_allclose(np.stack(first), client.infer(obs), atol=1e-5)
+    with urllib.request.urlopen(f"http://{server}/healthz", timeout=10) as r:
+        assert r.status == 200
