@@ -109,6 +109,7 @@ class TubSpec:
             bottom_radius=self.bottom_radius * factor,
             height=self.height * factor,
             sides=sides,
+            mass=self.mass * factor**2,  # same material: the area scales with the square
         )
 
 
@@ -127,7 +128,7 @@ BUCKET_2 = TubSpec("bucket_2", 0.0675, 0.050, 0.14, 16, 0.035)
 # Object Shape variant: hexagonal, ~20 % smaller (bucket_2 a little more, so the hexagons nest at
 # any relative yaw: its corner radius stays below bucket_1's inscribed radius)
 SHAPE_BUCKET_1 = BUCKET_1.scaled("bucket_1", 0.8, 6)
-SHAPE_BUCKET_2 = replace(BUCKET_2, top_radius=0.050, bottom_radius=0.036, height=0.112, sides=6, mass=0.03)
+SHAPE_BUCKET_2 = replace(BUCKET_2, top_radius=0.050, bottom_radius=0.036, height=0.112, sides=6, mass=0.020)
 
 UPRIGHT_INSIDE_DEG = 30.0
 # contacts of the thin tub parts: stiffer than MuJoCo's default (0.02 s), so a bucket dropped into
