@@ -7,9 +7,9 @@ Scene (randomized per episode; toy-set sizes from ``reference/robots_reference.m
 - a 0.6 x 0.8 m side table (top 0.74 m) 1.2-1.6 m ahead (±0.3 m lateral, yaw ±0.3 rad) with a
   small ring stand holding the ball (Ø 8 cm, 0.3 kg) 13-17 cm behind the near edge;
 - a lane (0.7 m wide, visual) to one side: foul line 1.4-1.8 m to the left or right, lane heading
-  within -0.1..+0.3 rad of the robot's (angled away from the table), ten pins (22 cm tall,
-  belly Ø 7 cm, 0.1 kg, weighted foot: centre of mass 6 cm up) in a 1-2-3-4 triangle (13 cm
-  spacing) whose head pin stands 1.6-2.2 m past the line.
+  within -0.1..+0.3 rad of the robot's (angled away from the table), ten free-standing pins
+  (22 cm tall, belly Ø 7 cm, 0.1 kg, weighted foot: centre of mass 5.7 cm up) in a 1-2-3-4
+  triangle (13 cm spacing) whose head pin stands 1.6-2.2 m past the line.
 
 Stages (physics only):
 
@@ -51,18 +51,20 @@ from dspv2.sim.tasks.base import Task, TaskStatus
 class BallSpec:
     radius: float = 0.04
     mass: float = 0.30
-    solref: tuple[float, float] = (0.02, 1.0)
 
 
 @dataclass(frozen=True)
 class PinSpec:
-    """Toy pin from primitives: weighted cylindrical foot, spherical belly, capsule neck, head."""
+    """Toy pin from primitives: weighted cylindrical foot, spherical belly, capsule neck, head.
+
+    Centre of mass 5.7 cm above the floor over a Ø 4.8 cm foot: it stands (tips past ~23 deg) and
+    falls when the ball hits it at ~0.5 m/s or faster.
+    """
 
     height: float = 0.22
     foot_radius: float = 0.024
     foot_height: float = 0.03
     belly_radius: float = 0.035
-    belly_z: tuple[float, float] = (0.0, 0.0)  # capsule belly segment (0, 0 = sphere belly)
     neck_radius: float = 0.014
     head_radius: float = 0.022
     foot_mass: float = 0.05
@@ -201,6 +203,8 @@ class Bowling(Task):
         for i in range(p.count):
             body = sub(scene.worldbody, "body", name=f"pin{i}", pos=(0, 0, 0))
             sub(body, "freejoint", name=f"pin{i}")
+            # plastic on plastic: a rolling ball's top-spin must not wedge the pin into the floor
+            # (the floor's friction 1.0 wins against the pins' and the ball's 0.3: max rule)
             friction = (0.3, 0.005, 0.0001)
             sub(
                 body,
@@ -214,20 +218,16 @@ class Bowling(Task):
                 friction=friction,
                 **COLLIDE_WORLD,
             )
-            belly = (
-                {"type": "sphere", "pos": (0, 0, belly_z)}
-                if p.belly_z == (0.0, 0.0)
-                else {"type": "capsule", "fromto": (0, 0, p.belly_z[0], 0, 0, p.belly_z[1])}
-            )
             sub(
                 body,
                 "geom",
                 name=f"pin{i}_belly",
+                type="sphere",
                 size=(p.belly_radius,),
+                pos=(0, 0, belly_z),
                 mass=p.belly_mass,
                 material=pin_white,
                 friction=friction,
-                **belly,
                 **COLLIDE_WORLD,
             )
             sub(
@@ -254,7 +254,7 @@ class Bowling(Task):
                 friction=friction,
                 **COLLIDE_WORLD,
             )
-        # the ball: a free sphere with a little rolling friction (condim 6)
+        # the ball: a free sphere with a little rolling friction (condim 6; it stops after ~15 m)
         body = sub(scene.worldbody, "body", name="ball", pos=(0, 0, 0))
         sub(body, "freejoint", name="ball")
         sub(
@@ -267,7 +267,6 @@ class Bowling(Task):
             material=ball_mat,
             friction=(0.3, 0.005, 0.0002),
             condim="6",
-            solref=b.solref,
             **COLLIDE_WORLD,
         )
         # a visual band so the ball's spin is visible on camera

@@ -375,13 +375,20 @@ class CartPushing(Task):
         self._collision: str | None = None
 
     # ---- layout
-    def nominal_path(self, goal_local: np.ndarray, n: int = 60) -> np.ndarray:
-        """(n, 3) cart poses (course frame) along the expert's nominal route: a cubic Hermite curve of
-        the rear-axle centre from the start to the goal pose (the cart's heading = its tangent)."""
+    def nominal_path(self, goal_local: np.ndarray, n: int = 60, k: float = 1.0) -> np.ndarray:
+        """(n, 3) cart poses (course frame) along the expert's route: a cubic Hermite curve of the
+        rear-axle centre from the start to the goal pose (the cart's heading = its tangent, so the
+        fixed rear wheels roll without side slip); ``k`` scales the end tangents (1 = nominal)."""
         ax = self.cart.rear_axle_x
         p0 = np.array([ax, 0.0])
         p1 = geometry.se2_compose(goal_local, np.array([ax, 0.0, 0.0]))[:2]
-        return hermite_poses(p0, 0.0, p1, float(goal_local[2]), n, offset=-ax)
+        return hermite_poses(p0, 0.0, p1, float(goal_local[2]), n, offset=-ax, k=k)
+
+    def route_clearance(self, route: np.ndarray) -> float:
+        """Smallest distance (m) between the obstacles and the cart + chassis footprints along a
+        route of cart poses in the course frame (negative: they overlap)."""
+        pts = np.concatenate([self.footprint_points(p) for p in route])
+        return min(self._obstacle_distance(n, p, pts) for n, p in self.obstacles_local.items())
 
     def footprint_points(self, cart_pose: np.ndarray) -> np.ndarray:
         """Boundary points (course frame) of the cart and the robot (chassis disc) at a cart pose."""
@@ -417,39 +424,40 @@ class CartPushing(Task):
     def _place_obstacles(
         self, rng: np.random.Generator, goal_local: np.ndarray, side: float
     ) -> dict[str, np.ndarray]:
-        """Rejection sampling (deterministic per rng): clear of the nominal route, in the way of a straight push."""
+        """Rejection sampling per obstacle (deterministic per rng): each keeps ``CLEARANCE`` from the
+        nominal route's footprints; the blocker also overlaps the footprints of a straight push."""
         route = np.concatenate([self.footprint_points(p) for p in self.nominal_path(goal_local)])
         straight = np.concatenate(
             [self.footprint_points(np.array([x, 0.0, 0.0])) for x in np.linspace(0.0, self.goal.distance, 30)]
         )
-        for _ in range(500):
-            if self.variant == "scene":
-                poses = {
-                    # wall along the outside of the turn, bin in the straight-ahead path, cabinet inside
-                    "corridor_wall": np.array(
-                        [rng.uniform(0.9, 1.3), side * rng.uniform(1.25, 1.45), side * rng.uniform(0.2, 0.4)]
-                    ),
-                    "bin": np.array([rng.uniform(1.1, 1.6), -side * rng.uniform(0.05, 0.3), 0.0]),
-                    "cabinet": np.array(
-                        [rng.uniform(-0.3, 0.4), -side * rng.uniform(0.75, 0.95), rng.uniform(-0.3, 0.3)]
-                    ),
-                }
-                blocker = "bin"
+        u = rng.uniform
+        if self.variant == "scene":
+            samplers = {
+                # wall along the outside of the turn, bin in the straight-ahead path, cabinet inside
+                "corridor_wall": lambda: (u(0.9, 1.3), side * u(1.25, 1.45), side * u(0.2, 0.4)),
+                "bin": lambda: (u(1.3, 2.0), -side * u(0.0, 0.4), 0.0),
+                "cabinet": lambda: (u(-0.3, 0.4), -side * u(0.75, 0.95), u(-0.3, 0.3)),
+            }
+            blocker = "bin"
+        else:
+            samplers = {
+                "box_a": lambda: (u(1.0, 1.8), -side * u(0.0, 0.4), u(-0.4, 0.4)),  # straight ahead
+                "box_b": lambda: (u(0.2, 1.2), side * u(0.75, 1.15), u(-0.4, 0.4)),  # outside the curve
+            }
+            blocker = "box_a"
+        poses = {}
+        for name, sample in samplers.items():
+            for _ in range(1000):
+                pose = np.array(sample(), dtype=float)
+                if self._obstacle_distance(name, pose, route) <= CLEARANCE:
+                    continue
+                if name == blocker and self._obstacle_distance(name, pose, straight) > -0.05:
+                    continue
+                poses[name] = pose
+                break
             else:
-                poses = {
-                    "box_a": np.array(
-                        [rng.uniform(1.0, 1.7), -side * rng.uniform(0.0, 0.3), rng.uniform(-0.4, 0.4)]
-                    ),
-                    "box_b": np.array(
-                        [rng.uniform(0.3, 1.1), side * rng.uniform(0.75, 1.05), rng.uniform(-0.4, 0.4)]
-                    ),
-                }
-                blocker = "box_a"
-            clear = all(self._obstacle_distance(n, p, route) > CLEARANCE for n, p in poses.items())
-            blocks = self._obstacle_distance(blocker, poses[blocker], straight) < -0.05
-            if clear and blocks:
-                return poses
-        raise RuntimeError("could not place the obstacles (layout parameters inconsistent)")
+                raise RuntimeError(f"could not place obstacle {name!r} for goal {goal_local}")
+        return poses
 
     def privileged(self, sim: Simulation) -> dict[str, Any]:
         return {
@@ -489,7 +497,10 @@ class CartPushing(Task):
                     self._collided = True
                     mover = b if a in self.obstacle_geoms else a
                     who = "cart" if mover in self.cart_geoms else "robot"
-                    self._collision = f"{who} geom {sim.model.geom(mover).name!r} hit obstacle {sim.model.geom(a if mover == b else b).name!r}"
+                    other = a if mover == b else b
+                    self._collision = (
+                        f"{who} geom {sim.model.geom(mover).name!r} hit {sim.model.geom(other).name!r}"
+                    )
                     break
         T = sim.body_pose("cart")
         upright = T[2, 2]
@@ -539,11 +550,15 @@ def hermite_poses(
 
 
 class CartPushingExpert(Expert):
-    """Two-handed handle grasp, then steering along the rear-axle path; see the module docstring.
+    """Two-handed handle grasp, then steering along the rear-axle route; see the module docstring.
+
+    Steering is shared: the chassis turns (and side-steps) by ``1 - arm_share`` of the cart's
+    heading change and the arms twist the handle about its centre by the rest, so the cart's yaw
+    relative to the chassis changes along the route (the arms really steer, by up to ~9 deg).
 
     Args:
         noise: smooth action-noise scale (see :class:`~dspv2.sim.expert.Expert`).
-        jitter: randomize the plan (approach, grasp spacing, speeds, timing).
+        jitter: randomize the plan (grasp spacing, speeds, route shape, arms' share, timing).
         stop_short: metres of the route left undriven (tests: the cart stops short of the goal).
         straight: push straight ahead instead of following the route (tests: hits an obstacle).
     """
@@ -564,35 +579,94 @@ class CartPushingExpert(Expert):
         self.push_speed = u(0.28, 0.36)
         self.depth = u(-0.005, 0.005)  # bar centre relative to the pads' centre along the approach
         self.grip = u(0.15, 0.25)
+        self.bend = u(0.85, 1.15)  # tangent scale of the route (shape diversity)
+        self.arm_share = u(0.0, 0.35)
         self.stop_short = float(stop_short)
         self.straight = bool(straight)
+        self._holding = False
+        self._phi_now = 0.0  # the held cart's yaw relative to the chassis (the arms' part of the turn)
 
-    def _handle_poses(self, back: float = 0.0) -> dict[str, np.ndarray]:
-        """Tool poses in the base frame for the base at its grasp spot (bar ``reach`` ahead)."""
+    def _action(self) -> np.ndarray:
+        """The base class's action, with its smooth noise made consistent with the held cart.
+
+        While both hands hold the handle, robot and cart move as one body whose fixed rear wheels
+        cannot slide sideways: independent per-hand noise would twist the cart, and sideways chassis
+        noise would push the rear axle sideways (the stiff arms then tip the cart onto one side's
+        wheels). So the hands share one perturbation along the cart's heading, and the chassis'
+        sideways noise is replaced by the one that keeps the rear axle rolling straight.
+        """
+        a = super()._action()
+        if not self._holding:
+            return a
+        T_bc = geometry.se2_compose(
+            np.array([self.task.grasp_reach, 0.0, self._phi_now]),
+            np.array([-self.task.cart.handle_x, 0.0, 0.0]),
+        )
+        axle = geometry.se2_compose(T_bc, np.array([self.task.cart.rear_axle_x, 0.0, 0.0]))[:2]
+        heading = np.array([math.cos(self._phi_now), math.sin(self._phi_now)])
+        common = self._noise_arms["left_arm"][:2] @ heading * heading
+        for arm in ("left_arm", "right_arm"):
+            start = self.slices[arm].start
+            a[start : start + 2] = self.cmd[arm][:2, 3] + common
+            a[start + 2] = self.cmd[arm][2, 3]
+        if np.any(self.chassis_cmd != 0):
+            nx, _, nw = self._noise_chassis
+            # rear-axle velocity (nx - nw * y, ny + nw * x) must stay along the cart's heading
+            ny = (nx - nw * axle[1]) * heading[1] / heading[0] - nw * axle[0]
+            a[self.slices["chassis"]] = self.chassis_cmd + np.array([nx, ny, nw])
+        return a
+
+    # ------------------------------------------------------------------------------- geometry
+    def _handle_poses(self, back: float = 0.0, phi: float = 0.0) -> dict[str, np.ndarray]:
+        """Tool poses (base frame) on the bar, its centre ``grasp_reach`` ahead of the base, the bar
+        turned by ``phi`` about the vertical through its centre (the cart's yaw relative to the base)."""
         c: CartSpec = self.task.cart
-        out = {}
         z = c.handle_height - self.kin.base_height
-        x_bar = self.task.grasp_reach
+        centre = np.array([self.task.grasp_reach, 0.0, z])
+        cp, sp = math.cos(phi), math.sin(phi)
+        Rz = np.array([[cp, -sp, 0.0], [sp, cp, 0.0], [0.0, 0.0, 1.0]])
+        out = {}
         for side, sy in (("left", 1.0), ("right", -1.0)):
+            # approach = the cart's forward, finger axis = up (left) / down (right, the mirror)
+            x_axis = Rz[:, 0]
+            y_axis = np.array([0.0, 0.0, sy])
             T = np.eye(4)
-            # approach = forward, finger axis = up (left) / down (right, the mirror), z = x × y
-            y_axis = np.array([0.0, 0.0, 1.0 if side == "left" else -1.0])
-            x_axis = np.array([1.0, 0.0, 0.0])
             T[:3, :3] = np.stack([x_axis, y_axis, np.cross(x_axis, y_axis)], 1)
-            pad = np.array([x_bar + self.depth, sy * self.hand_y, z])
-            T[:3, 3] = pad - (self.kin.pad_centre - self.kin.tool_offset) * x_axis - back * x_axis
+            pad = centre + Rz @ np.array([self.depth, sy * self.hand_y, 0.0])
+            T[:3, 3] = pad - (self.kin.pad_centre - self.kin.tool_offset + back) * x_axis
             out[side] = T
         return out
 
+    def _cart_to_base(self, phi: float) -> np.ndarray:
+        """Planar pose of the base in the cart frame when the held cart is turned by ``phi``."""
+        c: CartSpec = self.task.cart
+        # cart origin in the base frame: bar centre, then back along the turned cart axis
+        T_bc = geometry.se2_compose(
+            np.array([self.task.grasp_reach, 0.0, phi]), np.array([-c.handle_x, 0.0, 0.0])
+        )
+        return geometry.se2_inverse(T_bc)
+
+    def _phi(self, route: np.ndarray) -> np.ndarray:
+        return self.arm_share * (route[:, 2] - route[0, 2])
+
+    def _chassis_clearance(self, route: np.ndarray, phi: np.ndarray) -> float:
+        """Smallest distance from the obstacles to the chassis disc along the route (course frame)."""
+        a = np.linspace(0, 2 * math.pi, 16, endpoint=False)
+        ring = ROBOT_RADIUS * np.stack([np.cos(a), np.sin(a)], 1)
+        pts = np.concatenate(
+            [geometry.se2_compose(p, self._cart_to_base(f))[:2] + ring for p, f in zip(route, phi)]
+        )
+        return min(self.task._obstacle_distance(n, p, pts) for n, p in self.task.obstacles_local.items())
+
+    # ------------------------------------------------------------------------------- script
     def script(self) -> Iterator[None]:
         info = self.task.privileged(self.sim)
         cart0 = info["cart_start"]
         c: CartSpec = self.task.cart
-        base_x = c.handle_x - self.task.grasp_reach
-        grasp_spot = geometry.se2_compose(cart0, np.array([base_x, 0.0, 0.0]))
-        self.look_at(
-            np.array([*geometry.se2_compose(cart0, np.array([c.handle_x, 0.0, 0.0]))[:2], c.handle_height])
-        )
+        grasp_spot = geometry.se2_compose(cart0, self._cart_to_base(0.0))
+        bar = geometry.se2_compose(cart0, np.array([c.handle_x, 0.0, 0.0]))
+        self.look_at(np.array([bar[0], bar[1], c.handle_height]))
+        # 1. drive up behind the handle with the hands 10 cm short of the bar, reach in, close
         pre = self._handle_poses(back=0.10)
         self.plan(2.0, left=pre["left"], right=pre["right"])
         yield from self.wait(0.3)
@@ -600,33 +674,64 @@ class CartPushingExpert(Expert):
         yield from self.wait_motions()
         grasp = self._handle_poses()
         yield from self.move(1.0, left=grasp["left"], right=grasp["right"])
+        self._holding = True
         yield from self.move(0.8, left_gripper=self.grip, right_gripper=self.grip)
         yield from self.wait(0.3)
-        # push: the base follows the route rigidly attached to the cart (cart pose -> base pose)
+        # 2. push along the route: per step the cart pose on the route gives the base pose (through
+        #    the arms' share of the turn) and the hand poses that hold the turned handle
         goal = info["goal_local"]
         if self.straight:
             route = np.array([[x, 0.0, 0.0] for x in np.linspace(0.0, goal[0], 60)])
         else:
-            route = self.task.nominal_path(goal, n=200)
-        seg = np.linalg.norm(np.diff(route[:, :2], axis=0), axis=1)
+            route = self.task.nominal_path(goal, n=200, k=self.bend)
+            if self.task.route_clearance(route[::4]) < 0.04:  # the jittered shape comes too close
+                route = self.task.nominal_path(goal, n=200)
+        phi = self._phi(route)
+        if self.arm_share > 0 and self._chassis_clearance(route[::4], phi[::4]) < 0.04:
+            self.arm_share = 0.0  # the turned chassis would pass too close: steer with it alone
+            phi = self._phi(route)
+        # 3. track the route closed-loop on the *cart's* measured pose, as a unicycle at the rear
+        #    axle (the only motions its fixed wheels allow): steer towards the reference by curvature,
+        #    catch up along it by speed; the next cart pose then gives the chassis target through the
+        #    grasp (arms' share of the turn) and the hands' poses
+        ax = self.task.cart.rear_axle_x
+        axle_route = np.array([geometry.se2_compose(p, np.array([ax, 0.0, 0.0])) for p in route])
+        seg = np.maximum(np.linalg.norm(np.diff(axle_route[:, :2], axis=0), axis=1), 1e-6)
         arc = np.concatenate([[0.0], np.cumsum(seg)])
+        kappa = np.gradient(np.unwrap(axle_route[:, 2]), arc)
         length = max(arc[-1] - self.stop_short, 0.0)
         self.look_at(np.array([*info["goal_pose"][:2], 0.3]))
-        base_offset = np.array([base_x, 0.0, 0.0])
         accel, v, s = 0.4, 0.0, 0.0
-        while s < length - 1e-4:
-            remaining = length - s
-            v = min(self.push_speed, v + accel * self.dt, math.sqrt(2 * accel * remaining) + 0.02)
+        for _ in range(round(30.0 / self.dt)):
+            axle = geometry.se2_delta(
+                cart0, geometry.se2_compose(self.task.cart_planar(self.sim), [ax, 0.0, 0.0])
+            )
+            if s >= length and geometry.se2_delta(_interp(axle_route, arc, s), axle)[0] > -0.005:
+                break  # the end of the route, the cart no longer lagging behind it
+            v = max(
+                0.0,
+                min(self.push_speed, v + accel * self.dt, math.sqrt(2 * accel * max(length - s, 0.0)) + 0.02),
+            )
             s = min(s + v * self.dt, length)
-            cart_pose = _interp_pose(route, arc, s)
-            target = geometry.se2_compose(geometry.se2_compose(cart0, cart_pose), base_offset)
+            e = geometry.se2_delta(_interp(axle_route, arc, s), axle)  # actual axle w.r.t. the reference
+            step = float(np.clip(v * self.dt - 0.5 * e[0], 0.0, 1.5 * self.push_speed * self.dt))
+            turn = step * (float(np.interp(s, arc, kappa)) - 4.0 * e[1] - 2.5 * math.sin(e[2]))
+            new_axle = geometry.se2_compose(
+                axle, np.array([step * math.cos(turn / 2), step * math.sin(turn / 2), turn])
+            )
+            new_cart = geometry.se2_compose(cart0, geometry.se2_compose(new_axle, np.array([-ax, 0.0, 0.0])))
+            f = self._phi_now = float(np.interp(s, arc, phi))
+            target = geometry.se2_compose(new_cart, self._cart_to_base(f))
             self.chassis_cmd = geometry.se2_delta(self.sim.base_world(), target)
+            hands = self._handle_poses(phi=f)
+            self.cmd["left_arm"], self.cmd["right_arm"] = hands["left"], hands["right"]
             yield
         self.chassis_cmd = np.zeros(3)
         yield from self.wait(1.5)
 
 
-def _interp_pose(route: np.ndarray, arc: np.ndarray, s: float) -> np.ndarray:
+def _interp(route: np.ndarray, arc: np.ndarray, s: float) -> np.ndarray:
+    """Pose at arc length ``s`` along a route of poses (linear position, shortest-way yaw)."""
     i = int(np.clip(np.searchsorted(arc, s) - 1, 0, len(arc) - 2))
     f = (s - arc[i]) / max(arc[i + 1] - arc[i], 1e-9)
     a, b = route[i], route[i + 1]
