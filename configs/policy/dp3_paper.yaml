@@ -7,6 +7,7 @@ n_action_steps: 8
 n_obs_steps: 2
 normalization: min_max_11
 normalization_quantiles: [0.0, 100.0]
+image_augmentation: true
 observation:
   views: []
   image_size: [224, 224]
@@ -29,6 +30,7 @@ optimizer:
   warmup_steps: 500
   schedule: cosine
   grad_clip_norm: null
+  min_lr_ratio: 0.0
 point_normalization: crop_box
 point_channels: [64, 128, 256]
 encoder_dim: 64

@@ -6,6 +6,7 @@ n_action_steps: 8
 n_obs_steps: 2
 normalization: min_max_11
 normalization_quantiles: [0.0, 100.0]
+image_augmentation: false
 observation:
   views: [head, left_wrist, right_wrist, torso]
   image_size: [84, 84]
@@ -22,6 +23,7 @@ optimizer:
   warmup_steps: 500
   schedule: cosine
   grad_clip_norm: null
+  min_lr_ratio: 0.0
 crop_shape: [76, 76]
 pooling: spatial_softmax
 num_keypoints: 32

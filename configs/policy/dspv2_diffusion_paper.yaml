@@ -7,6 +7,7 @@ n_action_steps: 16
 n_obs_steps: 1
 normalization: min_max_11
 normalization_quantiles: [0.0, 100.0]
+image_augmentation: true
 observation:
   views: [head, left_wrist, right_wrist, torso]
   image_size: [224, 224]
@@ -29,6 +30,7 @@ optimizer:
   warmup_steps: 2000
   schedule: cosine
   grad_clip_norm: null
+  min_lr_ratio: 0.0
 dim_model: 512
 vision:
   pretrained: facebook/dinov2-base
@@ -109,4 +111,3 @@ head:
     steps_offset: 0
     timestep_spacing: leading
     variance_type: fixed_small
-vision_backbone: null

@@ -7,6 +7,7 @@ n_action_steps: 16
 n_obs_steps: 1
 normalization: min_max_01
 normalization_quantiles: [5.0, 95.0]
+image_augmentation: true
 observation:
   views: [head, left_wrist, right_wrist, torso]
   image_size: [84, 84]
@@ -29,6 +30,7 @@ optimizer:
   warmup_steps: 100
   schedule: cosine
   grad_clip_norm: null
+  min_lr_ratio: 0.0
 dim_model: 128
 vision:
   pretrained: null
@@ -59,15 +61,40 @@ sparse:
   pos_offset: 400
   pos_max: 800
   backend: spconv
-qformer: {num_layers: 1, num_heads: 4, dim_feedforward: null, dropout: 0.1, activation: gelu,
-  norm_first: false, layer_norm_eps: 1.0e-05, num_queries: 96, query_init_std: 1.0}
-readout: {num_layers: 1, num_heads: 4, dim_feedforward: null, dropout: 0.1, activation: relu,
-  norm_first: false, layer_norm_eps: 1.0e-05, mode: detr, num_decoder_layers: 1, num_readout_queries: 1,
-  all_tokens_add_pos: true}
+qformer:
+  num_layers: 1
+  num_heads: 4
+  dim_feedforward: null
+  dropout: 0.1
+  activation: gelu
+  norm_first: false
+  layer_norm_eps: 1.0e-05
+  num_queries: 96
+  query_init_std: 1.0
+readout:
+  num_layers: 1
+  num_heads: 4
+  dim_feedforward: null
+  dropout: 0.1
+  activation: relu
+  norm_first: false
+  layer_norm_eps: 1.0e-05
+  mode: detr
+  num_decoder_layers: 1
+  num_readout_queries: 1
+  all_tokens_add_pos: true
 state_encoder:
   mask_prob: 0.3
   hidden_dims: []
   activation: gelu
-head: {num_layers: 2, num_heads: 4, dim_feedforward: null, dropout: 0.1, activation: gelu,
-  norm_first: false, layer_norm_eps: 1.0e-05, start_token: zeros, level_embedding: false,
-  loss: final}
+head:
+  num_layers: 2
+  num_heads: 4
+  dim_feedforward: null
+  dropout: 0.1
+  activation: gelu
+  norm_first: false
+  layer_norm_eps: 1.0e-05
+  start_token: zeros
+  level_embedding: false
+  loss: final

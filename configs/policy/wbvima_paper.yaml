@@ -7,6 +7,7 @@ n_action_steps: 8
 n_obs_steps: 2
 normalization: min_max_11
 normalization_quantiles: [0.0, 100.0]
+image_augmentation: true
 observation:
   views: []
   image_size: [224, 224]
@@ -29,6 +30,7 @@ optimizer:
   warmup_steps: 1000
   schedule: cosine
   grad_clip_norm: 1.0
+  min_lr_ratio: 0.0071428571428571435
 parts:
 - name: base
   components: [chassis]

@@ -228,7 +228,8 @@ class ChunkDataset(torch.utils.data.Dataset):
         return len(self._ep_of)
 
     def batch_augmentation(self) -> nn.Module | None:
-        if not (self.train and self.cfg.image_augmentation.enabled and OBS_IMAGES in self.keys):
+        enabled = self.cfg.image_augmentation.enabled and self.policy_config.image_augmentation
+        if not (self.train and enabled and OBS_IMAGES in self.keys):
             return None
         return ImageAugmentation(self.cfg.image_augmentation, tuple(self.spec.image_size))
 

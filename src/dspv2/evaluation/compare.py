@@ -97,6 +97,8 @@ def cache_settings(policy_cfg: Any) -> dict[str, Any]:
         "image_size": list(obs.image_size),
         "pointcloud": to_dict(obs.pointcloud) if obs.pointcloud is not None else None,
         "voxel_colors": bool(obs.voxel_colors),
+        # farthest point sampling is too slow to run per sample in the loader: do it once, here
+        "fps_points": obs.num_points if obs.num_points and obs.point_sampling == "fps" else None,
     }
 
 
@@ -136,6 +138,7 @@ def run_compare(cfg: CompareConfig) -> dict[str, Any]:
                     image_size=tuple(settings["image_size"]),
                     pointcloud=PointCloudConfig(**pc) if pc is not None else None,
                     voxel_colors=settings["voxel_colors"],
+                    fps_points=settings["fps_points"],
                     workers=cfg.workers,
                 )
             )

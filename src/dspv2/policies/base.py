@@ -43,7 +43,11 @@ from dspv2.observation import ObservationSpec
 
 @dataclass
 class OptimizerPreset:
-    """A method's default optimizer and schedule (the trainer uses it unless told otherwise)."""
+    """A method's default optimizer and schedule (the trainer uses it unless told otherwise).
+
+    The learning rate warms up linearly from 0 over ``warmup_steps``, then (``cosine``) follows a
+    half cosine down to ``min_lr_ratio * lr`` at the last step.
+    """
 
     lr: float = 1e-4
     betas: tuple[float, float] = (0.9, 0.999)
@@ -51,6 +55,7 @@ class OptimizerPreset:
     warmup_steps: int = 500
     schedule: Literal["cosine", "constant"] = "cosine"
     grad_clip_norm: float | None = None
+    min_lr_ratio: float = 0.0
 
     def __post_init__(self) -> None:
         if self.lr <= 0:
@@ -59,6 +64,8 @@ class OptimizerPreset:
             raise ValueError("optimizer.weight_decay and warmup_steps must be >= 0")
         if not all(0 <= b < 1 for b in self.betas):
             raise ValueError(f"optimizer.betas must lie in [0, 1), got {self.betas}")
+        if not 0 <= self.min_lr_ratio <= 1:
+            raise ValueError(f"optimizer.min_lr_ratio must be in [0, 1], got {self.min_lr_ratio}")
 
 
 @dataclass
@@ -76,6 +83,8 @@ class PolicyConfig(ChoiceRegistry):
         normalization: how state and action are mapped before the network.
         normalization_quantiles: the per-dimension percentiles mapped to the ends of that range
             (authors: 5 / 95; diffusion heads that clip samples to [-1, 1] may prefer 0 / 100).
+        image_augmentation: whether the dataset's batch image augmentation applies to this method
+            (Diffusion Policy does its own random crop and nothing else).
         observation: which cameras, image size, point cloud settings the method consumes; the same
             spec drives the training cache reader and live inference, and is saved with the weights.
         optimizer: the method's training preset.
@@ -87,6 +96,7 @@ class PolicyConfig(ChoiceRegistry):
     n_obs_steps: int = 1
     normalization: NormMode = "min_max_01"
     normalization_quantiles: tuple[float, float] = (5.0, 95.0)
+    image_augmentation: bool = True
     observation: ObservationSpec = field(default_factory=ObservationSpec)
     optimizer: OptimizerPreset = field(default_factory=OptimizerPreset)
 

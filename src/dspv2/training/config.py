@@ -17,14 +17,21 @@ def _default_policy() -> PolicyConfig:
 
 @dataclass
 class EMAConfig:
-    """Exponential moving average of the weights; the saved ``pretrained`` folder holds the EMA weights."""
+    """Exponential moving average of the weights; the saved ``pretrained`` folder holds the EMA weights.
+
+    DP and DP3 are meant to be trained with it (``ema.enabled=true ema.decay=0.9999``; see each
+    method's ``recommended_ema_decay``).
+    """
 
     enabled: bool = False
     decay: float = 0.999
+    power: float = 0.75
 
     def __post_init__(self) -> None:
         if not 0.0 < self.decay < 1.0:
             raise ValueError(f"ema.decay must be in (0, 1), got {self.decay}")
+        if self.power <= 0:
+            raise ValueError(f"ema.power must be > 0, got {self.power}")
 
 
 @dataclass

@@ -11,13 +11,16 @@ from torch import nn
 class EMA:
     """Keeps ``averaged`` = EMA of ``model``'s parameters; buffers are copied as they are.
 
-    decay_t = min(max_decay, (1 + t) / (10 + t)): short runs are not dominated by the random init.
+    Diffusion Policy's warm-up: decay_t = clip(1 - (1 + t) ** -power, 0, max_decay) (power 0.75:
+    ~0.999 after 10k steps), so short runs are not dominated by the random initialisation.
     """
 
-    def __init__(self, model: nn.Module, max_decay: float = 0.999) -> None:
+    def __init__(self, model: nn.Module, max_decay: float = 0.999, power: float = 0.75) -> None:
         if not 0.0 < max_decay < 1.0:
             raise ValueError(f"ema.decay must be in (0, 1), got {max_decay}")
-        self.max_decay = max_decay
+        if power <= 0:
+            raise ValueError(f"ema.power must be > 0, got {power}")
+        self.max_decay, self.power = max_decay, power
         self.averaged = copy.deepcopy(model).eval()
         for p in self.averaged.parameters():
             p.requires_grad_(False)
@@ -25,7 +28,7 @@ class EMA:
 
     def decay(self) -> float:
         t = self.num_updates
-        return min(self.max_decay, (1 + t) / (10 + t))
+        return min(self.max_decay, max(0.0, 1.0 - (1.0 + t) ** -self.power))
 
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:

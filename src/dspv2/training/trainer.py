@@ -92,8 +92,8 @@ class EpochShardSampler(Sampler):
         return max(0, self.batches_per_epoch() - self.start) * self.bs
 
 
-def cosine_with_warmup(warmup: int, total: int, kind: str = "cosine"):
-    """LR multiplier: linear warm-up from 0, then half-cosine to 0 (the authors' diffusers schedule)."""
+def cosine_with_warmup(warmup: int, total: int, kind: str = "cosine", floor: float = 0.0):
+    """LR multiplier: linear warm-up from 0, then half-cosine to ``floor`` (the authors' schedule: 0)."""
 
     def factor(step: int) -> float:
         if step < warmup:
@@ -101,7 +101,7 @@ def cosine_with_warmup(warmup: int, total: int, kind: str = "cosine"):
         if kind == "constant":
             return 1.0
         progress = (step - warmup) / max(1, total - warmup)
-        return max(0.0, 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress))))
+        return floor + (1 - floor) * max(0.0, 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress))))
 
     return factor
 
@@ -197,12 +197,16 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
         )
     opt_cfg = cfg.optimizer_settings
     optimizer = torch.optim.AdamW(
-        policy.optim_param_groups(), lr=opt_cfg.lr, betas=opt_cfg.betas, weight_decay=opt_cfg.weight_decay
+        policy.optim_param_groups(),
+        lr=opt_cfg.lr,
+        betas=opt_cfg.betas,
+        weight_decay=opt_cfg.weight_decay,
+        fused=True,  # one kernel for all parameters (CPU and CUDA): several times faster steps
     )
     scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, cosine_with_warmup(opt_cfg.warmup_steps, cfg.steps, opt_cfg.schedule)
+        optimizer, cosine_with_warmup(opt_cfg.warmup_steps, cfg.steps, opt_cfg.schedule, opt_cfg.min_lr_ratio)
     )
-    ema = EMA(policy, cfg.ema.decay) if cfg.ema.enabled else None
+    ema = EMA(policy, cfg.ema.decay, cfg.ema.power) if cfg.ema.enabled else None
     use_bf16 = cfg.mixed_precision == "bf16" or (cfg.mixed_precision == "auto" and device.type == "cuda")
     autocast = (
         (lambda: torch.autocast(device_type=device.type, dtype=torch.bfloat16)) if use_bf16 else nullcontext

@@ -51,9 +51,9 @@ class DPConfig(PolicyConfig):
         diffusion: 100 DDPM training steps, cosine schedule, epsilon target, DDIM sampling with
             16 steps (the DP real-robot eval script's override of its config's 8).
 
-    Training recipe: EMA on (``ema.enabled=true ema.decay=0.9999``; DP uses a power-0.75 warm-up
-    to 0.9999, see :attr:`recommended_ema_decay`) and no image augmentation besides the crop
-    (``dataset.image_augmentation.enabled=false``); batch 64.
+    Training recipe: EMA on (``ema.enabled=true ema.decay=0.9999``: the trainer's EMA uses DP's
+    power-0.75 warm-up, see :attr:`recommended_ema_decay`), no image augmentation besides the crop
+    (``image_augmentation=False`` switches the dataset's batch augmentation off); batch 64.
     """
 
     recommended_ema_decay: ClassVar[float | None] = 0.9999
@@ -66,6 +66,7 @@ class DPConfig(PolicyConfig):
     # percentile bounds would clip the tails at sampling time (reference §0.1).
     normalization: NormMode = "min_max_11"
     normalization_quantiles: tuple[float, float] = (0.0, 100.0)
+    image_augmentation: bool = False  # DP's only image augmentation is its random crop
     observation: ObservationSpec = field(default_factory=_dp_observation)
     # --- architecture
     crop_shape: tuple[int, int] | None = (162, 288)

@@ -122,25 +122,26 @@ class DSPv2Policy(Policy):
         if not isinstance(imgs, Tensor) or tuple(imgs.shape) != want:
             got = tuple(imgs.shape) if hasattr(imgs, "shape") else type(imgs).__name__
             raise ValueError(
-                f"dspv2: batch['{OBS_IMAGES}'] must be {want} (views {cfg.observation.views}), got {got}"
+                f"{self.name}: batch['{OBS_IMAGES}'] must be {want} (views {cfg.observation.views}), "
+                f"got {got}"
             )
         coords, feats = batch[OBS_VOXEL_COORDS], batch[OBS_VOXEL_FEATS]
         if coords.ndim != 2 or coords.shape[1] != 4:
             raise ValueError(
-                f"dspv2: batch['{OBS_VOXEL_COORDS}'] must be (M, 4) [batch, x, y, z], "
+                f"{self.name}: batch['{OBS_VOXEL_COORDS}'] must be (M, 4) [batch, x, y, z], "
                 f"got {tuple(coords.shape)}"
             )
         if feats.ndim != 2 or feats.shape[0] != coords.shape[0] or feats.shape[1] != cfg.sparse.in_channels:
             raise ValueError(
-                f"dspv2: batch['{OBS_VOXEL_FEATS}'] must be ({coords.shape[0]}, {cfg.sparse.in_channels}), "
-                f"got {tuple(feats.shape)}"
+                f"{self.name}: batch['{OBS_VOXEL_FEATS}'] must be "
+                f"({coords.shape[0]}, {cfg.sparse.in_channels}), got {tuple(feats.shape)}"
             )
         if coords.shape[0] and (int(coords[:, 0].min()) < 0 or int(coords[:, 0].max()) >= b):
             raise ValueError(
-                f"dspv2: voxel batch indices must lie in [0, {b}), got {coords[:, 0].unique().tolist()}"
+                f"{self.name}: voxel batch indices must lie in [0, {b}), got {coords[:, 0].unique().tolist()}"
             )
         if not torch.isfinite(feats).all():
-            raise ValueError(f"dspv2: batch['{OBS_VOXEL_FEATS}'] contains NaN/inf")
+            raise ValueError(f"{self.name}: batch['{OBS_VOXEL_FEATS}'] contains NaN/inf")
 
     def compute_loss(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
         state = self.policy_state(batch[OBS_STATE])

@@ -49,10 +49,15 @@ def _wbvima_observation() -> ObservationSpec:
 
 def _wbvima_optimizer() -> OptimizerPreset:
     # AdamW 7e-4, weight decay 0.1 on the transformer's >= 2-D weights only (see optim_param_groups),
-    # 1000 warm-up steps, cosine, gradient clip 1.0. BRS warms up from 5e-6 and decays to 5e-6 at
-    # 300 k steps; the trainer's schedule goes 0 -> lr -> 0. Betas: PyTorch's defaults.
+    # 1000 warm-up steps, cosine, gradient clip 1.0. BRS decays to 5e-6 (= lr / 140) at the end;
+    # its warm-up starts at 5e-6, ours at 0. Betas: PyTorch's defaults.
     return OptimizerPreset(
-        lr=7e-4, betas=(0.9, 0.999), weight_decay=0.1, warmup_steps=1000, grad_clip_norm=1.0
+        lr=7e-4,
+        betas=(0.9, 0.999),
+        weight_decay=0.1,
+        warmup_steps=1000,
+        grad_clip_norm=1.0,
+        min_lr_ratio=5e-6 / 7e-4,
     )
 
 
