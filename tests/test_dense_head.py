@@ -104,7 +104,7 @@ def test_per_level_loss_uses_the_keyframe_indices(horizon):
         pred = head.action_proj(h[:, [i // step for i in frames]])
         err = (pred - target[:, frames]).pow(2).mean(-1)
         w = (~pad[:, frames]).float()
-        expected.append((err * w).sum() / w.sum())
+        expected.append(((err * w).sum(1) / w.sum(1).clamp_min(1)).mean())  # per sample, then batch
         assert metrics[f"mse_level{n}"] == pytest.approx(expected[-1].item(), rel=1e-5)
     torch.testing.assert_close(loss, torch.stack(expected).mean())
     assert metrics["mse_final"] == pytest.approx(expected[-1].item(), rel=1e-5)

@@ -70,16 +70,25 @@ class QuickstartConfig:
 
 
 def run(cfg: QuickstartConfig) -> dict:
+    """Run (or resume) every stage; returns timings, frame count and the evaluation summary."""
     import torch
 
+    previous_threads = torch.get_num_threads()
+    if cfg.torch_threads:
+        torch.set_num_threads(cfg.torch_threads)
+    try:
+        return _run(cfg)
+    finally:
+        torch.set_num_threads(previous_threads)
+
+
+def _run(cfg: QuickstartConfig) -> dict:
     from dspv2.data.preprocess import PreprocessConfig, preprocess
     from dspv2.evaluation.rollout import EvalConfig, evaluate
     from dspv2.sim.collect import collect
     from dspv2.training.checkpoint import last_checkpoint
     from dspv2.training.trainer import train
 
-    if cfg.torch_threads:
-        torch.set_num_threads(cfg.torch_threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
