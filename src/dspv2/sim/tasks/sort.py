@@ -5,19 +5,24 @@ one (``stack_2``).
 Objects (free bodies on the floor; sizes from ``reference/robots_reference.md`` §4). Each is a
 hollow tapered tub built from primitives: a ring of thin box panels, each tilted outwards by the
 taper, plus a disc bottom. Radii are outer corner radii of the panel ring; the bottoms are
-70-76 % of the tops, so the tubs nest:
+72-75 % of the tops, so the tubs nest (each inner tub clears the next one's inner wall at any
+relative yaw, resting on its bottom):
 
-============  ======  ====================  =================  ==========  =======
-tub           sides   top / bottom Ø (cm)   height (cm)        wall        mass
-============  ======  ====================  =================  ==========  =======
-tube          16      20.0 / 15.0           26                 4 mm        150 g
-bucket_1      16      16.5 / 12.4           18                 4 mm        50 g
-bucket_2      16      13.5 / 10.0           14                 4 mm        35 g
-============  ======  ====================  =================  ==========  =======
+============  ======  ====================  ===========  ======  ========  =======
+tub           sides   top / bottom Ø (cm)   height (cm)  wall    bottom    mass
+============  ======  ====================  ===========  ======  ========  =======
+tube          16      20.0 / 15.0           26           4 mm    12 mm     150 g
+bucket_1      16      16.5 / 12.4           18           4 mm    10 mm     50 g
+bucket_2      16      13.5 / 10.0           14           4 mm    10 mm     35 g
+============  ======  ====================  ===========  ======  ========  =======
 
 Variant ``shape`` (DSPv2 "Object Shape": novel shape, smaller relative size): both buckets become
-hexagonal (6 flat panels) and about 20 % smaller: bucket_1 13.2 / 9.9 Ø x 14.4 cm, bucket_2
-10.0 / 7.2 Ø x 11.2 cm (corner diameters); the tube is unchanged.
+hexagonal (6 flat panels) and about 20 % smaller: bucket_1 13.2 / 9.9 Ø x 14.4 cm (32 g),
+bucket_2 10.0 / 7.2 Ø x 11.2 cm (20 g) (corner diameters); the tube is unchanged.
+
+The tub contacts are stiffer than MuJoCo's default (``solref`` 0.01 s instead of 0.02 s) and the
+bottoms are thicker than real paper ones: a bucket dropped 10-20 cm into a tub hits at ~1.5-2 m/s,
+and with softer contacts or thinner bottoms its walls sank through the bottom below it.
 
 Scene (per episode): the robot starts near the origin (±0.1 m, ±0.25 rad); the tube 1.3-1.8 m ahead
 (±0.5 m lateral) and the two buckets anywhere 0.9-2.2 m ahead and ±0.9 m lateral, all upright at
@@ -35,11 +40,13 @@ outside the tube); a bucket touches the floor after it was lifted (dropped, or p
 tube).
 
 Expert: for each bucket in turn (left gripper for bucket_1, right for bucket_2) it picks an approach
-heading that puts one rim panel exactly beside the chosen hand and keeps the chassis clear of the
-other objects, drives there, crouches and leans deep (knee-fold ~1.0 rad + lean ~1.0 rad), pinches the
-panel's rim from above (approach tilted ~35 deg forward, fingers across the wall), lifts, carries
-the bucket above tube height to the tube, centres it over the tube from the measured poses, lowers it
-until the fingers are just above the tube rim, opens, lifts the hand away and stands up.
+heading that puts one rim panel exactly beside the chosen hand, and a chassis route (straight, or
+through one via point) that keeps the chassis clear of the other objects; it drives there with the
+hand held high, crouches and leans deep (knee-fold ~1.0 rad + lean ~1.0 rad), pinches the panel's
+rim from above (approach tilted 31-39 deg forward, 10-26 deg on the hexagons so the tilted pad stays on
+one flat panel, fingers across the wall), lifts, carries the bucket above tube height to the tube,
+centres it over the tube from the measured poses, lowers it until the fingers are just above the
+tube rim, opens, lifts the hand away and stands up.
 """
 
 from __future__ import annotations
@@ -357,24 +364,54 @@ class SortExpert(Expert):
         return out
 
     def _free(self, a: np.ndarray, b: np.ndarray, obstacles: list[tuple[np.ndarray, float]]) -> bool:
-        """Whether the chassis can drive straight from ``a`` to ``b`` (xy) without touching them."""
+        """Whether the chassis can drive straight from ``a`` to ``b`` (xy) without touching them.
+
+        An obstacle the chassis is already close to (e.g. the tube right after a drop) only blocks
+        segments that lead closer to it."""
         d = b - a
         L2 = float(d @ d)
         for c, r in obstacles:
+            clear = CHASSIS_RADIUS + r + 0.05
+            if np.linalg.norm(a - c) < clear:
+                if float((a - c) @ d) < 0.0:
+                    return False
+                continue
             s = 0.0 if L2 < 1e-9 else min(max(float((c - a) @ d) / L2, 0.0), 1.0)
-            if np.linalg.norm(a + s * d - c) < CHASSIS_RADIUS + r + 0.05:
+            if np.linalg.norm(a + s * d - c) < clear:
                 return False
         return True
 
-    def _choose_base(
+    def _route(
         self, candidates: list[tuple[float, np.ndarray]], obstacles: list[tuple[np.ndarray, float]]
-    ) -> tuple[float, np.ndarray]:
-        """First (heading, base xy) whose straight path from here is free; the first if none is."""
+    ) -> tuple[float, np.ndarray, list[np.ndarray]]:
+        """(heading, base xy, via points): the first candidate reachable in a straight line, else the
+        shortest detour through one via point on a ring around an obstacle; the first candidate
+        if nothing is free."""
         here = self.sim.base_world()[:2]
         for heading, xy in candidates:
             if self._free(here, xy, obstacles):
-                return heading, xy
-        return candidates[0]
+                return heading, xy, []
+        best: tuple[float, float, np.ndarray, np.ndarray] | None = None
+        for heading, xy in candidates:
+            for c, r in obstacles:
+                ring = CHASSIS_RADIUS + r + 0.20
+                for ang in np.linspace(0.0, 2 * math.pi, 16, endpoint=False):
+                    via = c + ring * np.array([math.cos(ang), math.sin(ang)])
+                    if self._free(here, via, obstacles) and self._free(via, xy, obstacles):
+                        length = float(np.linalg.norm(via - here) + np.linalg.norm(xy - via))
+                        if best is None or length < best[0]:
+                            best = (length, heading, xy, via)
+        if best is not None:
+            return best[1], best[2], [best[3]]
+        heading, xy = candidates[0]
+        return heading, xy, []
+
+    def _drive_route(self, heading: float, xy: np.ndarray, vias: list[np.ndarray]) -> Iterator[None]:
+        for via in vias:
+            yield from self.drive_to(
+                np.array([via[0], via[1], heading]), max_speed=self.speed, tol=(0.05, 0.1)
+            )
+        yield from self.drive_to(np.array([xy[0], xy[1], heading]), max_speed=self.speed)
 
     def _grasp_frame(self, spec: TubSpec, side: str) -> tuple[np.ndarray, np.ndarray]:
         """Tool rotation and pad position in a frame at the bucket's bottom centre whose y axis
@@ -462,7 +499,7 @@ class SortExpert(Expert):
         spec: TubSpec = self.task.specs[name]
         arm, grip = f"{side}_arm", f"{side}_gripper"
         self.look_at(self.sim.body_pose(name)[:3, 3])
-        heading, xy = self._choose_base(self._grasp_candidates(name, side), self._obstacles((name,)))
+        heading, xy, vias = self._route(self._grasp_candidates(name, side), self._obstacles((name,)))
         goal = np.array([xy[0], xy[1], heading])
         T_goal_frame = _planar(goal, self.kin.base_height, inverse=True) @ self._frame_at(name, heading)
         # drive with the hand high (above the tube rim, clear of every object on the floor) and the
@@ -471,7 +508,7 @@ class SortExpert(Expert):
         other = "right_arm" if side == "left" else "left_arm"
         self.plan(1.5, **{arm: high, other: self.home[other], grip: 1.0, "torso": self.torso_pose(0.3, 0.4)})
         yield from self.wait(0.8)
-        yield from self.drive_to(goal, max_speed=self.speed)
+        yield from self._drive_route(heading, xy, vias)
         yield from self.wait_motions()
         # re-plan from the measured base pose: pre-grasp, descend, close
         torso = self.torso_pose(crouch=self.crouch, lean=self.lean)
@@ -519,8 +556,8 @@ class SortExpert(Expert):
         for dk in (0.0, 0.5, -0.5, 1.0, -1.0, 1.5, -1.5, 2.0, -2.0, 2.6, -2.6):
             heading = geometry.wrap_angle(bearing - math.atan2(held[1], held[0]) + dk)
             candidates.append((heading, target - _rot(heading) @ held))
-        heading, xy = self._choose_base(candidates, self._obstacles((name,)))
-        yield from self.drive_to(np.array([xy[0], xy[1], heading]), max_speed=self.speed)
+        heading, xy, vias = self._route(candidates, self._obstacles((name,)))
+        yield from self._drive_route(heading, xy, vias)
         # centre the bucket over the tube (measured poses), then lower it until the fingers are
         # just above the tube rim
         info = self.task.privileged(self.sim)
