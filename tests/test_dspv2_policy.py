@@ -15,11 +15,8 @@ from dspv2.geometry import quat_standardize
 from dspv2.models.dense_head import DenseHeadConfig
 from dspv2.models.qformer import QFormerConfig
 from dspv2.models.readout import ReadoutConfig
-from dspv2.models.sparse_encoder import SparseEncoderConfig
 from dspv2.models.vision import VisionEncoderConfig
 from dspv2.normalization import NormalizationStats, compute_stats
-from dspv2.observation import ObservationSpec
-from dspv2.pointcloud import PointCloudConfig
 from dspv2.policies import DSPv2Config, DSPv2Policy, Policy, PolicyConfig
 from dspv2.policies.dspv2.configuration_dspv2 import paper_config, small_config
 
@@ -29,23 +26,9 @@ pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def tiny_config(**kw) -> DSPv2Config:
-    base = dict(
-        dim_model=32,
-        chunk_size=8,
-        n_action_steps=8,
-        observation=ObservationSpec(
-            views=["head", "left_wrist"], image_size=IMG, pointcloud=PointCloudConfig(voxel_size=0.02)
-        ),
-        vision=VisionEncoderConfig(
-            pretrained=None, finetune="full", hidden_size=32, num_layers=1, num_heads=2
-        ),
-        sparse=SparseEncoderConfig(stem_channels=8, planes=(8, 16, 16, 32), max_tokens=24),
-        qformer=QFormerConfig(num_layers=1, num_heads=4),
-        readout=ReadoutConfig(num_layers=1, num_heads=4),
-        head=DenseHeadConfig(num_layers=1, num_heads=4),
-    )
-    base.update(kw)
-    return DSPv2Config(**base)
+    from tests_helpers import tiny_dspv2_config
+
+    return tiny_dspv2_config(28, **kw)
 
 
 def random_state(n: int, rng: np.random.Generator) -> np.ndarray:

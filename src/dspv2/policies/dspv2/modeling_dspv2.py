@@ -35,14 +35,16 @@ from dspv2.policies.base import Policy
 from dspv2.policies.dspv2.configuration_dspv2 import DSPv2Config
 
 
-class DSPv2Model(nn.Module):
-    """The network alone: normalized observation -> normalized action chunk. No I/O, no units."""
+class DSPv2Encoder(nn.Module):
+    """Observation -> condition tokens: sparse 3D + DINOv2 + Q-former fusion + readout + state token.
+
+    Shared by DSPv2 (Dense Head) and DSPv2 with a diffusion head; subclasses add ``self.head``.
+    """
 
     def __init__(
         self,
         cfg: DSPv2Config,
         state_dim: int,
-        action_dim: int,
         state_names: list[str] | None = None,
         backbone_config: Dinov2Config | None = None,
     ):
@@ -54,10 +56,12 @@ class DSPv2Model(nn.Module):
         self.qformer = QFormer(d, cfg.qformer)
         self.readout = build_readout(d, cfg.readout)
         self.state_encoder = StateEncoder(state_dim, d, cfg.state_encoder, entry_names=state_names)
-        readout_tokens = (
-            cfg.readout.num_readout_queries if cfg.readout.mode == "detr" else cfg.sparse.max_tokens
-        )
-        self.head = DenseHead(d, action_dim, cfg.chunk_size, readout_tokens + 1, cfg.head)
+
+    @property
+    def num_condition_tokens(self) -> int:
+        """Readout tokens + the state token."""
+        r = self.cfg.readout
+        return (r.num_readout_queries if r.mode == "detr" else self.cfg.sparse.max_tokens) + 1
 
     def encode(self, obs: dict[str, Any], state: Tensor) -> tuple[Tensor, Tensor | None]:
         """Condition tokens (B, K, D) for the head and their padding mask (None for the DETR readout)."""
@@ -76,6 +80,21 @@ class DSPv2Model(nn.Module):
         no_pad = torch.zeros(batch_size, 1, dtype=torch.bool, device=cond.device)
         return cond, torch.cat([readout_mask, no_pad], dim=1)
 
+
+class DSPv2Model(DSPv2Encoder):
+    """The network alone: normalized observation -> normalized action chunk. No I/O, no units."""
+
+    def __init__(
+        self,
+        cfg: DSPv2Config,
+        state_dim: int,
+        action_dim: int,
+        state_names: list[str] | None = None,
+        backbone_config: Dinov2Config | None = None,
+    ):
+        super().__init__(cfg, state_dim, state_names, backbone_config)
+        self.head = DenseHead(cfg.dim_model, action_dim, cfg.chunk_size, self.num_condition_tokens, cfg.head)
+
     def compute_loss(
         self, obs: dict[str, Any], state: Tensor, target: Tensor, action_is_pad: Tensor | None
     ) -> tuple[Tensor, dict[str, float]]:
@@ -92,6 +111,7 @@ class DSPv2Policy(Policy):
 
     name = "dspv2"
     config_class = DSPv2Config
+    model_class: type[DSPv2Encoder] = DSPv2Model
 
     def __init__(
         self, config: DSPv2Config, stats: NormalizationStats | None = None, restore: bool = False
@@ -107,7 +127,7 @@ class DSPv2Policy(Policy):
         backbone = None
         if restore and config.vision_backbone is not None:
             backbone = Dinov2Config(**config.vision_backbone)
-        self.model = DSPv2Model(config, len(emb.state_indices()), emb.dim, names, backbone)
+        self.model = self.model_class(config, len(emb.state_indices()), emb.dim, names, backbone)
         config.vision_backbone = self.model.vision_encoder.backbone.config.to_dict()
 
     @classmethod

@@ -12,7 +12,7 @@ conditioning is the natural choice -- it is the head of every diffusion method i
 (DP, DP3, WB-VIMA), so this variant differs from DSPv2 only in the head and from the baselines only
 in the encoder. A transformer denoiser cross-attending to the tokens would be the other option; it
 would add a second new component to the ablation. The encoder is DSPv2's own
-(:meth:`DSPv2Model.encode`), built from the same sub-configs.
+(:class:`DSPv2Encoder`), built from the same sub-configs.
 """
 
 from __future__ import annotations
@@ -20,29 +20,18 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 from transformers import Dinov2Config
 
 from dspv2.constants import ACTION, ACTION_IS_PAD, OBS_STATE
 from dspv2.models.diffusion import DiffusionHead
-from dspv2.models.qformer import QFormer
-from dspv2.models.readout import build_readout
-from dspv2.models.sparse_encoder import SparseEncoder
-from dspv2.models.state_encoder import StateEncoder
-from dspv2.models.vision import VisionEncoder
 from dspv2.normalization import NormalizationStats
-from dspv2.policies.base import Policy
-from dspv2.policies.dspv2.modeling_dspv2 import DSPv2Model, DSPv2Policy
+from dspv2.policies.dspv2.modeling_dspv2 import DSPv2Encoder, DSPv2Policy
 from dspv2.policies.dspv2_diffusion.configuration_dspv2_diffusion import DSPv2DiffusionConfig
 
 
-class DSPv2DiffusionModel(DSPv2Model):
-    """DSPv2's encoder (inherited ``encode``) + :class:`DiffusionHead` on the flattened condition tokens.
-
-    The encoder modules are built exactly as in :class:`DSPv2Model` (a test checks that the two
-    share every module but the head); ``DSPv2Model.__init__`` itself is not called because it also
-    builds a Dense Head.
-    """
+class DSPv2DiffusionModel(DSPv2Encoder):
+    """DSPv2's encoder (:class:`DSPv2Encoder`) + :class:`DiffusionHead` on the flattened condition tokens."""
 
     def __init__(
         self,
@@ -52,14 +41,8 @@ class DSPv2DiffusionModel(DSPv2Model):
         state_names: list[str] | None = None,
         backbone_config: Dinov2Config | None = None,
     ):
-        nn.Module.__init__(self)
+        super().__init__(cfg, state_dim, state_names, backbone_config)
         d = cfg.dim_model
-        self.cfg = cfg
-        self.sparse_encoder = SparseEncoder(cfg.sparse, d)
-        self.vision_encoder = VisionEncoder(d, cfg.vision, backbone_config=backbone_config)
-        self.qformer = QFormer(d, cfg.qformer)
-        self.readout = build_readout(d, cfg.readout)
-        self.state_encoder = StateEncoder(state_dim, d, cfg.state_encoder, entry_names=state_names)
         self.head = DiffusionHead(
             action_dim, cfg.chunk_size, cfg.num_condition_tokens * d, cfg.head.unet, cfg.head.diffusion
         )
@@ -93,18 +76,12 @@ class DSPv2DiffusionPolicy(DSPv2Policy):
     name = "dspv2_diffusion"
     config_class = DSPv2DiffusionConfig
 
+    model_class = DSPv2DiffusionModel
+
     def __init__(
         self, config: DSPv2DiffusionConfig, stats: NormalizationStats | None = None, restore: bool = False
     ) -> None:
-        # DSPv2Policy.__init__ would build a DSPv2Model (with a Dense Head); the rest is the same.
-        Policy.__init__(self, config, stats)
-        emb = self.embodiment
-        names = [f"{c.name}[{i}]" for c in emb.components if c.name != emb.chassis for i in range(c.dim)]
-        backbone = None
-        if restore and config.vision_backbone is not None:
-            backbone = Dinov2Config(**config.vision_backbone)
-        self.model = DSPv2DiffusionModel(config, len(emb.state_indices()), emb.dim, names, backbone)
-        config.vision_backbone = self.model.vision_encoder.backbone.config.to_dict()
+        super().__init__(config, stats, restore)
         self.generator: torch.Generator | None = None
 
     def compute_loss(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
