@@ -15,15 +15,7 @@ from dspv2.models.vision import (
     default_lora_targets,
 )
 
-
-@pytest.fixture(autouse=True)
-def _one_intra_op_thread():
-    """These tensors are tiny: on the shared 2-core machines a second OpenMP thread only adds barrier
-    spinning (the overfit test ran 2.3 s with 1 thread vs 38-75 s with 2 under load)."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("single_thread")  # tiny tensors: one thread is faster
 
 
 D = 24
