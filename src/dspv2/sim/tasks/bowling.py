@@ -4,7 +4,7 @@ foul line, and bowl the ball along the lane to knock down the pins.
 Scene (randomized per episode; toy-set sizes from ``reference/robots_reference.md`` §4):
 
 - the robot starts near the origin (±0.1 m, ±0.25 rad);
-- a 0.6 x 0.8 m side table (top 0.74 m) 1.2-1.6 m ahead (±0.3 m lateral, yaw ±0.3 rad) with a
+- a 0.6 x 0.8 m pedestal side table (top 0.74 m) 1.2-1.6 m ahead (±0.3 m lateral, yaw ±0.3 rad) with a
   small ring stand holding the ball (Ø 8 cm, 0.3 kg) 13-17 cm behind the near edge;
 - a lane (0.7 m wide, visual) to one side: foul line 1.4-1.8 m to the left or right, lane heading
   within -0.1..+0.3 rad of the robot's (angled away from the table), ten free-standing pins
@@ -89,7 +89,9 @@ class SideTableSpec:
     length: float = 0.8
     top_height: float = 0.74
     thickness: float = 0.03
-    leg: float = 0.04
+    column_radius: float = 0.04
+    foot_radius: float = 0.25
+    foot_height: float = 0.012  # below the chassis' 25 mm floor clearance
     stand_radius: float = 0.028  # ring stand that keeps the ball from rolling
     stand_tube: float = 0.006
 
@@ -142,19 +144,29 @@ class Bowling(Task):
             friction=(0.8, 0.005, 0.0001),
             **COLLIDE_WORLD,
         )
-        lx, ly = t.depth / 2 - t.leg, t.length / 2 - t.leg
-        leg_h = (h - t.thickness) / 2
-        for i, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))):
-            sub(
-                table,
-                "geom",
-                name=f"side_table_leg{i}",
-                type="box",
-                size=(t.leg / 2, t.leg / 2, leg_h),
-                pos=(sx * lx, sy * ly, leg_h),
-                material=legs,
-                **COLLIDE_WORLD,
-            )
+        # one central column on a thin round foot (a pedestal table): the chassis can roll partly
+        # under the top from any side without meeting a corner leg
+        col_h = (h - t.thickness) / 2
+        sub(
+            table,
+            "geom",
+            name="side_table_column",
+            type="cylinder",
+            size=(t.column_radius, col_h),
+            pos=(0, 0, col_h),
+            material=legs,
+            **COLLIDE_WORLD,
+        )
+        sub(
+            table,
+            "geom",
+            name="side_table_foot",
+            type="cylinder",
+            size=(t.foot_radius, t.foot_height / 2),
+            pos=(0, 0, t.foot_height / 2),
+            material=legs,
+            **COLLIDE_WORLD,
+        )
         # ring stand: 8 capsules on an octagon around the ball's spot (furniture, placed at reset)
         stand = sub(scene.worldbody, "body", name="ball_stand", mocap="true", pos=(0, 0, h))
         n = 8

@@ -3,7 +3,7 @@
 
 The cart (sizes after ``reference/robots_reference.md`` §4, a smaller 60-100 L shopping cart):
 footprint 0.85 x 0.55 m, handle bar (Ø 30 mm, 0.5 m wide) 1.0 m high and 3.5 cm behind the
-basket, basket rim 0.88 m, 12 kg, a free body rolling on four wheels: two **fixed** rear wheels
+basket, basket rim 0.88 m, 12.8 kg, a free body rolling on four wheels: two **fixed** rear wheels
 (hinge axles) and two **swivel castors** (vertical swivel hinge, 4 cm trail, hinge axle), all
 Ø 10 cm spheres. The rear axle cannot slide sideways, so the cart turns like a real one (about
 its rear axle): the robot must steer it with its chassis (turning and side-stepping together) while
@@ -11,8 +11,9 @@ the arms hold the handle.
 
 Scene (randomized per episode; "course frame" = the cart's start pose, x forward):
 
-- the cart starts with its centre at the course origin; the robot starts 0.4-0.6 m behind the
-  handle (±0.1 m lateral, ±0.15 rad);
+- the cart starts near the origin (±0.1 m, any heading; ``scene``: 1.2 m behind the room centre,
+  heading ±0.15 rad); the robot starts 0.4-0.6 m behind its grasp spot (±0.1 m lateral,
+  ±0.15 rad);
 - the goal area (1.15 x 0.85 m marked rectangle) is centred 1.5 m ahead and 0.35-0.5 m to one side
   (original: heading ±0.1 rad; ``scene``: the path turns a corner, goal heading 0.30-0.45 rad);
 - obstacles: original = two 0.4 x 0.4 x 0.5 m cardboard boxes, one in the straight-ahead path
@@ -31,9 +32,12 @@ Stage (physics only):
 Failures (episode ends): the cart or the robot touched an obstacle; the cart tipped over.
 
 Expert: drives up behind the handle, grasps it from behind with both grippers (horizontal
-approach, fingers closing vertically on the bar), then drives the chassis along a smooth path on
-which the cart's rear-axle centre moves like a unicycle (the chassis side-steps while it turns),
-the arms keeping their grip; stops in the goal area.
+approach, fingers closing vertically on the bar), then tracks a smooth route (a cubic Hermite
+curve of the rear-axle centre, shape jittered, checked against the obstacles) closed-loop on the
+cart's measured pose, as a unicycle at the rear axle; the chassis turns and side-steps to produce
+that motion while the arms twist the handle by up to 35 % of each turn (steering shared between
+chassis and arms). Its action noise is kept consistent with the held cart (see
+:meth:`CartPushingExpert._action`). Stops in the goal area.
 """
 
 from __future__ import annotations
@@ -71,7 +75,6 @@ class CartSpec:
     handle_x: float = -0.425  # handle bar axis (3.5 cm behind the basket)
     handle_radius: float = 0.015
     handle_width: float = 0.50
-    mass: float = 12.0
 
     @property
     def rear_axle_x(self) -> float:
