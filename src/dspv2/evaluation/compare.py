@@ -46,6 +46,7 @@ class CompareConfig:
         variants: task -> generalization variants to evaluate (default: the paper's).
         policy_overrides: method -> dotted overrides of its preset, e.g. {"dp": ["n_action_steps=4"]}.
         demos / steps / batch_size / eval_episodes: campaign sizes (the paper: 100 demos, 20 trials).
+        eval_max_steps: cut evaluation episodes short (default: each task's time limit).
     """
 
     tasks: list[str] = field(default_factory=lambda: ["PickAndPlace"])
@@ -61,6 +62,7 @@ class CompareConfig:
     batch_size: int = 16
     num_workers: int = 1
     eval_episodes: int = 20
+    eval_max_steps: int | None = None
     videos: int = 1
     seed: int = 233
 
@@ -174,6 +176,7 @@ def run_compare(cfg: CompareConfig) -> dict[str, Any]:
                         task=task,
                         variant=variant,
                         episodes=cfg.eval_episodes,
+                        max_steps=cfg.eval_max_steps,
                         videos=cfg.videos,
                         out=str(run_dir / "eval" / label),
                     )

@@ -1,0 +1,52 @@
+"""``dspv2 compare`` end to end on a toy budget: two methods, one task, original + variants."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from dspv2.evaluation.compare import CompareConfig, cache_settings, policy_preset, run_compare
+
+pytestmark = pytest.mark.usefixtures("single_thread")
+
+
+def test_presets_and_shared_caches():
+    a = policy_preset("dspv2", "small", [])
+    b = policy_preset("dspv2_diffusion", "small", ["head.diffusion.num_inference_steps=4"])
+    assert b.head.diffusion.num_inference_steps == 4
+    assert cache_settings(a) == cache_settings(b), "the DSPv2 encoders share one cache"
+    assert cache_settings(policy_preset("dp", "small", []))["pointcloud"] is None
+    with pytest.raises(KeyError, match="unknown policy"):
+        policy_preset("act", "small", [])
+    with pytest.raises(ValueError, match="policy_overrides"):
+        CompareConfig(policies=["dp"], policy_overrides={"dp3": []})
+
+
+def test_compare_two_methods_writes_the_paper_table(tmp_path):
+    cfg = CompareConfig(
+        tasks=["PickAndPlace"],
+        policies=["dspv2", "dp"],
+        variants={"PickAndPlace": ["light"]},
+        policy_overrides={
+            "dp": ["n_action_steps=4", "unet.down_dims=[32,64]", "diffusion.num_inference_steps=2"]
+        },
+        out=str(tmp_path / "cmp"),
+        demos=2,
+        workers=1,
+        steps=2,
+        batch_size=2,
+        num_workers=0,
+        eval_episodes=1,
+        eval_max_steps=6,
+        videos=0,
+    )
+    results = run_compare(cfg)
+    md = (tmp_path / "cmp" / "comparison.md").read_text()
+    assert "## Original setting" in md and "## Generalization (original → generalized)" in md
+    assert "| dspv2 |" in md and "| dp |" in md and "PickAndPlace light pick (%)" in md
+    saved = json.loads((tmp_path / "cmp" / "comparison.json").read_text())
+    runs = saved["tasks"]["PickAndPlace"]
+    assert set(runs) == {"dspv2", "dp"} and runs["dp"]["cache"] != runs["dspv2"]["cache"]
+    assert set(runs["dspv2"]["evals"]) == {"original", "light"}
+    assert results["tasks"]["PickAndPlace"]["dp"]["evals"]["light"]["stages"]["pick"]["trials"] == 1
