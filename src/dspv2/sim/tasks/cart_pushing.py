@@ -718,7 +718,7 @@ class CartPushingExpert(Expert):
             s = min(s + v * self.dt, length)
             e = geometry.se2_delta(_interp(axle_route, arc, s), axle)  # actual axle w.r.t. the reference
             step = float(np.clip(v * self.dt - 0.5 * e[0], 0.0, 1.5 * self.push_speed * self.dt))
-            turn = step * (float(np.interp(s, arc, kappa)) - 4.0 * e[1] - 2.5 * math.sin(e[2]))
+            turn = step * (float(np.interp(s, arc, kappa)) - 10.0 * e[1] - 5.0 * math.sin(e[2]))
             new_axle = geometry.se2_compose(
                 axle, np.array([step * math.cos(turn / 2), step * math.sin(turn / 2), turn])
             )
