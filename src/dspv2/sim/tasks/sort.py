@@ -99,10 +99,6 @@ class TubSpec:
         """Distance from the axis to the inner face of a panel at height ``z`` (inscribed radius)."""
         return self.outer_apothem(z) - self.wall
 
-    def inner_radius(self, z: float) -> float:
-        """Inner corner radius at height ``z`` (the tub's clearance where a corner is)."""
-        return self.inner_apothem(z) / self.cos_half
-
     @property
     def taper(self) -> float:
         """Outward tilt of the panels from vertical (rad)."""
@@ -561,12 +557,12 @@ class SortExpert(Expert):
         # centre the bucket over the tube (measured poses), then lower it until the fingers are
         # just above the tube rim
         info = self.task.privileged(self.sim)
-        target_base = self.world_to_base(info["tube"])[:3, 3] + self.world_to_base_vec(self.place_offset)
+        target_base = self.world_to_base(info["tube"])[:3, 3] + self._world_vec_to_base(self.place_offset)
         floor_z = -self.kin.base_height
         T_bb = self._body_base(name)
         T_bb[:2, 3] = target_base[:2]
         yield from self.move(0.8, **{arm: self._tool_for(T_bb)})
-        lowest_pad = self._lowest_pad_drop(arm)
+        lowest_pad = self._lowest_pad_z(arm)
         drop = self.cmd[arm][2, 3] - lowest_pad  # tool point above the lowest pad point
         tool_z = floor_z + tube.height + self.release_gap + drop
         T = self.cmd[arm].copy()
@@ -582,7 +578,7 @@ class SortExpert(Expert):
         yield from self.move(1.0, **{arm: away})
         yield from self.move(1.5, **{arm: self.home[arm], "torso": self.torso_pose(crouch=0.3, lean=0.4)})
 
-    def _lowest_pad_drop(self, arm: str) -> float:
+    def _lowest_pad_z(self, arm: str) -> float:
         """Height (base frame) of the lowest pad corner for the current commanded tool pose."""
         T = self.cmd[arm]
         a, z = T[:3, 0], T[:3, 2]
@@ -590,7 +586,8 @@ class SortExpert(Expert):
         centre = T[:3, 3] + (self.kin.pad_centre - self.kin.tool_offset) * a
         return float(centre[2] - abs(a[2]) * length / 2 - abs(z[2]) * width / 2)
 
-    def world_to_base_vec(self, v: np.ndarray) -> np.ndarray:
+    def _world_vec_to_base(self, v: np.ndarray) -> np.ndarray:
+        """A horizontal world offset (x, y) in base-frame axes (for ``place_offset``)."""
         R = self.sim.T_world_base()[:3, :3]
         return R.T @ np.array([v[0], v[1], 0.0])
 
