@@ -86,3 +86,10 @@ def test_evaluate_one_episode_writes_reports_and_resumes(tmp_path):
     )
     assert ensemble["episodes"][0]["steps"] == 12
     assert json.loads((tmp_path / "eval" / "eval.json").read_text())["checkpoint"].endswith("ckpt")
+
+
+def test_bar_chart_all_or_nothing(tmp_path):
+    from dspv2.evaluation.report import bar_chart
+
+    rates = stage_rates([{"pick": True, "place": False}] * 3)
+    assert bar_chart({"m": rates}, tmp_path / "c.png").stat().st_size > 1000

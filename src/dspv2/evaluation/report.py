@@ -55,9 +55,9 @@ def bar_chart(rows: dict[str, dict[str, Rate]], path: Path, title: str = "") -> 
     for i, label in enumerate(labels):
         rates = [rows[label].get(c) for c in columns]
         vals = [100 * r.rate if r else 0.0 for r in rates]
-        err = [
-            [100 * (r.rate - r.low) if r else 0 for r in rates],
-            [100 * (r.high - r.rate) if r else 0 for r in rates],
+        err = [  # clipped at 0: at 0/n or n/n the bound equals the rate up to rounding
+            [max(0.0, 100 * (r.rate - r.low)) if r else 0 for r in rates],
+            [max(0.0, 100 * (r.high - r.rate)) if r else 0 for r in rates],
         ]
         ax.bar(x + (i - (len(labels) - 1) / 2) * width, vals, width, yerr=err, capsize=3, label=label)
     ax.set_xticks(x, columns)
