@@ -93,3 +93,19 @@ def test_bar_chart_all_or_nothing(tmp_path):
 
     rates = stage_rates([{"pick": True, "place": False}] * 3)
     assert bar_chart({"m": rates}, tmp_path / "c.png").stat().st_size > 1000
+
+
+def test_ensemble_with_observation_history_runs_past_one_chunk(tmp_path):
+    """To = 2 policies: the ensembled chunk rows start at the current step (regression: IndexError)."""
+    from tests_helpers import tiny_dp3_policy
+
+    tiny_dp3_policy().save_pretrained(tmp_path / "dp3")
+    cfg = EvalConfig(
+        checkpoint=str(tmp_path / "dp3"), episodes=1, max_steps=20, videos=0, execution="ensemble",
+        out=str(tmp_path / "e"), progress=False, env_kwargs={"image_size": 32},
+    )  # fmt: skip
+    summary = evaluate(cfg)
+    assert summary["episodes"][0]["steps"] == 20
+    # changing a setting that changes outcomes starts the campaign afresh instead of mixing results
+    again = evaluate(EvalConfig(**{**cfg.__dict__, "n_action_steps": 2, "execution": "open_loop"}))
+    assert again["config"]["execution"] == "open_loop" and len(again["episodes"]) == 1

@@ -125,6 +125,17 @@ def test_preprocess_is_idempotent_and_refuses_mixed_settings(cache):
         preprocess(other)
 
 
+def test_preprocess_overwrite_rebuilds_with_new_settings(cache):
+    tmp_path, cfg, _ = cache
+    new = PreprocessConfig(**{**to_dict(cfg), "image_size": (24, 24), "pointcloud": PC, "overwrite": True})
+    meta = preprocess(new)
+    assert meta["counts"]["written"] == 3 and not meta["errors"]
+    import h5py
+
+    with h5py.File(tmp_path / "cache" / "episodes" / "episode_000000.h5", "r") as f:
+        assert f["images/head"].shape[-2:] == (24, 24)
+
+
 def test_preprocess_reports_corrupt_episode_and_keeps_others(tmp_path):
     eps = tmp_path / "episodes"
     paths = _write_episodes(eps, 3)
@@ -233,7 +244,23 @@ def test_train_checkpoint_and_exact_resume(cache):
     )
     with pytest.raises(FileExistsError, match="--resume"):
         train(_train_cfg(tmp_path, 6, "full"))
-    with pytest.raises(ConfigError, match="cannot change"):
+    with pytest.raises(ConfigError, match="started with other"):
+        train(_train_cfg(tmp_path, 7, "full"), resume=True)  # other steps: another LR schedule
+    # the cache gains an episode: resuming would silently train on other data and statistics
+    write_episode(tmp_path / "episodes" / "episode_000009.hdf5", make_synthetic_episode(10, IMG, seed=9))
+    preprocess(
+        PreprocessConfig(
+            episodes=str(tmp_path / "episodes"),
+            out=str(tmp_path / "cache"),
+            image_size=IMG,
+            pointcloud=PC,
+            workers=1,
+            progress=False,
+        )
+    )
+    with pytest.raises(RuntimeError, match="episodes changed"):
+        train(load_resume_config(full, []), resume=True)
+    with pytest.raises(ConfigError, match="started with other \[.batch_size.\]"):
         load_resume_config(part, ["batch_size=2"])
 
 

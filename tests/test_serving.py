@@ -84,3 +84,33 @@ def test_serve_metadata_inference_errors_and_health(server):
         np.testing.assert_allclose(np.stack(first), client.infer(obs), atol=1e-5)
     with urllib.request.urlopen(f"http://{server}/healthz", timeout=10) as r:
         assert r.status == 200
+
+
+def test_serve_a_policy_with_observation_history(tmp_path):
+    """DP3 looks at two frames: the client keeps the history and sends it; the server stacks it."""
+    from dspv2.serving.server import PolicyRuntime
+    from tests_helpers import tiny_dp3_policy
+
+    tiny_dp3_policy().save_pretrained(tmp_path / "dp3")
+    runtime = PolicyRuntime(tmp_path / "dp3")
+    obs = observation(None)
+    assert runtime.metadata["n_obs_steps"] == 2
+    out = runtime.infer({"history": [obs, obs]})
+    assert out["actions"].shape == (16, 33)
+    with pytest.raises(ValueError, match="send \\{'history'"):
+        runtime.infer(obs)
+
+    class Loopback:  # the client's executor against the runtime, without a socket
+        metadata = runtime.metadata
+        sent: list = []
+
+        def infer(self, message):
+            self.sent.append(message)
+            return runtime.infer(message)["actions"]
+
+    client = Loopback()
+    ex = ChunkExecutor(client, mode="open_loop")
+    ex.reset()
+    for _ in range(3):
+        assert ex.act(obs).shape == (33,)
+    assert len(client.sent) == 1 and len(client.sent[0]["history"]) == 2

@@ -67,3 +67,5 @@ def test_parallel_collection_is_reproducible_and_never_overwrites(tmp_path):
     again = collect.collect("PickAndPlace", 3, tmp_path / "a", image_size=24, workers=1, progress=False)
     assert again["skipped"] == 2 and again["written"] == 1
     assert all((tmp_path / "a" / n).stat().st_mtime_ns == t for n, t in before.items())
+    with pytest.raises(ValueError, match="image size"):  # reusing files recorded at another size
+        collect.collect("PickAndPlace", 2, tmp_path / "a", image_size=32, workers=1, progress=False)

@@ -35,3 +35,29 @@ def tiny_dspv2_config(image: int = 28, views: tuple[str, ...] = ("head", "left_w
 
 def tiny_dspv2_policy(image: int = 28, **kw) -> DSPv2Policy:
     return DSPv2Policy(tiny_dspv2_config(image, **kw))
+
+
+def tiny_dp3_config(points: int = 64, **kw):
+    """DP3 with To = 2 (observation history, chunk starting at the previous frame), milliseconds per call."""
+    from dspv2.models.diffusion import DiffusionConfig, UNetConfig
+    from dspv2.policies.dp3.configuration_dp3 import small_config
+
+    obs = small_config().observation
+    obs.num_points = points
+    base = dict(
+        observation=obs,
+        point_channels=(16, 32),
+        encoder_dim=16,
+        state_hidden=16,
+        state_dim_out=16,
+        unet=UNetConfig(down_dims=(16, 32), blocks_per_level=1, mid_blocks=1, diffusion_step_embed_dim=16),
+        diffusion=DiffusionConfig(prediction_type="sample", num_inference_steps=2),
+    )
+    base.update(kw)
+    return small_config(**base)
+
+
+def tiny_dp3_policy(**kw):
+    from dspv2.policies.base import make_policy
+
+    return make_policy(tiny_dp3_config(**kw))

@@ -8,7 +8,7 @@ resolved through :class:`ChoiceRegistry` and a ``type`` key, as in LeRobot/dracc
 
 Example::
 
-    cfg = load_config(TrainConfig, "configs/quickstart.yaml", ["policy.dim_model=128", "steps=50"])
+    cfg = load_config(TrainConfig, "configs/train/small_cpu.yaml", ["policy.dim_model=256", "steps=50"])
 """
 
 from __future__ import annotations

@@ -1,8 +1,9 @@
 """Raw camera frames -> policy inputs, shared by the training cache and live inference.
 
-Preprocessing (``dspv2 preprocess``) and evaluation/serving both call :func:`frame_inputs`, so a
-policy sees exactly the same image resizing, point cloud crop, voxelization and point sampling at
-training and at test time. What a policy needs is described by its :class:`ObservationSpec`.
+Preprocessing (``dspv2 preprocess``) and evaluation/serving use the same functions here
+(:func:`resize_images`, :func:`cloud_voxels`, :func:`sample_points`; live inference through
+:func:`frame_inputs`), so a policy sees the same image resizing, point cloud crop, voxelization and
+point sampling at training and at test time. What a policy needs is described by its :class:`ObservationSpec`.
 
 Raw observation layout (the simulator's, and what the robot client sends)::
 
@@ -39,6 +40,9 @@ class ObservationSpec:
         num_points: the policy consumes ``points (N, 3 | 6)`` sampled from the voxel centres
             (DP3, WB-VIMA); None = no point input.
         point_sampling: farthest point sampling (DP3) or uniform random sampling.
+        render_size: (H, W) of the raw frames the policy was trained on, recorded by the trainer;
+            simulator evaluation renders at this size and resizes like preprocessing did, so depth
+            density and image filtering match training (None = render at ``image_size``).
     """
 
     views: list[str] = field(default_factory=lambda: ["head", "left_wrist", "right_wrist", "torso"])
@@ -49,6 +53,7 @@ class ObservationSpec:
     use_voxels: bool = True
     num_points: int | None = None
     point_sampling: Literal["fps", "random"] = "fps"
+    render_size: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
         if len(set(self.views)) != len(self.views):

@@ -9,7 +9,7 @@ Every stage is resumable: re-running the command skips finished episodes, reuses
 continues training from the last checkpoint and evaluation from the last finished episode.
 
     dspv2 quickstart                         # defaults: runs/quickstart
-    dspv2 quickstart out=/tmp/qs train.steps=200 eval_episodes=5
+    dspv2 quickstart out=/tmp/qs steps=200 eval_episodes=5
 """
 
 from __future__ import annotations
@@ -92,7 +92,7 @@ def _run(cfg: QuickstartConfig) -> dict:
     from dspv2.evaluation.rollout import EvalConfig, evaluate
     from dspv2.sim.collect import collect
     from dspv2.training.checkpoint import last_checkpoint
-    from dspv2.training.trainer import train
+    from dspv2.training.trainer import check_same_run, train
 
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -135,6 +135,8 @@ def _run(cfg: QuickstartConfig) -> dict:
         log_freq=10,
     )
     ckpt = last_checkpoint(run_dir)
+    if ckpt is not None:
+        check_same_run(run_dir, train_cfg)  # never report a run trained with other settings
     done = (
         ckpt is not None
         and json.loads((ckpt / "training_state" / "state.json").read_text())["step"] >= cfg.steps

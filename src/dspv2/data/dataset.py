@@ -43,7 +43,7 @@ from dspv2.constants import (
 from dspv2.embodiment import Embodiment
 from dspv2.normalization import NormalizationStats, compute_stats
 from dspv2.observation import ObservationSpec, resize_images, sample_points
-from dspv2.pointcloud import collate_voxels
+from dspv2.pointcloud import collate_voxels, crop_mask
 
 
 @dataclass
@@ -73,9 +73,10 @@ class ImageAugmentationConfig:
 class PointCloudAugmentationConfig:
     """Random planar rigid motion of the scene relative to the base (DSP v1 used SE(3) jitter).
 
-    The same transform moves the cloud and every ``pose`` component of state and action, so the
-    labels stay consistent; chassis deltas describe the base's own motion and are left unchanged,
-    so keep the ranges small. Off by default (the DSPv2 authors use none).
+    The same transform moves the cloud (then cropped to the box again) and every ``pose`` component
+    of state and action, so the labels stay consistent. Chassis deltas describe the base's own
+    motion and the RGB images cannot be moved, so keep the ranges small. Off by default (the DSPv2
+    authors use none).
     """
 
     enabled: bool = False
@@ -227,6 +228,13 @@ class ChunkDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self._ep_of)
 
+    @property
+    def source_size(self) -> tuple[int, int] | None:
+        """(H, W) of the raw frames the cache was built from (None for caches that did not record it)."""
+        sizes = {tuple(self.cache.meta["episodes"][n].get("source_size") or ()) for n in self.episodes}
+        sizes.discard(())
+        return next(iter(sizes)) if len(sizes) == 1 else None
+
     def batch_augmentation(self) -> nn.Module | None:
         enabled = self.cfg.image_augmentation.enabled and self.policy_config.image_augmentation
         if not (self.train and enabled and OBS_IMAGES in self.keys):
@@ -272,10 +280,12 @@ class ChunkDataset(torch.utils.data.Dataset):
             sample[ACTION] = action = self._move_poses(action, T)
             vs = self.spec.pointcloud.voxel_size
             moved = []
+            box = self.spec.pointcloud
             for _, feats in feats_per_frame:
                 xyz = geometry.transform_points(T, feats[:, :3].astype(np.float64))
-                feats = np.concatenate([xyz.astype(np.float32), feats[:, 3:]], 1)
-                moved.append((np.floor(xyz / vs).astype(np.int32), feats))
+                keep = crop_mask(xyz, box.crop_low, box.crop_high)  # the crop box stays where it was
+                feats = np.concatenate([xyz.astype(np.float32), feats[:, 3:]], 1)[keep]
+                moved.append((np.floor(xyz[keep] / vs).astype(np.int32), feats))
             feats_per_frame = moved
         if OBS_VOXEL_COORDS in self.keys:
             coords, feats = feats_per_frame[-1]

@@ -122,8 +122,8 @@ def process_episode(source: Path, cfg: PreprocessConfig, config_hash: str) -> di
     """Convert one episode into its cache file; returns its index entry (or a skip/error record)."""
     out = Path(cfg.out)
     target = cache_file(out, source)
-    status = _up_to_date(target, source, config_hash)
-    if status is True and not cfg.overwrite:
+    status = None if cfg.overwrite else _up_to_date(target, source, config_hash)
+    if status is True:
         with h5py.File(target, "r") as f:
             return {"name": source.stem, "status": "cached", **json.loads(f.attrs["index"])}
     comp = None if cfg.compression == "none" else cfg.compression
@@ -155,7 +155,17 @@ def process_episode(source: Path, cfg: PreprocessConfig, config_hash: str) -> di
                     cam = cfg.depth_camera
                     if not ep.has_depth(cam):
                         raise EpisodeError(f"camera {cam!r} has no depth", source, f"/cameras/{cam}/depth")
+                    if not ep.extrinsics_known(cam):
+                        raise EpisodeError(
+                            f"camera {cam!r} has no known T_base_cam: no base-frame cloud",
+                            source,
+                            f"/cameras/{cam}/T_base_cam",
+                        )
                     intr, T = ep.intrinsics(cam), ep.T_base_cam(cam)
+                    if not np.any(intr):
+                        raise EpisodeError(
+                            f"camera {cam!r} has unknown intrinsics", source, f"/cameras/{cam}/intrinsics"
+                        )
                     coords_all, feats_all, points = [], [], []
                     for t in range(n):
                         colour = ep.rgb(cam, t) if cfg.voxel_colors else None
@@ -183,6 +193,7 @@ def process_episode(source: Path, cfg: PreprocessConfig, config_hash: str) -> di
                         f.create_dataset("points", data=np.stack(points), compression=comp)
                 index = {
                     "source": str(source),
+                    "source_size": list(ep.image_size(cfg.depth_camera if cfg.pointcloud else views[0])),
                     "frames": n,
                     "fps": ep.fps,
                     "task": ep.task,
@@ -277,6 +288,8 @@ def preprocess(cfg: PreprocessConfig) -> dict[str, Any]:
         NormalizationStats(
             {"state": compute_stats(np.concatenate(states)), "action": compute_stats(np.concatenate(actions))}
         ).save(out / "normalization.json")
+    if not episodes and meta_path.is_file():
+        return meta  # nothing usable was built: keep the existing index rather than emptying it
     tmp = meta_path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(meta, indent=1))
     tmp.replace(meta_path)

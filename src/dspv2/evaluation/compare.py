@@ -115,11 +115,18 @@ def run_compare(cfg: CompareConfig) -> dict[str, Any]:
     from dspv2.pointcloud import PointCloudConfig
     from dspv2.sim.collect import collect
     from dspv2.training.checkpoint import last_checkpoint
-    from dspv2.training.config import TrainConfig
-    from dspv2.training.trainer import train
+    from dspv2.training.config import EMAConfig, TrainConfig
+    from dspv2.training.trainer import check_same_run, train
 
     out = Path(cfg.out)
     presets = {p: policy_preset(p, cfg.size, cfg.policy_overrides.get(p, [])) for p in cfg.policies}
+    for name, pcfg in presets.items():  # fail before hours of training, not after
+        h, w = pcfg.observation.image_size
+        if pcfg.observation.views and h != w:
+            raise ConfigError(
+                f"{name}: observation.image_size {h}x{w} is not square, and the simulator renders square "
+                f"images; override it, e.g. policy_overrides.{name}='[\"observation.image_size=[{h},{h}]\"]'"
+            )
     sizes = {tuple(c.observation.image_size) for c in presets.values() if c.observation.views}
     image_size = cfg.image_size or (max(s[0] for s in sizes) if sizes else 96)
     results: dict[str, Any] = {"config": to_dict(cfg), "tasks": {}}
@@ -146,8 +153,10 @@ def run_compare(cfg: CompareConfig) -> dict[str, Any]:
             )
             run_name = f"{name}-{cfg.size}"
             run_dir = out / task / run_name
+            ema_decay = getattr(type(pcfg), "recommended_ema_decay", None)  # DP / DP3 train with EMA
             tcfg = TrainConfig(
                 policy=pcfg,
+                ema=EMAConfig(enabled=ema_decay is not None, decay=ema_decay or 0.999),
                 dataset=DatasetConfig(cache_dir=str(cache), val_fraction=0.1),
                 output_dir=str(out / task),
                 run_name=run_name,
@@ -160,6 +169,8 @@ def run_compare(cfg: CompareConfig) -> dict[str, Any]:
                 val_batches=5,
             )
             ckpt = last_checkpoint(run_dir)
+            if ckpt is not None:
+                check_same_run(run_dir, tcfg)  # reuse a run only if it was trained with these settings
             finished = (
                 ckpt is not None
                 and json.loads((ckpt / "training_state" / "state.json").read_text())["step"] >= cfg.steps

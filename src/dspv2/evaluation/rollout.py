@@ -63,6 +63,10 @@ class EvalConfig:
             raise ValueError("videos and ensemble_decay must be >= 0")
 
 
+# EvalConfig fields that do not change an episode's outcome (a campaign may resume across them)
+_NOT_RESULTS = frozenset({"episodes", "videos", "progress", "out", "checkpoint"})
+
+
 def resolve_checkpoint(path: str | Path) -> Path:
     """Accept a pretrained folder, a checkpoint step folder, or a run folder."""
     p = Path(path)
@@ -121,11 +125,9 @@ def run_episode(
     """One rollout; returns its record (stages, success, steps, timings) and video frames."""
     obs, info = env.reset(seed=seed)
     policy.reset()
-    ensembler = (
-        TemporalEnsembler(cfg.ensemble_decay, policy.config.chunk_size)
-        if cfg.execution == "ensemble"
-        else None
-    )
+    torch.manual_seed(seed)  # sampling policies (diffusion) draw the same noise whatever the run order
+    horizon = policy.config.chunk_size - policy.config.first_executed  # chunk rows from now on
+    ensembler = TemporalEnsembler(cfg.ensemble_decay, horizon) if cfg.execution == "ensemble" else None
     frames = [tile_cameras(obs)] if record else []
     infer_ms: list[float] = []
     steps, t0 = 0, time.perf_counter()
@@ -140,8 +142,7 @@ def run_episode(
             if not queued:
                 infer_ms.append(1000 * (time.perf_counter() - tic))
         else:
-            if policy.config.n_obs_steps > 1:
-                batch = policy._stack_history(batch)
+            batch = policy.observe(batch)
             chunk = policy.predict_action_chunk(batch)[0, policy.config.first_executed :]
             action = policy.embodiment.standardize(ensembler.step(steps, chunk))
             infer_ms.append(1000 * (time.perf_counter() - tic))
@@ -181,10 +182,10 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     name = cfg.task + (f"-{cfg.variant}" if cfg.variant else "")
     out = Path(cfg.out) if cfg.out else default_output_dir(ckpt) / name
     out.mkdir(parents=True, exist_ok=True)
-    h, w = spec.image_size
+    h, w = spec.render_size or spec.image_size  # the resolution the training frames had
     if h != w:
-        raise ValueError(f"the simulator renders square images; policy image_size is {spec.image_size}")
-    env_kwargs = {"image_size": int(h), **cfg.env_kwargs}  # render at the policy's size: no resize
+        raise ValueError(f"the simulator renders square images; the policy needs {h}x{w}")
+    env_kwargs = {"image_size": int(h), **cfg.env_kwargs}
     if cfg.variant:
         env_kwargs["variant"] = cfg.variant
     env = gym.make(f"dspv2/{cfg.task}-v0", **env_kwargs)
@@ -192,9 +193,11 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
 
     result_path = out / "eval.json"
     done: dict[int, dict[str, Any]] = {}
-    if result_path.is_file():
+    if result_path.is_file():  # resume only a campaign of the same checkpoint and settings
         old = json.loads(result_path.read_text())
-        if old.get("checkpoint") == str(ckpt) and old.get("config", {}).get("execution") == cfg.execution:
+        same = {k: v for k, v in to_dict(cfg).items() if k not in _NOT_RESULTS}
+        before = {k: v for k, v in old.get("config", {}).items() if k not in _NOT_RESULTS}
+        if old.get("checkpoint") == str(ckpt) and same == before:
             done = {r["seed"]: r for r in old.get("episodes", [])}
     seeds = [cfg.seed + i for i in range(cfg.episodes)]
     bar = tqdm(seeds, desc=f"eval {name}", unit="ep", disable=not cfg.progress)

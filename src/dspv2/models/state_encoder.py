@@ -56,7 +56,8 @@ class StateEncoder(nn.Module):
         self.cfg = cfg
         self.state_dim = state_dim
         self.entry_names = list(entry_names) if entry_names is not None else None
-        self.mask_value = nn.Parameter(torch.zeros(state_dim))  # what a masked entry reads as
+        # what a masked entry reads as; frozen when masking is off, so DDP sees no unused parameter
+        self.mask_value = nn.Parameter(torch.zeros(state_dim), requires_grad=cfg.mask_prob > 0)
         layers: list[nn.Module] = []
         width = state_dim
         for hidden in cfg.hidden_dims:

@@ -14,6 +14,7 @@ checkpoint cannot silently be paired with the wrong statistics.
 from __future__ import annotations
 
 import abc
+import copy
 import json
 from collections import deque
 from dataclasses import dataclass, field
@@ -145,10 +146,6 @@ class PolicyConfig(ChoiceRegistry):
         return self.embodiment.dim
 
     @property
-    def views(self) -> list[str]:
-        return self.embodiment.view_names
-
-    @property
     def input_keys(self) -> tuple[str, ...]:
         """The observation keys the policy consumes (and the dataset must provide)."""
         keys = [OBS_STATE]
@@ -181,6 +178,7 @@ class Policy(nn.Module, abc.ABC):
         super().__init__()
         if not isinstance(config, self.config_class):
             raise TypeError(f"{type(self).__name__} needs a {self.config_class.__name__}, got {type(config)}")
+        config = copy.deepcopy(config)  # the policy owns its config (it may record facts into it)
         self.config = config
         self.embodiment = config.embodiment
         dim = self.embodiment.dim
@@ -245,23 +243,37 @@ class Policy(nn.Module, abc.ABC):
     def select_action(self, obs: dict[str, Any]) -> torch.Tensor:
         """One action (B, D) per call; a new chunk is predicted when the queue runs dry."""
         self.eval()
-        if self.config.n_obs_steps > 1:
-            obs = self._stack_history(obs)
+        obs = self.observe(obs)
         if not self._queue:
             k = self.config.first_executed
             chunk = self.predict_action_chunk(obs)[:, k : k + self.config.n_action_steps]
             self._queue.extend(chunk.transpose(0, 1))
         return self._queue.popleft()
 
-    def _stack_history(self, obs: dict[str, Any]) -> dict[str, Any]:
-        """Keep the last To single-frame observations; the first one is repeated at episode start."""
+    def observe(self, obs: dict[str, Any]) -> dict[str, Any]:
+        """Add one single-frame observation to the history and return the stacked To frames.
+
+        The first frame of an episode is repeated to fill the history (the dataset's convention).
+        For To = 1 the observation is returned as it is.
+        """
+        if self.config.n_obs_steps == 1:
+            return obs
         keys = [k for k in self.config.input_keys if k in obs]
         frame = {k: obs[k] for k in keys}
         if not self._obs_history:
             self._obs_history.extend([frame] * self.config.n_obs_steps)
         else:
             self._obs_history.append(frame)
-        return {k: torch.stack([f[k] for f in self._obs_history], 1) for k in keys}
+        return self.stack_frames(list(self._obs_history))
+
+    def stack_frames(self, frames: list[dict[str, Any]]) -> dict[str, Any]:
+        """Single-frame batches (oldest first) -> one batch with a time axis after the batch axis."""
+        if len(frames) != self.config.n_obs_steps:
+            raise ValueError(
+                f"{self.name}: needs {self.config.n_obs_steps} observation frames, got {len(frames)}"
+            )
+        keys = [k for k in self.config.input_keys if k in frames[0]]
+        return {k: torch.stack([f[k] for f in frames], 1) for k in keys}
 
     def reset(self) -> None:
         self._queue.clear()

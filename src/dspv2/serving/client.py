@@ -74,6 +74,7 @@ class ChunkExecutor:
         meta = client.metadata
         self.first = int(meta.get("first_executed", 0))
         self.steps = int(meta["n_action_steps"])
+        self.n_obs = int(meta.get("n_obs_steps", 1))
         self.horizon = int(meta["chunk_size"]) - self.first
         self.quats = _quaternion_slices(meta["embodiment"])
         self.reset()
@@ -81,16 +82,26 @@ class ChunkExecutor:
     def reset(self) -> None:
         self.queue: deque[np.ndarray] = deque()
         self.chunks: deque[tuple[int, np.ndarray]] = deque()
+        self.history: deque[dict[str, Any]] = deque(maxlen=self.n_obs)
         self.t = 0
 
+    def _infer(self) -> np.ndarray:
+        if self.n_obs == 1:
+            return self.client.infer(self.history[-1])[self.first :]
+        return self.client.infer({"history": list(self.history)})[self.first :]
+
     def act(self, obs: dict[str, Any]) -> np.ndarray:
+        """The action for this control step; every observation enters the history (To > 1)."""
+        if not self.history:
+            self.history.extend([obs] * self.n_obs)  # episode start: repeat the first frame
+        else:
+            self.history.append(obs)
         if self.mode == "open_loop":
             if not self.queue:
-                chunk = self.client.infer(obs)[self.first :]
-                self.queue.extend(chunk[: self.steps])
+                self.queue.extend(self._infer()[: self.steps])
             action = self.queue.popleft()
         else:
-            self.chunks.append((self.t, self.client.infer(obs)[self.first :]))
+            self.chunks.append((self.t, self._infer()))
             while self.t - self.chunks[0][0] >= self.horizon:
                 self.chunks.popleft()
             preds = np.stack([c[self.t - t0] for t0, c in self.chunks])

@@ -2,7 +2,9 @@
 
 On connect the server sends the policy's metadata (method, embodiment layout, cameras, image size,
 chunk size, control hints). Each message from the client is one raw observation (the simulator's
-layout: ``rgb``, ``depth``, ``intrinsics``, ``T_base_cam``, ``state``); the reply is
+layout: ``rgb``, ``depth``, ``intrinsics``, ``T_base_cam``, ``state``) — or, for methods that look
+at To > 1 frames (``n_obs_steps`` in the metadata), ``{"history": [To observations, oldest
+first]}`` (the client keeps the history, so the server holds no per-robot state); the reply is
 ``{"actions": (T, D) float32 in robot units, "timing": {...}}`` or ``{"error": "..."}`` — a bad
 observation never takes the server down. ``GET /healthz`` answers 200 for load balancers and
 watchdogs.
@@ -55,9 +57,21 @@ class PolicyRuntime:
             "first_executed": cfg.first_executed,
         }
 
-    def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
+    def infer(self, message: dict[str, Any]) -> dict[str, Any]:
+        """One observation, or ``{"history": [obs_{t-To+1}, ..., obs_t]}`` for methods with To > 1."""
         t0 = time.perf_counter()
-        batch = self.processor(obs)
+        to = self.policy.config.n_obs_steps
+        if "history" in message:
+            frames = message["history"]
+            if not isinstance(frames, list) or len(frames) != to:
+                raise ValueError(f"'history' must be a list of {to} observations (oldest first)")
+            batch = self.policy.stack_frames([self.processor(f) for f in frames])
+        elif to > 1:
+            raise ValueError(
+                f"{self.policy.name} looks at {to} frames: send {{'history': [{to} observations]}}"
+            )
+        else:
+            batch = self.processor(message)
         t1 = time.perf_counter()
         chunk = self.policy.predict_action_chunk(batch)[0]
         actions = chunk.float().cpu().numpy()

@@ -116,6 +116,28 @@ def _collect_worker(job: dict[str, Any]) -> dict[str, Any]:
     return {"results": results}
 
 
+def _check_existing(path: Path, task: str, variant: str | None, image_size: int) -> None:
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            got = (
+                f.attrs.get("task"),
+                f.attrs.get("variant") or "",
+                int(f["metadata"].attrs.get("image_size", -1)),
+            )
+    except (OSError, KeyError) as err:
+        raise ValueError(
+            f"{path} exists but cannot be read ({err}); move it away or pass overwrite"
+        ) from None
+    want = (task, variant or "", image_size)
+    if got[0] != want[0] or got[1] != want[1] or (got[2] != -1 and got[2] != want[2]):
+        raise ValueError(
+            f"{path} holds (task, variant, image size) = {got}, not {want}; use another output folder "
+            "(existing episodes are never replaced silently)"
+        )
+
+
 def collect(
     task: str,
     episodes: int,
@@ -145,6 +167,11 @@ def collect(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     seeds = [seed_start + i for i in range(episodes)]
+    if not overwrite:  # existing files are reused: they must be what this call would have written
+        for seed in seeds:
+            path = out / episode_filename(seed)
+            if path.exists():
+                _check_existing(path, task, variant, image_size)
     base = {
         "task": task,
         "variant": variant,

@@ -129,6 +129,7 @@ def load_training_state(
             raise FileNotFoundError(f"{ckpt}: run has EMA enabled but the checkpoint has no ema.pt")
         ema.load_state_dict(torch.load(ema_file, map_location="cpu", weights_only=True))
     rng_file = state_dir / f"rng_rank{rank}.pt"
-    if rng_file.is_file():
-        set_rng_state(torch.load(rng_file, weights_only=False))
+    if not rng_file.is_file():
+        raise FileNotFoundError(f"{ckpt}: no {rng_file.name}; resuming without it would not be exact")
+    set_rng_state(torch.load(rng_file, weights_only=False))
     return info

@@ -2,10 +2,10 @@
 
 Examples::
 
-    dspv2 train --config configs/quickstart.yaml dataset.cache_dir=data/cache steps=2000
-    dspv2 train --config configs/sim-pick_and_place.yaml --policy dp3
-    dspv2 train --resume runs/quickstart            # continue exactly where it stopped
-    torchrun --nproc-per-node 4 $(which dspv2) train --config configs/paper-s1.yaml
+    dspv2 train --config configs/train/small_cpu.yaml dataset.cache_dir=data/cache steps=2000
+    dspv2 train --config configs/train/pick_and_place.yaml --policy dp3 run_name=pnp_dp3
+    dspv2 train --resume runs/small_cpu             # continue exactly where it stopped
+    torchrun --nproc-per-node 4 $(which dspv2) train --config configs/train/pick_and_place.yaml
 """
 
 from __future__ import annotations

@@ -29,7 +29,9 @@ from torch.utils.data import DataLoader, Sampler
 from tqdm.auto import tqdm
 
 from dspv2.configs import ConfigError, load_config, save_config, to_dict
+from dspv2.constants import NORMALIZATION_NAME
 from dspv2.data.dataset import build_datasets, collate_samples
+from dspv2.normalization import NormalizationStats
 from dspv2.policies.base import make_policy
 from dspv2.training.checkpoint import last_checkpoint, load_training_state, rng_state, save_checkpoint
 from dspv2.training.config import TrainConfig
@@ -155,9 +157,14 @@ def load_resume_config(run_dir: str | Path, overrides: list[str]) -> TrainConfig
     if not cfg_file.is_file():
         raise FileNotFoundError(f"--resume {run_dir}: no config.yaml (not a run folder)")
     where = [f"output_dir={run_dir.parent}", f"run_name={run_dir.name}"]  # the folder may have moved
-    saved = load_config(TrainConfig, cfg_file, where)
     cfg = load_config(TrainConfig, cfg_file, [*where, *overrides])
-    allowed = {
+    check_same_run(run_dir, cfg)
+    return cfg
+
+
+# settings that may differ when a run is resumed (they do not change what is computed)
+RESUMABLE_CHANGES = frozenset(
+    {
         "stop_at_step",
         "log_freq",
         "save_freq",
@@ -167,11 +174,22 @@ def load_resume_config(run_dir: str | Path, overrides: list[str]) -> TrainConfig
         "num_workers",
         "keep_last",
     }
-    a, b = to_dict(saved), to_dict(cfg)
-    changed = sorted(k for k in a if a[k] != b[k] and k not in allowed)
+)
+
+
+def check_same_run(run_dir: Path, cfg: TrainConfig) -> None:
+    """Refuse to continue a run with other settings than it was started with (its results would mix)."""
+    cfg_file = Path(run_dir) / "config.yaml"
+    if not cfg_file.is_file():
+        raise FileNotFoundError(f"{run_dir}: no config.yaml (not a run folder)")
+    where = [f"output_dir={Path(run_dir).parent}", f"run_name={Path(run_dir).name}"]
+    a, b = to_dict(load_config(TrainConfig, cfg_file, where)), to_dict(cfg)
+    changed = sorted(k for k in a if a[k] != b[k] and k not in RESUMABLE_CHANGES)
     if changed:
-        raise ConfigError(f"--resume {run_dir}: cannot change {changed} of a run (only {sorted(allowed)})")
-    return cfg
+        raise ConfigError(
+            f"{run_dir} was started with other {changed}; resume it with its own settings "
+            f"(only {sorted(RESUMABLE_CHANGES)} may change) or start a new run_name"
+        )
 
 
 def train(cfg: TrainConfig, resume: bool = False) -> Path:
@@ -181,13 +199,31 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
         dist.init_process_group("nccl" if torch.cuda.is_available() and cfg.device != "cpu" else "gloo")
     device = _resolve_device(cfg, d)
     run_dir = prepare_run_dir(cfg, resume)
+    if resume:
+        check_same_run(run_dir, cfg)
     if d.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
         save_config(cfg, run_dir / "config.yaml")
     _seed_everything(cfg.seed + d.rank)
 
     train_ds, val_ds, stats = build_datasets(cfg.dataset, cfg.policy, seed=cfg.seed)
+    split = {"train_episodes": train_ds.episodes, "val_episodes": val_ds.episodes if val_ds else []}
+    ckpt = last_checkpoint(run_dir) if resume else None
+    if resume:
+        if ckpt is None:
+            raise FileNotFoundError(f"--resume {run_dir}: no complete checkpoint found")
+        saved = json.loads((ckpt / "training_state" / "state.json").read_text())
+        for key, names in split.items():
+            if key in saved and saved[key] != names:
+                raise RuntimeError(
+                    f"{ckpt}: the cache's {key.split('_')[0]} episodes changed since this run started "
+                    f"({len(saved[key])} then, {len(names)} now); resuming would train on other data"
+                )
+        # the statistics the weights were trained with, not ones recomputed from a changed cache
+        stats = NormalizationStats.load(ckpt / "pretrained" / NORMALIZATION_NAME)
     policy = make_policy(cfg.policy, stats).to(device)
+    if train_ds.source_size is not None:  # recorded in the checkpoint: evaluation renders at it
+        policy.config.observation.render_size = tuple(train_ds.source_size)
     model: torch.nn.Module = policy
     if d.enabled:
         model = DistributedDataParallel(
@@ -213,10 +249,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
     )
 
     step = 0
-    if resume:
-        ckpt = last_checkpoint(run_dir)
-        if ckpt is None:
-            raise FileNotFoundError(f"--resume {run_dir}: no complete checkpoint found")
+    if ckpt is not None:
         info = load_training_state(ckpt, policy, optimizer, scheduler, ema, d.rank)
         if info.get("world_size", 1) != d.world_size:
             raise RuntimeError(
@@ -271,7 +304,12 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
         disable=not (d.is_main and cfg.progress),
     )
     t_log, samples_since = time.perf_counter(), 0
-    history: list[dict[str, float]] = []
+
+    def record(row: dict[str, float]) -> None:
+        if d.is_main:  # appended as it happens: a crash keeps the history up to that point
+            with (run_dir / "train_history.jsonl").open("a") as f:
+                f.write(json.dumps(row) + "\n")
+
     policy.train()
     end = min(cfg.steps, cfg.stop_at_step or cfg.steps)
     while step < end:
@@ -307,7 +345,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
             row.update({f"train/{k}": float(v) for k, v in metrics.items()})
             if grad_norm is not None:
                 row["grad_norm"] = grad_norm
-            history.append(row)
+            record(row)
             if writer is not None:
                 for k, v in row.items():
                     if k != "step":
@@ -319,7 +357,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
             val_loss = evaluate_loss(ema.averaged if ema else policy, val_ds, cfg, device, d, autocast)
             if writer is not None:
                 writer.add_scalar("val/loss", val_loss, step)
-            history.append({"step": step, "val_loss": val_loss})
+            record({"step": step, "val_loss": val_loss})
             bar.set_postfix(loss=f"{loss_value:.4f}", val=f"{val_loss:.4f}")
 
         if step % cfg.save_freq == 0 or step == end:
@@ -334,15 +372,12 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
                     scheduler,
                     ema,
                     states,
+                    extra=split,
                     keep_last=cfg.keep_last,
                 )
             if d.enabled:
                 dist.barrier()
     bar.close()
-    if d.is_main:
-        with (run_dir / "train_history.jsonl").open("a") as f:
-            for row in history:
-                f.write(json.dumps(row) + "\n")
     if writer is not None:
         writer.close()
     return run_dir
@@ -362,12 +397,15 @@ def evaluate_loss(policy, val_ds, cfg: TrainConfig, device, d: DistInfo, autocas
     """Mean loss over the first ``val_batches`` batches of the held-out episodes (fixed order)."""
     was_training = policy.training
     policy.eval()
+    n = min(len(val_ds), cfg.batch_size * cfg.val_batches)
+    spread = np.linspace(0, len(val_ds) - 1, n).round().astype(int)  # every phase of every episode
     loader = DataLoader(
         val_ds,
         batch_size=cfg.batch_size,
-        sampler=[(i, 0) for i in range(len(val_ds))][: cfg.batch_size * cfg.val_batches],
+        sampler=[(int(i), 0) for i in spread],
         num_workers=0,
         collate_fn=collate_samples,
+        generator=torch.Generator().manual_seed(0),  # must not draw from the global RNG (exact resume)
     )
     total, count = 0.0, 0
     for batch in loader:

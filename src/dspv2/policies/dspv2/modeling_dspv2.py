@@ -124,6 +124,7 @@ class DSPv2Policy(Policy):
         for comp in emb.components:
             if comp.name != emb.chassis:
                 names += [f"{comp.name}[{i}]" for i in range(comp.dim)]
+        config = self.config  # the policy's own copy
         backbone = None
         if restore and config.vision_backbone is not None:
             backbone = Dinov2Config(**config.vision_backbone)
