@@ -321,3 +321,19 @@ def test_ddp_two_processes_match_one(cache):
     w2 = load_file(tmp_path / "runs/ddp2/checkpoints/000001/pretrained/model.safetensors")
     for k in w1:
         torch.testing.assert_close(w1[k], w2[k], rtol=1e-4, atol=1e-6)
+
+
+def test_preprocess_leaves_the_callers_thread_count_alone(tmp_path):
+    threads = torch.get_num_threads()
+    _write_episodes(tmp_path / "episodes", 1)
+    preprocess(
+        PreprocessConfig(
+            episodes=str(tmp_path / "episodes"),
+            out=str(tmp_path / "c"),
+            image_size=IMG,
+            pointcloud=PC,
+            workers=1,
+            progress=False,
+        )
+    )
+    assert torch.get_num_threads() == threads

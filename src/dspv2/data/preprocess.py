@@ -214,10 +214,13 @@ def process_episode(source: Path, cfg: PreprocessConfig, config_hash: str) -> di
     return {"name": source.stem, "status": "written", **index}
 
 
-def _worker(args: tuple[Path, PreprocessConfig, str]) -> dict[str, Any]:
+def _init_pool_worker() -> None:
     import torch
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(1)  # one process per core: no oversubscription
+
+
+def _worker(args: tuple[Path, PreprocessConfig, str]) -> dict[str, Any]:
     source, cfg, config_hash = args
     try:
         return process_episode(source, cfg, config_hash)
@@ -251,7 +254,7 @@ def preprocess(cfg: PreprocessConfig) -> dict[str, Any]:
     else:
         import multiprocessing as mp
 
-        with mp.get_context("spawn").Pool(cfg.workers) as pool:
+        with mp.get_context("spawn").Pool(cfg.workers, initializer=_init_pool_worker) as pool:
             for res in pool.imap_unordered(_worker, jobs):
                 results.append(res)
                 bar.update(1)
