@@ -260,7 +260,7 @@ def test_train_checkpoint_and_exact_resume(cache):
     )
     with pytest.raises(RuntimeError, match="episodes changed"):
         train(load_resume_config(full, []), resume=True)
-    with pytest.raises(ConfigError, match="started with other \[.batch_size.\]"):
+    with pytest.raises(ConfigError, match=r"started with other \[.batch_size.\]"):
         load_resume_config(part, ["batch_size=2"])
 
 
