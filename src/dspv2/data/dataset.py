@@ -209,6 +209,11 @@ class ChunkDataset(torch.utils.data.Dataset):
                     f"policy.observation.pointcloud {to_dict(self.spec.pointcloud)}; preprocess again "
                     "with the policy's settings"
                 )
+            if cfg.get("depth_camera", "head") != self.spec.depth_camera:
+                raise ConfigError(
+                    f"{self.cache.root}: cache clouds come from camera {cfg.get('depth_camera')!r}, the policy "
+                    f"uses {self.spec.depth_camera!r}"
+                )
             if self.spec.voxel_colors and not cfg.get("voxel_colors"):
                 raise ConfigError(
                     f"{self.cache.root}: policy needs coloured voxels; preprocess with voxel_colors=true"
