@@ -211,8 +211,8 @@ class ChunkDataset(torch.utils.data.Dataset):
                 )
             if cfg.get("depth_camera", "head") != self.spec.depth_camera:
                 raise ConfigError(
-                    f"{self.cache.root}: cache clouds come from camera {cfg.get('depth_camera')!r}, the policy "
-                    f"uses {self.spec.depth_camera!r}"
+                    f"{self.cache.root}: cache clouds come from camera {cfg.get('depth_camera')!r}, "
+                    f"the policy uses {self.spec.depth_camera!r}"
                 )
             if self.spec.voxel_colors and not cfg.get("voxel_colors"):
                 raise ConfigError(
