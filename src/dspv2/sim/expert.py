@@ -70,6 +70,26 @@ def frame_from_x(x_axis: np.ndarray, up: tuple[float, float, float] = (0.0, 0.0,
     return np.stack([x, y, np.cross(x, y)], axis=1)
 
 
+def planar_frame(pose: np.ndarray, height: float, inverse: bool = False) -> np.ndarray:
+    """4x4 world pose of a base frame at planar pose (x, y, yaw), ``height`` above the floor."""
+    T = geometry.se2_to_matrix(np.asarray(pose, float))
+    T[2, 3] = height
+    return geometry.invert_transform(T) if inverse else T
+
+
+def raised(T: np.ndarray, dz: float) -> np.ndarray:
+    """A copy of the 4x4 pose ``T`` moved up by ``dz``."""
+    out = T.copy()
+    out[2, 3] += dz
+    return out
+
+
+def rot2d(yaw: float) -> np.ndarray:
+    """2x2 rotation matrix of a planar angle."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s], [s, c]])
+
+
 @dataclass
 class _Motion:
     start: np.ndarray | float

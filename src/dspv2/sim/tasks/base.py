@@ -23,17 +23,18 @@ when all stages are done or ``failure`` is set.
 from __future__ import annotations
 
 import abc
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
 from dspv2.sim.mjcf import Lighting, SceneBuilder
+from dspv2.sim.simulation import Simulation
 
 if TYPE_CHECKING:
     from dspv2.sim.env import SimEnv
     from dspv2.sim.expert import Expert
-    from dspv2.sim.simulation import Simulation
 
 
 @dataclass
@@ -81,6 +82,16 @@ class Task(abc.ABC):
     def bind(self, sim: Simulation) -> None:  # noqa: B027 - optional hook
         """Cache model ids once after compilation."""
 
+    def bind_common(self, sim: Simulation) -> None:
+        """Cache the ids every task uses: ``floor_geoms``, ``robot_geoms`` and each gripper's ``pads``."""
+        m = sim.model
+        self.floor_geoms = frozenset({m.geom("floor").id})
+        self.robot_geoms = sim.geoms_of("base", subtree=True)
+        self.pads = {
+            side: (frozenset({m.geom(f"{side}_pad_a").id}), frozenset({m.geom(f"{side}_pad_b").id}))
+            for side in ("left", "right")
+        }
+
     # -- episode -----------------------------------------------------------------------------
     @abc.abstractmethod
     def reset(self, sim: Simulation, rng: np.random.Generator) -> None:
@@ -91,6 +102,19 @@ class Task(abc.ABC):
     @abc.abstractmethod
     def evaluate(self, sim: Simulation) -> TaskStatus:
         """Stage flags and failure from the physics state; called after every control step."""
+
+    # -- helpers for reset / evaluate --------------------------------------------------------
+    @staticmethod
+    def place_static(sim: Simulation, body: str, xy: Any, yaw: float, z: float = 0.0) -> None:
+        """Reset-time placement of a mocap (static) body at ``(xy[0], xy[1], z)``, turned by ``yaw``."""
+        i = int(sim.model.body_mocapid[sim.model.body(body).id])
+        sim.data.mocap_pos[i] = [xy[0], xy[1], z]
+        sim.data.mocap_quat[i] = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]  # wxyz
+
+    def held(self, pairs: set[tuple[int, int]], geoms: frozenset[int]) -> bool:
+        """Whether both pads of at least one gripper touch ``geoms`` (``pairs`` from ``contact_pairs``)."""
+        touch = Simulation.touching
+        return any(touch(pairs, geoms, a) and touch(pairs, geoms, b) for a, b in self.pads.values())
 
     def privileged(self, sim: Simulation) -> dict[str, Any]:
         """Ground-truth quantities an expert may plan with (object poses, goal positions)."""

@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from dspv2 import geometry
-from dspv2.sim.expert import Expert
+from dspv2.sim.expert import Expert, raised
 from dspv2.sim.mjcf import COLLIDE_WORLD, VISUAL, SceneBuilder, sub
 from dspv2.sim.simulation import Simulation
 from dspv2.sim.tasks import register_task
@@ -293,20 +293,12 @@ class Bowling(Task):
         )
 
     def bind(self, sim: Simulation) -> None:
+        self.bind_common(sim)
         m = sim.model
         self.ball_geoms = sim.geoms_of("ball")
         self.table_geoms = sim.geoms_of("side_table", "ball_stand")
-        self.floor_geoms = frozenset({m.geom("floor").id})
-        self.robot_geoms = sim.geoms_of("base", subtree=True)
         self.pin_names = [f"pin{i}" for i in range(self.pin.count)]
         self.pin_geoms = sim.geoms_of(*self.pin_names)
-        self.pads = {
-            side: (frozenset({m.geom(f"{side}_pad_a").id}), frozenset({m.geom(f"{side}_pad_b").id}))
-            for side in ("left", "right")
-        }
-        self.table_mocap = int(m.body_mocapid[m.body("side_table").id])
-        self.lane_mocap = int(m.body_mocapid[m.body("lane").id])
-        self.stand_mocap = int(m.body_mocapid[m.body("ball_stand").id])
         self.pin_body_ids = [m.body(n).id for n in self.pin_names]
         self.ball_body = m.body("ball").id
 
@@ -323,10 +315,8 @@ class Bowling(Task):
         ct, st = math.cos(table_yaw), math.sin(table_yaw)
         local = np.array([-t.depth / 2 + rng.uniform(0.13, 0.17), rng.uniform(-0.2, 0.2)])
         table_xy = ball_xy - (local[0] * np.array([ct, st]) + local[1] * np.array([-st, ct]))
-        sim.data.mocap_pos[self.table_mocap] = [table_xy[0], table_xy[1], 0.0]
-        sim.data.mocap_quat[self.table_mocap] = [math.cos(table_yaw / 2), 0, 0, math.sin(table_yaw / 2)]
-        sim.data.mocap_pos[self.stand_mocap] = [ball_xy[0], ball_xy[1], t.top_height]
-        sim.data.mocap_quat[self.stand_mocap] = [1.0, 0.0, 0.0, 0.0]
+        self.place_static(sim, "side_table", table_xy, table_yaw)
+        self.place_static(sim, "ball_stand", ball_xy, 0.0, t.top_height)
         ring_h = math.sqrt((b.radius + t.stand_tube) ** 2 - t.stand_radius**2 * math.cos(math.pi / 8) ** 2)
         sim.set_free_body_pose("ball", (ball_xy[0], ball_xy[1], t.top_height + t.stand_tube + ring_h + 1e-4))
         # lane: foul line to one side, heading angled away from the table
@@ -336,8 +326,7 @@ class Bowling(Task):
         u = np.array([math.cos(lane_yaw), math.sin(lane_yaw)])
         v = np.array([-u[1], u[0]])
         head = foul + rng.uniform(1.6, 2.2) * u
-        sim.data.mocap_pos[self.lane_mocap] = [foul[0], foul[1], 0.0]
-        sim.data.mocap_quat[self.lane_mocap] = [math.cos(lane_yaw / 2), 0, 0, math.sin(lane_yaw / 2)]
+        self.place_static(sim, "lane", foul, lane_yaw)
         for name, (dx, dy) in zip(self.pin_names, pin_offsets(p)):
             xy = head + dx * u + dy * v
             sim.set_free_body_pose(name, (xy[0], xy[1], 0.0), lane_yaw)
@@ -370,7 +359,7 @@ class Bowling(Task):
         on_table, on_floor = touch(ball, self.table_geoms), touch(ball, self.floor_geoms)
         by_robot = touch(ball, self.robot_geoms)
         pos = sim.data.xpos[self.ball_body]
-        held = any(touch(ball, a) and touch(ball, b) for a, b in self.pads.values())
+        held = self.held(pairs, ball)
         grasp = (
             held
             and not on_table
@@ -491,8 +480,7 @@ class BowlingExpert(Expert):
         # and lets the fingers part within ~0.1 s when the release is commanded
         yield from self.move(0.7, right_gripper=self.grip)
         yield from self.wait(0.3)
-        lifted = grasp.copy()
-        lifted[2, 3] += self.lift
+        lifted = raised(grasp, self.lift)
         yield from self.move(1.0, right=lifted, torso=self.torso_pose(lean=0.1))
         # 3. back away, drive to the release spot facing down the lane, ball hand on the centre line
         self.look_at(None)

@@ -331,19 +331,13 @@ class CartPushing(Task):
                 geom.attrib.update({"pos": " ".join(map(str, pos)), "size": " ".join(map(str, size))})
 
     def bind(self, sim: Simulation) -> None:
+        self.bind_common(sim)
         m = sim.model
         self.cart_geoms = sim.geoms_of("cart", subtree=True)
-        self.robot_geoms = sim.geoms_of("base", subtree=True)
         self.obstacle_geoms = sim.geoms_of(*self.obstacle_names)
         self.mover_geoms = self.cart_geoms | self.robot_geoms
-        self.obstacle_mocap = {n: int(m.body_mocapid[m.body(n).id]) for n in self.obstacle_names}
-        self.goal_mocap = int(m.body_mocapid[m.body("cart_goal").id])
         self.cart_body = m.body("cart").id
         self.handle_geom = m.geom("cart_handle").id
-        self.pads = {
-            side: (frozenset({m.geom(f"{side}_pad_a").id}), frozenset({m.geom(f"{side}_pad_b").id}))
-            for side in ("left", "right")
-        }
 
     # ------------------------------------------------------------------------------- episode
     def reset(self, sim: Simulation, rng: np.random.Generator) -> None:
@@ -366,14 +360,12 @@ class CartPushing(Task):
             goal_local = np.array([g.distance, side * rng.uniform(0.35, 0.5), rng.uniform(-0.1, 0.1)])
         self.goal_local = goal_local
         self.goal_pose = geometry.se2_compose(cart_pose, goal_local)
-        sim.data.mocap_pos[self.goal_mocap] = [self.goal_pose[0], self.goal_pose[1], 0.0]
-        sim.data.mocap_quat[self.goal_mocap] = _quat(self.goal_pose[2])
+        self.place_static(sim, "cart_goal", self.goal_pose[:2], self.goal_pose[2])
         self.side = side
         self.obstacles_local = self._place_obstacles(rng, goal_local, side)
         for name, pose in self.obstacles_local.items():
             w = geometry.se2_compose(cart_pose, pose)
-            sim.data.mocap_pos[self.obstacle_mocap[name]] = [w[0], w[1], 0.0]
-            sim.data.mocap_quat[self.obstacle_mocap[name]] = _quat(w[2])
+            self.place_static(sim, name, w[:2], w[2])
         self._collided = False
         self._collision: str | None = None
 
@@ -528,10 +520,6 @@ class CartPushing(Task):
 
     def make_expert(self, env: Any, rng: np.random.Generator, **kwargs: Any) -> CartPushingExpert:
         return CartPushingExpert(env, rng, **kwargs)
-
-
-def _quat(yaw: float) -> list[float]:
-    return [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
 
 
 def hermite_poses(

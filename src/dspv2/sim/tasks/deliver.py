@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 
 from dspv2 import geometry
-from dspv2.sim.expert import Expert, frame_from_x
+from dspv2.sim.expert import Expert, frame_from_x, planar_frame, raised, rot2d
 from dspv2.sim.mjcf import COLLIDE_WORLD, VISUAL, SceneBuilder, sub
 from dspv2.sim.simulation import Simulation
 from dspv2.sim.tasks import register_task
@@ -253,20 +253,11 @@ class Deliver(Task):
         )
 
     def bind(self, sim: Simulation) -> None:
-        m = sim.model
+        self.bind_common(sim)
         self.bottle_geoms = sim.geoms_of("bottle")
         self.table_geoms = sim.geoms_of("low_table")
         self.counter_geoms = sim.geoms_of("counter")
-        self.counter_top_geom = frozenset({m.geom("counter_top").id})
-        self.floor_geoms = frozenset({m.geom("floor").id})
-        self.robot_geoms = sim.geoms_of("base", subtree=True)
-        self.pads = {
-            side: (frozenset({m.geom(f"{side}_pad_a").id}), frozenset({m.geom(f"{side}_pad_b").id}))
-            for side in ("left", "right")
-        }
-        self.mocap = {
-            name: int(m.body_mocapid[m.body(name).id]) for name in ("low_table", "counter", "deliver_target")
-        }
+        self.counter_top_geom = frozenset({sim.model.geom("counter_top").id})
 
     # ------------------------------------------------------------------------------- episode
     def reset(self, sim: Simulation, rng: np.random.Generator) -> None:
@@ -286,27 +277,22 @@ class Deliver(Task):
         counter_xy = start[:2] + dist * np.array([math.cos(bearing), math.sin(bearing)])
         counter_yaw = bearing + rng.uniform(-0.3, 0.3)  # front (local -x) faces the start
         self.counter_height = float(rng.uniform(*f.counter_height))
-        self._place(sim, "low_table", table_xy, table_yaw, self.table_height - f.table_height[0])
-        self._place(sim, "counter", counter_xy, counter_yaw, self.counter_height - f.counter_height[0])
+        self.place_static(sim, "low_table", table_xy, table_yaw, self.table_height - f.table_height[0])
+        self.place_static(sim, "counter", counter_xy, counter_yaw, self.counter_height - f.counter_height[0])
         # target mat on the worktop: 15-25 cm behind the front edge, +-0.35 m along it
         depth_in = rng.uniform(0.15, 0.25)
         t_local = np.array([-f.counter_depth / 2 + depth_in, rng.uniform(-0.35, 0.35)])
-        self.target_xy = counter_xy + _rot(counter_yaw) @ t_local
-        self._place(sim, "deliver_target", self.target_xy, counter_yaw, self.counter_height)
+        self.target_xy = counter_xy + rot2d(counter_yaw) @ t_local
+        self.place_static(sim, "deliver_target", self.target_xy, counter_yaw, self.counter_height)
         # bottle upright on the table, 8-16 cm behind the near edge, +-0.25 m along it
         b_local = np.array([-f.table_depth / 2 + rng.uniform(0.08, 0.16), rng.uniform(-0.25, 0.25)])
-        bottle_xy = table_xy + _rot(table_yaw) @ b_local
+        bottle_xy = table_xy + rot2d(table_yaw) @ b_local
         sim.set_free_body_pose(
             "bottle", (bottle_xy[0], bottle_xy[1], self.table_height + 0.001), rng.uniform(-math.pi, math.pi)
         )
         self.table_pose = np.array([table_xy[0], table_xy[1], table_yaw])
         self.counter_pose = np.array([counter_xy[0], counter_xy[1], counter_yaw])
         self._lifted = False
-
-    def _place(self, sim: Simulation, body: str, xy: np.ndarray, yaw: float, z: float) -> None:
-        i = self.mocap[body]
-        sim.data.mocap_pos[i] = [xy[0], xy[1], z]
-        sim.data.mocap_quat[i] = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
 
     def privileged(self, sim: Simulation) -> dict[str, Any]:
         return {
@@ -333,7 +319,7 @@ class Deliver(Task):
         T = sim.body_pose("bottle")
         upright = float(T[2, 2])
         vel = sim.body_velocity("bottle")[:3]
-        held = any(touch(a) and touch(b) for a, b in self.pads.values())
+        held = self.held(pairs, self.bottle_geoms)
         bottom = float(T[2, 3])
         if held and not on_table and bottom > self.table_height + 0.02:
             self._lifted = True
@@ -358,11 +344,6 @@ class Deliver(Task):
 
     def make_expert(self, env: Any, rng: np.random.Generator, **kwargs: Any) -> DeliverExpert:
         return DeliverExpert(env, rng, **kwargs)
-
-
-def _rot(yaw: float) -> np.ndarray:
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s], [s, c]])
 
 
 class DeliverExpert(Expert):
@@ -445,13 +426,13 @@ class DeliverExpert(Expert):
         self.look_at(T_wb[:3, 3] + np.array([0, 0, b.height / 2]))
         # 1. stop facing the table (perpendicular to its near edge), bottle in front of the right shoulder
         tx, ty, tyaw = info["table_pose"]
-        R_t = _rot(tyaw)
+        R_t = rot2d(tyaw)
         b_local = R_t.T @ (T_wb[:2, 3] - np.array([tx, ty]))  # bottle in table coordinates
         behind_edge = b_local[0] + info["table_depth"] / 2
         ahead = self.edge_standoff + behind_edge
         goal_xy = T_wb[:2, 3] - R_t @ np.array([ahead, self.lateral])
         goal = np.array([goal_xy[0], goal_xy[1], tyaw])
-        T_goal_bottle = _planar(goal, self.kin.base_height, inverse=True) @ T_wb
+        T_goal_bottle = planar_frame(goal, self.kin.base_height, inverse=True) @ T_wb
         pre = self._grasp_pose(T_goal_bottle, back=0.10, up=0.02)
         torso_grasp = self.torso_pose(crouch=self.crouch, lean=self.lean)
         self.plan(2.5, **{arm: pre, grip: 1.0, "torso": torso_grasp})
@@ -466,7 +447,7 @@ class DeliverExpert(Expert):
         yield from self.move(0.8, **{grip: 0.0})
         yield from self.wait(0.4)
         # 3. lift straight up; remember where the bottle sits in the hand
-        lifted = _raised(grasp, 0.07)
+        lifted = raised(grasp, 0.07)
         yield from self.move(1.0, **{arm: lifted})
         yield from self.wait(0.2)
         T_tool = geometry.pose_to_matrix(self.obs["state"][self.slices[arm]])
@@ -536,7 +517,7 @@ class DeliverExpert(Expert):
 def _depth_in(info: dict[str, Any], target: np.ndarray) -> float:
     """Distance of ``target`` behind the counter's front edge."""
     cx, cy, cyaw = info["counter_pose"]
-    local = _rot(cyaw).T @ (np.asarray(target) - np.array([cx, cy]))
+    local = rot2d(cyaw).T @ (np.asarray(target) - np.array([cx, cy]))
     return float(local[0] + info["counter_depth"] / 2)
 
 
@@ -544,16 +525,3 @@ def _point(xy: np.ndarray, z: float) -> np.ndarray:
     T = np.eye(4)
     T[:3, 3] = [xy[0], xy[1], z]
     return T
-
-
-def _planar(pose: np.ndarray, height: float, inverse: bool = False) -> np.ndarray:
-    """4x4 world pose of a base frame at planar pose (x, y, yaw), ``height`` above the floor."""
-    T = geometry.se2_to_matrix(np.asarray(pose, float))
-    T[2, 3] = height
-    return geometry.invert_transform(T) if inverse else T
-
-
-def _raised(T: np.ndarray, dz: float) -> np.ndarray:
-    out = T.copy()
-    out[2, 3] += dz
-    return out

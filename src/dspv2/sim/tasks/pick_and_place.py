@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from dspv2 import geometry
-from dspv2.sim.expert import Expert
+from dspv2.sim.expert import Expert, planar_frame, raised
 from dspv2.sim.mjcf import COLLIDE_WORLD, VISUAL, SceneBuilder, sub
 from dspv2.sim.simulation import Simulation
 from dspv2.sim.tasks import register_task
@@ -210,17 +210,9 @@ class PickAndPlace(Task):
             )
 
     def bind(self, sim: Simulation) -> None:
-        m = sim.model
+        self.bind_common(sim)
         self.basket_geoms = sim.geoms_of("basket")
         self.table_geoms = sim.geoms_of("table")
-        self.floor_geoms = frozenset({m.geom("floor").id})
-        self.robot_geoms = sim.geoms_of("base", subtree=True)
-        self.pads = {
-            side: (frozenset({m.geom(f"{side}_pad_a").id}), frozenset({m.geom(f"{side}_pad_b").id}))
-            for side in ("left", "right")
-        }
-        self.table_mocap = int(m.body_mocapid[m.body("table").id])
-        self.goal_mocap = int(m.body_mocapid[m.body("goal_mat").id])
 
     # ------------------------------------------------------------------------------- episode
     def reset(self, sim: Simulation, rng: np.random.Generator) -> None:
@@ -238,13 +230,12 @@ class PickAndPlace(Task):
         # basket centre in table coordinates (x towards the far edge), then the table centre
         local = np.array([-t.depth / 2 + margin + b.depth / 2, along])
         table_xy = basket_xy - (local[0] * np.array([ct, st]) + local[1] * np.array([-st, ct]))
-        sim.data.mocap_pos[self.table_mocap] = [table_xy[0], table_xy[1], 0.0]
-        sim.data.mocap_quat[self.table_mocap] = [math.cos(table_yaw / 2), 0, 0, math.sin(table_yaw / 2)]
+        self.place_static(sim, "table", table_xy, table_yaw)
         sim.set_free_body_pose("basket", (basket_xy[0], basket_xy[1], self.table_height + 0.002), basket_yaw)
         side = rng.choice((-1.0, 1.0))
         g_ahead, g_side = rng.uniform(0.2, 0.7), side * rng.uniform(1.1, 1.5)
         goal_xy = start[:2] + g_ahead * np.array([c, s]) + g_side * np.array([-s, c])
-        sim.data.mocap_pos[self.goal_mocap] = [goal_xy[0], goal_xy[1], 0.0]
+        self.place_static(sim, "goal_mat", goal_xy, 0.0)
         self.goal_xy = goal_xy
         self._picked = False
 
@@ -267,7 +258,7 @@ class PickAndPlace(Task):
         T = sim.body_pose("basket")
         lowest = self._lowest_point(T)
         upright = T[2, 2]
-        held = any(touch(a) and touch(b) for a, b in self.pads.values())
+        held = self.held(pairs, self.basket_geoms)
         pick = held and not on_table and not on_floor and lowest > self.table_height + 0.03
         self._picked = self._picked or pick
         speed = float(np.linalg.norm(sim.body_velocity("basket")[:3]))
@@ -378,7 +369,7 @@ class PickAndPlaceExpert(Expert):
                 yaw_b,
             ]
         )
-        T_goal_basket = _planar(goal, self.kin.base_height, inverse=True) @ T_wb
+        T_goal_basket = planar_frame(goal, self.kin.base_height, inverse=True) @ T_wb
         pre = self._grasp_poses(T_goal_basket, back=0.10, up=0.06)
         self.plan(2.0, left=pre["left"], right=pre["right"], torso=self.torso_pose(lean=self.grasp_lean))
         yield from self.wait(0.5)
@@ -392,7 +383,7 @@ class PickAndPlaceExpert(Expert):
         yield from self.move(0.8, left_gripper=0.0, right_gripper=0.0)
         yield from self.wait(0.4)
         # 3. lift, then hold the basket a little further out (clear of the knee when crouching)
-        lifted = {s: _raised(T, self.lift) for s, T in grasp.items()}
+        lifted = {s: raised(T, self.lift) for s, T in grasp.items()}
         yield from self.move(1.2, left=lifted["left"], right=lifted["right"], torso=self.torso_pose(lean=0.1))
         forward = self.carry_reach - self._basket_base()[0, 3]
         carried = {s: _shifted(T, forward) for s, T in lifted.items()}
@@ -416,7 +407,7 @@ class PickAndPlaceExpert(Expert):
         T_bb = self._basket_base()
         floor_z = -self.kin.base_height
         drop = (T_bb[2, 3] - floor_z) - self.release_height
-        lowered = {s: _raised(self.cmd[f"{s}_arm"], -drop) for s in ("left", "right")}
+        lowered = {s: raised(self.cmd[f"{s}_arm"], -drop) for s in ("left", "right")}
         torso = self.torso_pose(crouch=self.place_crouch, lean=self.place_lean)
         yield from self.move(3.5, left=lowered["left"], right=lowered["right"], torso=torso)
         yield from self.wait(0.4)
@@ -433,13 +424,6 @@ class PickAndPlaceExpert(Expert):
         yield from self.wait(1.0)
 
 
-def _planar(pose: np.ndarray, height: float, inverse: bool = False) -> np.ndarray:
-    """4x4 world pose of a base frame at planar pose (x, y, yaw), ``height`` above the floor."""
-    T = geometry.se2_to_matrix(np.asarray(pose, float))
-    T[2, 3] = height
-    return geometry.invert_transform(T) if inverse else T
-
-
 def _compose(pose: np.ndarray, delta: tuple[float, float, float]) -> np.ndarray:
     return geometry.se2_compose(np.asarray(pose, float), np.asarray(delta, float))
 
@@ -447,10 +431,4 @@ def _compose(pose: np.ndarray, delta: tuple[float, float, float]) -> np.ndarray:
 def _shifted(T: np.ndarray, dx: float) -> np.ndarray:
     out = T.copy()
     out[0, 3] += dx
-    return out
-
-
-def _raised(T: np.ndarray, dz: float) -> np.ndarray:
-    out = T.copy()
-    out[2, 3] += dz
     return out

@@ -59,7 +59,7 @@ from typing import Any
 import numpy as np
 
 from dspv2 import geometry
-from dspv2.sim.expert import Expert
+from dspv2.sim.expert import Expert, planar_frame, raised, rot2d
 from dspv2.sim.mjcf import COLLIDE_WORLD, SceneBuilder, sub
 from dspv2.sim.simulation import Simulation
 from dspv2.sim.tasks import register_task
@@ -218,20 +218,14 @@ class Sort(Task):
             add_tub(scene, spec, friction=(0.7, 0.005, 0.0001))
 
     def bind(self, sim: Simulation) -> None:
-        m = sim.model
+        self.bind_common(sim)
         self.geoms = {name: sim.geoms_of(name) for name in self.specs}
-        self.floor_geoms = frozenset({m.geom("floor").id})
-        self.robot_geoms = sim.geoms_of("base", subtree=True)
-        self.pads = {
-            side: (frozenset({m.geom(f"{side}_pad_a").id}), frozenset({m.geom(f"{side}_pad_b").id}))
-            for side in ("left", "right")
-        }
 
     # ------------------------------------------------------------------------------- episode
     def reset(self, sim: Simulation, rng: np.random.Generator) -> None:
         start = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(-0.25, 0.25)])
         sim.set_robot_start(start)
-        R0 = _rot(start[2])
+        R0 = rot2d(start[2])
         local = [np.array([rng.uniform(1.3, 1.8), rng.uniform(-0.5, 0.5)])]
         while len(local) < 3:  # rejection sampling: all objects >= 0.7 m apart
             p = np.array([rng.uniform(0.9, 2.2), rng.uniform(-0.9, 0.9)])
@@ -283,7 +277,7 @@ class Sort(Task):
         failure = None
         for name in ("bucket_1", "bucket_2"):
             g = self.geoms[name]
-            held = any(touch(g, a) and touch(g, b) for a, b in self.pads.values())
+            held = self.held(pairs, g)
             on_floor = touch(g, self.floor_geoms)
             if held and not on_floor and sim.body_pose(name)[2, 3] > 0.03:
                 self._lifted[name] = True
@@ -297,11 +291,6 @@ class Sort(Task):
 
     def make_expert(self, env: Any, rng: np.random.Generator, **kwargs: Any) -> SortExpert:
         return SortExpert(env, rng, **kwargs)
-
-
-def _rot(yaw: float) -> np.ndarray:
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s], [s, c]])
 
 
 def _yaw(T: np.ndarray) -> float:
@@ -466,7 +455,7 @@ class SortExpert(Expert):
             # pad at (reach, sgn * side_offset) in the base frame; bucket centre is 'apothem' inside it
             rim_r = spec.outer_apothem(spec.height) - spec.wall / 2
             centre_in_base = np.array([self.reach, sgn * (self.side_offset - rim_r)])
-            xy = c - _rot(heading) @ centre_in_base
+            xy = c - rot2d(heading) @ centre_in_base
             out.append((float(heading), xy))
         out.sort(key=lambda hx: abs(geometry.wrap_angle(hx[0] - bearing)))
         return out
@@ -497,7 +486,7 @@ class SortExpert(Expert):
         self.look_at(self.sim.body_pose(name)[:3, 3])
         heading, xy, vias = self._route(self._grasp_candidates(name, side), self._obstacles((name,)))
         goal = np.array([xy[0], xy[1], heading])
-        T_goal_frame = _planar(goal, self.kin.base_height, inverse=True) @ self._frame_at(name, heading)
+        T_goal_frame = planar_frame(goal, self.kin.base_height, inverse=True) @ self._frame_at(name, heading)
         # drive with the hand high (above the tube rim, clear of every object on the floor) and the
         # torso half bent; crouch and lower the hand only at the goal
         high = self._tool_pose(T_goal_frame, spec, side, back=0.08, up=self.travel_height)
@@ -520,7 +509,7 @@ class SortExpert(Expert):
         yield from self.move(0.7, **{grip: 0.0})
         yield from self.wait(0.4)
         # lift straight up, then rise to the carry height while half standing up
-        yield from self.move(0.8, **{arm: _raised(grasp, 0.08)})
+        yield from self.move(0.8, **{arm: raised(grasp, 0.08)})
         tool = geometry.pose_to_matrix(self.obs["state"][self.slices[arm]])
         self.T_bucket_tool = geometry.invert_transform(self._body_base(name)) @ tool
         self.R_hold = tool[:3, :3].copy()
@@ -551,7 +540,7 @@ class SortExpert(Expert):
         candidates = []
         for dk in (0.0, 0.5, -0.5, 1.0, -1.0, 1.5, -1.5, 2.0, -2.0, 2.6, -2.6):
             heading = geometry.wrap_angle(bearing - math.atan2(held[1], held[0]) + dk)
-            candidates.append((heading, target - _rot(heading) @ held))
+            candidates.append((heading, target - rot2d(heading) @ held))
         heading, xy, vias = self._route(candidates, self._obstacles((name,)))
         yield from self._drive_route(heading, xy, vias)
         # centre the bucket over the tube (measured poses), then lower it until the fingers are
@@ -595,16 +584,3 @@ class SortExpert(Expert):
 def _Rz(yaw: float) -> np.ndarray:
     c, s = math.cos(yaw), math.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _planar(pose: np.ndarray, height: float, inverse: bool = False) -> np.ndarray:
-    """4x4 world pose of a base frame at planar pose (x, y, yaw), ``height`` above the floor."""
-    T = geometry.se2_to_matrix(np.asarray(pose, float))
-    T[2, 3] = height
-    return geometry.invert_transform(T) if inverse else T
-
-
-def _raised(T: np.ndarray, dz: float) -> np.ndarray:
-    out = T.copy()
-    out[2, 3] += dz
-    return out
