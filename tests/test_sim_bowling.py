@@ -9,36 +9,14 @@ import numpy as np
 import pytest
 
 import dspv2.sim  # noqa: F401
-from dspv2.sim.env import make_env
+from sim_helpers import env_fixture, rollout
 
-
-@pytest.fixture(scope="module")
-def env():
-    e = make_env("Bowling", render=False)
-    yield e
-    e.close()
-
-
-def _rollout(env, seed, expert_kwargs=None, edit=None, max_steps=None):
-    """Run the expert; ``edit(step, action, info)`` may change the action. Returns (info, history)."""
-    obs, info = env.reset(seed=seed)
-    expert = env.make_expert(**(expert_kwargs or {}))
-    expert.reset(obs)
-    history = [info]
-    for _ in range(max_steps or env.max_steps):
-        action = expert.act(obs)
-        if edit is not None:
-            action = edit(len(history), action, history[-1])
-        obs, _, terminated, truncated, info = env.step(action)
-        history.append(info)
-        if terminated or truncated:
-            break
-    return info, history
+env = env_fixture("Bowling")
 
 
 @pytest.mark.parametrize("seed", [200, 201])
 def test_expert_grasps_and_hits(env, seed):
-    info, history = _rollout(env, seed)
+    info, history = rollout(env, seed)
     assert info["success"] and info["failure"] is None, info
     first_grasp = next(i for i, h in enumerate(history) if h["stages"]["grasp"])
     assert not history[first_grasp]["stages"]["hit"]  # the grasp comes first
@@ -52,14 +30,14 @@ def test_expert_grasps_and_hits(env, seed):
 
 def test_bowling_the_wrong_way_misses(env):
     # the chassis turns 0.6 rad off the lane before the swing: the ball rolls past the deck
-    info, _ = _rollout(env, 202, expert_kwargs={"aim_offset": 0.6})
+    info, _ = rollout(env, 202, expert_kwargs={"aim_offset": 0.6})
     assert info["stages"]["grasp"] and not info["stages"]["hit"] and not info["success"]
     assert info["failure"] == "the ball missed the pins"
     assert not any(env.task.pins_down(env.sim))
 
 
 def test_never_released_is_no_hit(env):
-    info, _ = _rollout(env, 203, expert_kwargs={"release": False}, max_steps=240)
+    info, _ = rollout(env, 203, expert_kwargs={"release": False}, max_steps=240)
     assert info["stages"]["grasp"] and not info["stages"]["hit"] and not info["success"]
     assert not any(env.task.pins_down(env.sim))
     # still in the hand: both right pads touch the ball
@@ -72,7 +50,7 @@ def test_opening_before_the_lift_is_no_grasp(env):
     sl = env.sim.controller.slices
     closed = {}
 
-    def edit(step, action, info):
+    def edit(step, action, info, expert):
         # as soon as the right gripper has closed on the ball (measured gap ~ ball), open it again
         g = env.sim.controller.gripper_opening("right")
         if "step" not in closed and action[sl["right_gripper"]][0] < 0.7 and g < 0.9:
@@ -82,7 +60,7 @@ def test_opening_before_the_lift_is_no_grasp(env):
             action[sl["right_gripper"]] = 1.0
         return action
 
-    info, _ = _rollout(env, 204, edit=edit, max_steps=110)
+    info, _ = rollout(env, 204, edit=edit, max_steps=110)
     assert "step" in closed, "the expert never closed the gripper"
     assert not info["stages"]["grasp"] and not info["success"]
 
@@ -91,7 +69,7 @@ def test_drop_in_mid_air_clears_the_grasp_flag(env):
     sl = env.sim.controller.slices
     seen = {}
 
-    def edit(step, action, info):
+    def edit(step, action, info, expert):
         if info["stages"]["grasp"] and "step" not in seen:
             seen["step"] = step
         if "step" in seen and step >= seen["step"] + 25:  # carried clear of the table: let go
@@ -99,7 +77,7 @@ def test_drop_in_mid_air_clears_the_grasp_flag(env):
             action[sl["right_gripper"]] = 1.0
         return action
 
-    info, _ = _rollout(env, 205, edit=edit, max_steps=120)
+    info, _ = rollout(env, 205, edit=edit, max_steps=120)
     assert "step" in seen
     status = env.task.evaluate(env.sim)  # the instantaneous flag, not the latched stage
     assert status.stages["grasp"] is False and status.stages["hit"] is False

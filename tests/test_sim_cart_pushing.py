@@ -11,32 +11,10 @@ import pytest
 
 import dspv2.sim  # noqa: F401
 from dspv2 import geometry
-from dspv2.sim.env import make_env
+from sim_helpers import env_fixture, rollout
 
-
-@pytest.fixture(scope="module")
-def env():
-    e = make_env("CartPushing", render=False)
-    yield e
-    e.close()
-
-
-@pytest.fixture(scope="module")
-def scene_env():
-    e = make_env("CartPushing", "scene", render=False)
-    yield e
-    e.close()
-
-
-def _rollout(env, seed, expert_kwargs=None, max_steps=None):
-    obs, info = env.reset(seed=seed)
-    expert = env.make_expert(**(expert_kwargs or {}))
-    expert.reset(obs)
-    for _ in range(max_steps or env.max_steps):
-        obs, _, terminated, truncated, info = env.step(expert.act(obs))
-        if terminated or truncated:
-            break
-    return info
+env = env_fixture("CartPushing")
+scene_env = env_fixture("CartPushing", "scene")
 
 
 def _axle_angles(env):
@@ -49,7 +27,7 @@ def test_expert_pushes_the_cart_into_the_goal(env, seed):
     obs, _ = env.reset(seed=seed)
     start = env.task.cart_planar(env.sim)
     axles0 = _axle_angles(env)
-    info = _rollout(env, seed)
+    info, _ = rollout(env, seed)
     assert info["success"] and info["failure"] is None, info
     assert not env.task.collided and env.task.in_goal(env.sim)
     end = env.task.cart_planar(env.sim)
@@ -61,19 +39,19 @@ def test_expert_pushes_the_cart_into_the_goal(env, seed):
 
 
 def test_expert_succeeds_in_the_new_scene(scene_env):
-    info = _rollout(scene_env, 302)
+    info, _ = rollout(scene_env, 302)
     assert info["success"] and not scene_env.task.collided, info
 
 
 def test_pushing_straight_trips_the_collision_flag(env):
-    info = _rollout(env, 303, expert_kwargs={"straight": True})
+    info, _ = rollout(env, 303, expert_kwargs={"straight": True})
     assert env.task.collided
     assert not info["success"] and info["failure"] is not None and "collision" in info["failure"]
     assert "box_a" in info["failure"]  # the obstacle in the straight-ahead path
 
 
 def test_stopping_short_is_not_success(env):
-    info = _rollout(env, 304, expert_kwargs={"stop_short": 0.6}, max_steps=140)
+    info, _ = rollout(env, 304, expert_kwargs={"stop_short": 0.6}, max_steps=140)
     assert not info["success"] and not info["stages"]["success"]
     assert not env.task.in_goal(env.sim) and not env.task.collided
     # the cart did move (the grasp and push worked), just not far enough

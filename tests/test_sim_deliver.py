@@ -12,41 +12,14 @@ import dspv2.sim  # noqa: F401
 from dspv2 import geometry
 from dspv2.sim.env import make_env
 from dspv2.sim.tasks.deliver import BOTTLE_COLORS, TARGET_RADIUS
+from sim_helpers import env_fixture, hold, rollout
 
-
-@pytest.fixture(scope="module")
-def env():
-    e = make_env("Deliver", render=False)
-    yield e
-    e.close()
-
-
-def _rollout(env, seed, expert_kwargs=None, edit=None, max_steps=None):
-    """Run the expert; ``edit(step, action, info, expert)`` may change the action."""
-    obs, info = env.reset(seed=seed)
-    expert = env.make_expert(**(expert_kwargs or {}))
-    expert.reset(obs)
-    history = [info]
-    for _ in range(max_steps or env.max_steps):
-        action = expert.act(obs)
-        if edit is not None:
-            action = edit(len(history), action, history[-1], expert)
-        obs, _, terminated, truncated, info = env.step(action)
-        history.append(info)
-        if terminated or truncated:
-            break
-    return info, history
-
-
-def _hold(env):
-    state = env.sim.controller.read_state()
-    state[env.sim.controller.slices["chassis"]] = 0.0
-    return state
+env = env_fixture("Deliver")
 
 
 @pytest.mark.parametrize("seed", [100, 101])
 def test_expert_succeeds(env, seed):
-    info, _ = _rollout(env, seed)
+    info, _ = rollout(env, seed)
     assert info["success"] and info["stages"] == {"success": True} and info["failure"] is None, info
     T = env.sim.body_pose("bottle")
     assert T[2, 2] > math.cos(math.radians(15))
@@ -59,7 +32,7 @@ def test_expert_succeeds(env, seed):
 def test_nothing_done_without_acting(env):
     env.reset(seed=7)
     for _ in range(5):
-        _, reward, terminated, _, info = env.step(_hold(env))
+        _, reward, terminated, _, info = env.step(hold(env))
     assert info["stages"] == {"success": False} and reward == 0.0 and not terminated
 
 
@@ -76,7 +49,7 @@ def test_opening_the_gripper_mid_carry_is_a_drop(env):
             action[sl["right_gripper"]] = 1.0
         return action
 
-    info, _ = _rollout(env, 102, edit=edit)
+    info, _ = rollout(env, 102, edit=edit)
     assert "step" in seen, "the expert never lifted the bottle"
     assert not info["success"] and not info["stages"]["success"]
     assert info["failure"] is not None and ("dropped" in info["failure"] or "floor" in info["failure"])
@@ -99,7 +72,7 @@ def test_knocking_the_bottle_over_is_a_failure(env):
             action[sl["chassis"]] = 0.0
         return action
 
-    info, _ = _rollout(env, 103, edit=edit, max_steps=150)
+    info, _ = rollout(env, 103, edit=edit, max_steps=150)
     assert "T" in punch
     assert not info["success"]
     assert info["failure"] is not None and ("tipped" in info["failure"] or "floor" in info["failure"])
@@ -111,7 +84,7 @@ def test_putting_it_down_off_target_is_not_success(env):
     along = np.array([-math.sin(cyaw), math.cos(cyaw)])  # the counter's length axis
     side = -np.sign(along @ (env.task.target_xy - np.array([cx, cy]))) or 1.0
     offset = side * 0.20 * along  # 20 cm along the worktop, towards its middle: still on the counter
-    info, _ = _rollout(env, 104, expert_kwargs={"place_offset": tuple(offset)})
+    info, _ = rollout(env, 104, expert_kwargs={"place_offset": tuple(offset)})
     assert not info["success"], info
     T = env.sim.body_pose("bottle")
     assert T[2, 2] > math.cos(math.radians(10)) and abs(T[2, 3] - env.task.counter_height) < 0.01
@@ -137,7 +110,7 @@ def _place_bottle(env, seed, lying: bool):
     sim.data.qvel[:] = 0.0
     mujoco.mj_forward(sim.model, sim.data)
     for _ in range(10):
-        sim.step(_hold(env))
+        sim.step(hold(env))
     return env.task.evaluate(sim)
 
 
@@ -186,7 +159,7 @@ def test_reset_is_deterministic_per_seed(env):
         )
 
     a = snapshot(21)
-    env.step(_hold(env))
+    env.step(hold(env))
     b = snapshot(21)
     for x, y in zip(a, b):
         np.testing.assert_array_equal(x, y)

@@ -5,36 +5,14 @@ import numpy as np
 import pytest
 
 import dspv2.sim  # noqa: F401
-from dspv2.sim.env import make_env
+from sim_helpers import env_fixture, rollout
 
-
-@pytest.fixture(scope="module")
-def env():
-    e = make_env("PickAndPlace", render=False)
-    yield e
-    e.close()
-
-
-def _rollout(env, seed, expert_kwargs=None, edit=None, max_steps=None):
-    """Run the expert; ``edit(step, action, info)`` may change the action. Returns the last info."""
-    obs, info = env.reset(seed=seed)
-    expert = env.make_expert(**(expert_kwargs or {}))
-    expert.reset(obs)
-    history = [info]
-    for _ in range(max_steps or env.max_steps):
-        action = expert.act(obs)
-        if edit is not None:
-            action = edit(len(history), action, history[-1])
-        obs, reward, terminated, truncated, info = env.step(action)
-        history.append(info)
-        if terminated or truncated:
-            break
-    return info, history
+env = env_fixture("PickAndPlace")
 
 
 @pytest.mark.parametrize("seed", [100, 101])
 def test_expert_succeeds(env, seed):
-    info, history = _rollout(env, seed)
+    info, history = rollout(env, seed)
     assert info["success"], info
     assert info["stages"] == {"pick": True, "place": True}
     assert info["failure"] is None
@@ -56,7 +34,7 @@ def test_opening_the_grippers_mid_air_is_a_drop(env):
     picked_at = {}
     sl = env.sim.controller.slices
 
-    def edit(step, action, info):
+    def edit(step, action, info, expert):
         if info["stages"]["pick"] and "step" not in picked_at:
             picked_at["step"] = step
         if "step" in picked_at and step >= picked_at["step"] + 8:  # lifted and held: let go
@@ -65,7 +43,7 @@ def test_opening_the_grippers_mid_air_is_a_drop(env):
             action[sl["right_gripper"]] = 1.0
         return action
 
-    info, _ = _rollout(env, 102, edit=edit)
+    info, _ = rollout(env, 102, edit=edit)
     assert "step" in picked_at, "the expert never picked the basket"
     assert info["stages"]["pick"] and not info["stages"]["place"]
     assert not info["success"]
@@ -73,13 +51,13 @@ def test_opening_the_grippers_mid_air_is_a_drop(env):
 
 
 def test_release_high_above_the_mat_is_a_drop(env):
-    info, _ = _rollout(env, 103, expert_kwargs={"release_height": 0.35})
+    info, _ = rollout(env, 103, expert_kwargs={"release_height": 0.35})
     assert not info["success"] and "dropped" in (info["failure"] or "")
 
 
 def test_placing_outside_the_goal_area_is_not_success(env):
     # the expert puts the basket down 0.6 m from the mat centre (the goal radius is 0.3 m)
-    info, _ = _rollout(env, 104, expert_kwargs={"place_offset": (0.6, 0.0)}, max_steps=300)
+    info, _ = rollout(env, 104, expert_kwargs={"place_offset": (0.6, 0.0)}, max_steps=300)
     assert info["stages"]["pick"], "the expert should still pick"
     assert not info["stages"]["place"] and not info["success"]
     basket = env.sim.body_pose("basket")

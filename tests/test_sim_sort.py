@@ -12,43 +12,17 @@ import dspv2.sim  # noqa: F401
 from dspv2 import geometry
 from dspv2.sim.env import make_env
 from dspv2.sim.tasks.sort import BUCKET_1, BUCKET_2, SHAPE_BUCKET_1, SHAPE_BUCKET_2, TUBE, TubSpec
+from sim_helpers import env_fixture, hold, rollout
 
 TUBS = ("tube", "bucket_1", "bucket_2")
 
 
-@pytest.fixture(scope="module")
-def env():
-    e = make_env("Sort", render=False)
-    yield e
-    e.close()
-
-
-def _rollout(env, seed, expert_kwargs=None, edit=None, max_steps=None):
-    """Run the expert; ``edit(step, action, info, expert)`` may change the action."""
-    obs, info = env.reset(seed=seed)
-    expert = env.make_expert(**(expert_kwargs or {}))
-    expert.reset(obs)
-    history = [info]
-    for _ in range(max_steps or env.max_steps):
-        action = expert.act(obs)
-        if edit is not None:
-            action = edit(len(history), action, history[-1], expert)
-        obs, _, terminated, truncated, info = env.step(action)
-        history.append(info)
-        if terminated or truncated:
-            break
-    return info, history
-
-
-def _hold(env):
-    state = env.sim.controller.read_state()
-    state[env.sim.controller.slices["chassis"]] = 0.0
-    return state
+env = env_fixture("Sort")
 
 
 @pytest.mark.parametrize("seed", [100, 101])
 def test_expert_stacks_both_buckets(env, seed):
-    info, history = _rollout(env, seed)
+    info, history = rollout(env, seed)
     assert info["success"] and info["failure"] is None, info
     first_1 = next(i for i, h in enumerate(history) if h["stages"]["stack_1"])
     first_2 = next(i for i, h in enumerate(history) if h["stages"]["stack_2"])
@@ -61,7 +35,7 @@ def test_expert_stacks_both_buckets(env, seed):
 def test_nothing_done_without_acting(env):
     env.reset(seed=7)
     for _ in range(5):
-        _, reward, terminated, _, info = env.step(_hold(env))
+        _, reward, terminated, _, info = env.step(hold(env))
     assert info["stages"] == {"stack_1": False, "stack_2": False} and reward == 0.0 and not terminated
 
 
@@ -77,14 +51,14 @@ def test_opening_the_gripper_mid_carry_is_a_drop(env):
             action[sl["left_gripper"]] = 1.0
         return action
 
-    info, _ = _rollout(env, 102, edit=edit)
+    info, _ = rollout(env, 102, edit=edit)
     assert "step" in seen, "the expert never lifted bucket_1"
     assert not info["stages"]["stack_1"] and not info["success"]
     assert info["failure"] is not None and "bucket_1 dropped" in info["failure"]
 
 
 def test_putting_the_bucket_down_beside_the_tube_is_not_stack_1(env):
-    info, _ = _rollout(env, 103, expert_kwargs={"place_offset": (0.30, 0.0), "only_first": True})
+    info, _ = rollout(env, 103, expert_kwargs={"place_offset": (0.30, 0.0), "only_first": True})
     assert not info["stages"]["stack_1"] and not info["success"]
     assert info["failure"] is not None and "outside the tube" in info["failure"]
     assert not env.task.inside(env.sim, "bucket_1", "tube")
@@ -118,7 +92,7 @@ def test_knocking_the_tube_over_undoes_the_stack(env):
         action[sl["left_gripper"]] = 0.0
         return action
 
-    info, _ = _rollout(env, 104, expert_kwargs={"only_first": True}, edit=edit, max_steps=400)
+    info, _ = rollout(env, 104, expert_kwargs={"only_first": True}, edit=edit, max_steps=400)
     assert "from" in state, "the expert never stacked bucket_1"
     assert info["stages"]["stack_1"]  # latched by the environment ...
     now = env.task.evaluate(env.sim)
@@ -185,7 +159,7 @@ def test_reset_is_deterministic_per_seed(env):
         return obs["state"].copy(), env.sim.data.qpos.copy()
 
     a = snapshot(21)
-    env.step(_hold(env))
+    env.step(hold(env))
     b = snapshot(21)
     for x, y in zip(a, b):
         np.testing.assert_array_equal(x, y)
