@@ -254,10 +254,17 @@ def preprocess(cfg: PreprocessConfig) -> dict[str, Any]:
     else:
         import multiprocessing as mp
 
-        with mp.get_context("spawn").Pool(cfg.workers, initializer=_init_pool_worker) as pool:
+        pool = mp.get_context("spawn").Pool(cfg.workers, initializer=_init_pool_worker)
+        try:
             for res in pool.imap_unordered(_worker, jobs):
                 results.append(res)
                 bar.update(1)
+            pool.close()  # clean exit of the workers (terminate() leaks their semaphores)
+        except BaseException:
+            pool.terminate()
+            raise
+        finally:
+            pool.join()
     bar.close()
     results.sort(key=lambda r: r["name"])
     episodes = {

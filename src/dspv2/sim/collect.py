@@ -89,31 +89,30 @@ def record_episode(env: Any, seed: int, expert_kwargs: dict[str, Any] | None = N
     )
 
 
-def _collect_worker(job: dict[str, Any]) -> dict[str, Any]:
-    """Run a slice of seeds in one process with its own environment; returns per-seed outcomes."""
+_WORKER: dict[str, Any] = {}  # this process's environment and settings (one per process)
+
+
+def _init_worker(base: dict[str, Any]) -> None:
+    """Build this process's environment once; every seed it records reuses it."""
     import dspv2.sim  # noqa: F401  (registers tasks, selects EGL)
     from dspv2.sim.env import make_env
 
-    out = Path(job["out"])
-    env = make_env(job["task"], job["variant"], image_size=job["image_size"], render=True)
-    results = []
-    try:
-        for seed in job["seeds"]:
-            path = out / episode_filename(seed)
-            if path.exists() and not job["overwrite"]:
-                results.append({"seed": seed, "status": "skipped"})
-                continue
-            episode = record_episode(env, seed, job["expert_kwargs"])
-            if not episode.success and not job["keep_failures"]:
-                results.append({"seed": seed, "status": "unsuccessful"})
-                continue
-            write_episode(path, episode, overwrite=job["overwrite"])
-            results.append({"seed": seed, "status": "written" if episode.success else "written_unsuccessful"})
-            if job.get("queue") is not None:
-                job["queue"].put(1)
-    finally:
-        env.close()
-    return {"results": results}
+    _WORKER.clear()
+    _WORKER.update(base)
+    _WORKER["env"] = make_env(base["task"], base["variant"], image_size=base["image_size"], render=True)
+
+
+def _record_seed(seed: int) -> dict[str, Any]:
+    """Record one seed with this process's environment; returns its outcome."""
+    job = _WORKER
+    path = Path(job["out"]) / episode_filename(seed)
+    if path.exists() and not job["overwrite"]:
+        return {"seed": seed, "status": "skipped"}
+    episode = record_episode(job["env"], seed, job["expert_kwargs"])
+    if not episode.success and not job["keep_failures"]:
+        return {"seed": seed, "status": "unsuccessful"}
+    write_episode(path, episode, overwrite=job["overwrite"])
+    return {"seed": seed, "status": "written" if episode.success else "written_unsuccessful"}
 
 
 def _check_existing(path: Path, task: str, variant: str | None, image_size: int) -> None:
@@ -154,8 +153,9 @@ def collect(
     """Record ``episodes`` seeds (``seed_start + i``) of ``task``'s expert into ``out``.
 
     Existing files are skipped (resumable) unless ``overwrite``; unsuccessful demonstrations are
-    dropped unless ``keep_failures``. ``workers`` processes each run their own environment on an
-    interleaved share of the seeds, so the set of files does not depend on the worker count.
+    dropped unless ``keep_failures``. ``workers`` processes each build one environment and take
+    seeds as they become free; each episode depends only on its seed, so the files do not depend on
+    the worker count.
     """
     from dspv2.sim.tasks import get_task
 
@@ -183,31 +183,31 @@ def collect(
     }
     workers = min(workers, episodes)
     outcomes: list[dict[str, Any]] = []
+    label = f"collect {task}" + (f" ({workers} workers)" if workers > 1 else "")
+    bar = tqdm(total=episodes, desc=label, disable=not progress)
     if workers == 1:
-        bar = tqdm(seeds, desc=f"collect {task}", disable=not progress)
-        for seed in bar:
-            outcomes += _collect_worker({**base, "seeds": [seed]})["results"]
+        _init_worker(base)
+        try:
+            for seed in seeds:
+                outcomes.append(_record_seed(seed))
+                bar.update(1)
+        finally:
+            _WORKER.pop("env").close()
     else:
         import multiprocessing as mp
 
-        ctx = mp.get_context("spawn")
-        with ctx.Manager() as manager, ctx.Pool(workers) as pool:
-            queue = manager.Queue()
-            jobs = [{**base, "seeds": seeds[w::workers], "queue": queue} for w in range(workers)]
-            pending = pool.map_async(_collect_worker, jobs)
-            bar = tqdm(total=episodes, desc=f"collect {task} ({workers} workers)", disable=not progress)
-            done_before = sum((out / episode_filename(s)).exists() for s in seeds) if not overwrite else 0
-            bar.update(done_before)
-            while not pending.ready():
-                pending.wait(0.5)
-                while not queue.empty():
-                    queue.get()
-                    bar.update(1)
-            for res in pending.get():
-                outcomes += res["results"]
-            bar.n = episodes
-            bar.refresh()
-            bar.close()
+        pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(base,))
+        try:
+            for outcome in pool.imap_unordered(_record_seed, seeds):
+                outcomes.append(outcome)
+                bar.update(1)
+            pool.close()  # let the workers exit cleanly (terminate() leaks their semaphores)
+        except BaseException:
+            pool.terminate()
+            raise
+        finally:
+            pool.join()
+    bar.close()
     counts = {
         k: sum(o["status"] == k for o in outcomes)
         for k in ("written", "written_unsuccessful", "skipped", "unsuccessful")
