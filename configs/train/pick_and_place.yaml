@@ -1,6 +1,6 @@
 # DSPv2 (paper size) on simulated PickAndPlace demonstrations.
 #   dspv2 collect --task PickAndPlace --episodes 100 --out data/pnp/episodes --image-size 224 --workers 4
-#   dspv2 preprocess --episodes data/pnp/episodes --out data/pnp/cache image_size=[224,224]
+#   dspv2 preprocess --episodes data/pnp/episodes --out data/pnp/cache 'image_size=[224,224]'
 #   torchrun --nproc-per-node 4 $(which dspv2) train --config configs/train/pick_and_place.yaml
 # The authors trained 300 epochs at a global batch of 160 on 4 GPUs (40 per GPU).
 run_name: pick_and_place

@@ -1,5 +1,5 @@
 # The CPU configuration the quickstart trains (DSPv2 small_config), on any cache built with
-#   dspv2 preprocess ... image_size=[84,84] pointcloud.voxel_size=0.01
+#   dspv2 preprocess ... 'image_size=[84,84]' pointcloud.voxel_size=0.01
 run_name: small_cpu
 output_dir: runs
 policy:
