@@ -14,8 +14,9 @@ from torch import nn
 
 from dspv2.configs import ConfigError, from_dict, load_config, to_dict
 from dspv2.constants import ACTION, ACTION_IS_PAD, OBS_IMAGES, OBS_POINTS, OBS_STATE
+from dspv2.embodiment import FeatureLayout, get_embodiment
 from dspv2.models.diffusion import DiffusionConfig, UNetConfig
-from dspv2.normalization import NormalizationStats
+from dspv2.normalization import NormalizationStats, feature_stats
 from dspv2.observation import ObservationSpec
 from dspv2.pointcloud import PointCloudConfig
 from dspv2.policies import Policy, PolicyConfig, make_policy
@@ -60,7 +61,8 @@ def tiny_config(method: str, **kw) -> PolicyConfig:
 
 
 def stats() -> NormalizationStats:
-    return NormalizationStats.identity({OBS_STATE: D, ACTION: D})
+    f = FeatureLayout(get_embodiment("s1")).dim  # what the policies normalize: rotations as 6-D
+    return NormalizationStats.identity({OBS_STATE: f, ACTION: f})
 
 
 def make_obs(cfg: PolicyConfig, b: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -98,8 +100,9 @@ def denoiser_calls(policy: Policy) -> int:
 
 # ------------------------------------------------------------------------------------------ learning
 # (method, config overrides, steps, lr, final-loss threshold). Fixed seed 0; the thresholds leave a
-# margin over the values measured at 1 thread (dp 1.11 -> 0.49, dp3 0.49 -> 0.014, wbvima 148 -> 56,
-# summed over dims, horizon and parts). eps-prediction learns
+# margin over the values measured at 1 thread (dp 1.11 -> 0.49, dp3 0.49 -> 0.014 with 33-d quaternion
+# targets; wbvima 193 -> 82 summed over the 41 feature dims (6-D rotations), horizon and parts).
+# eps-prediction learns
 # through a wide single-level UNet here: a narrow two-level UNet's stride-2 bottleneck (e.g. 16 x T/2
 # numbers for a 33 x T chunk) cannot pass x_t through in a few hundred steps. DP runs at 16 px with
 # average pooling (one view) to stay fast; its spatial-softmax path is checked at 36 x 40 below.
@@ -117,7 +120,7 @@ OVERFIT = [
         dict(unet=UNetConfig(down_dims=(64,), diffusion_step_embed_dim=32), dropout=0.0),
         150,
         1e-3,
-        80.0,
+        110.0,
     ),
 ]
 
@@ -131,8 +134,9 @@ def test_overfits_a_handful_of_samples(method, overrides, steps, lr, threshold):
         )  # 1 view, 16 px crops
         overrides["crop_shape"] = (16, 16)
     cfg = tiny_config(method, **overrides)
-    policy = make_policy(cfg, stats())
     batch = make_batch(cfg, b=4)
+    # normalized like training normalizes: features (6-D rotations) mapped to [0, 1] by their range
+    policy = make_policy(cfg, feature_stats(cfg.features, batch[OBS_STATE], batch[ACTION], 0, 100))
     opt = torch.optim.AdamW(policy.parameters(), lr=lr, weight_decay=0.0, fused=True)  # fast on CPU
     first = None
     for _ in range(steps):
@@ -299,7 +303,7 @@ def test_dp_encoder_is_groupnorm_resnet_per_view_with_train_time_random_crops():
     enc = policy.model.image_encoders[0]
     assert 11.1e6 < sum(p.numel() for p in enc.parameters()) < 11.3e6  # ResNet-18 + keypoints + Linear
     obs = make_obs(cfg)
-    state = policy.policy_state(obs[OBS_STATE])
+    state = policy.policy_state(policy.normalize(OBS_STATE, obs[OBS_STATE]))
     policy.eval()
     assert torch.equal(
         policy.model.encode(obs[OBS_IMAGES], state), policy.model.encode(obs[OBS_IMAGES], state)
@@ -307,7 +311,7 @@ def test_dp_encoder_is_groupnorm_resnet_per_view_with_train_time_random_crops():
     policy.train()
     a, b = policy.model.encode(obs[OBS_IMAGES], state), policy.model.encode(obs[OBS_IMAGES], state)
     assert not torch.equal(a, b)
-    assert a.shape == (2, cfg.n_obs_steps * (2 * 64 + 30))  # views x 64 + state without the chassis
+    assert a.shape == (2, cfg.n_obs_steps * (2 * 64 + 38))  # views x 64 + state features, no chassis
 
 
 def test_dp_center_crop_and_uint8_images():
@@ -339,7 +343,7 @@ def test_dp3_encoder_uses_xyz_with_layernorm_and_max_pooling():
     n = sum(p.numel() for p in enc.parameters()) + sum(p.numel() for p in policy.model.state_mlp.parameters())
     assert 60e3 < n < 70e3  # reference: 65 k parameters
     pts = make_obs(policy.config)[OBS_POINTS]
-    state = torch.zeros(2, 2, 30)
+    state = torch.zeros(2, 2, len(policy.features.state_indices()))
     perm = pts[:, :, torch.randperm(pts.shape[2])]
     torch.testing.assert_close(policy.model.encode(pts, state), policy.model.encode(perm, state))
     assert cfg.observation.point_sampling == "fps" and cfg.diffusion.prediction_type == "sample"
@@ -349,9 +353,9 @@ def test_dp3_encoder_uses_xyz_with_layernorm_and_max_pooling():
 # -------------------------------------------------------------------------------------------- WB-VIMA
 def test_wbvima_parts_come_from_component_names():
     policy = make_policy(tiny_config("wbvima"), stats())
-    emb = policy.embodiment
+    feats = policy.features  # parts index the network's features (rotations as 6-D)
     names = [
-        [i for c in comps for i in range(emb.slice(c).start, emb.slice(c).stop)]
+        [i for c in comps for i in range(feats.slice(c).start, feats.slice(c).stop)]
         for comps in (
             ["chassis"],
             ["torso", "head"],
@@ -360,9 +364,10 @@ def test_wbvima_parts_come_from_component_names():
     ]
     for k, idx in enumerate(names):
         assert policy.model.part_index(k).tolist() == idx
-    assert [len(i) for i in names] == [3, 14, 16]
+    assert [len(i) for i in names] == [3, 18, 20]
+    emb = policy.embodiment
     T, d = 4, 32
-    assert [h.cond_dim for h in policy.model.heads] == [d, d + 3 * T, d + 17 * T]
+    assert [h.cond_dim for h in policy.model.heads] == [d, d + 3 * T, d + 21 * T]
     with pytest.raises(ValueError, match=r"components \['head'\] are in no part"):
         tiny_config(
             "wbvima",
@@ -391,10 +396,10 @@ def test_wbvima_later_parts_receive_the_earlier_parts_actions():
     assert not torch.allclose(outs[0][..., arm_idx], outs[1][..., arm_idx])
     # and the arms see the torso: fix base and torso, vary only the torso
     a = model.decode(
-        ro, torch.Generator().manual_seed(0), given={"base": base, "torso": torch.zeros(1, 4, 14)}
+        ro, torch.Generator().manual_seed(0), given={"base": base, "torso": torch.zeros(1, 4, 18)}
     )
     b = model.decode(
-        ro, torch.Generator().manual_seed(0), given={"base": base, "torso": torch.ones(1, 4, 14)}
+        ro, torch.Generator().manual_seed(0), given={"base": base, "torso": torch.ones(1, 4, 18)}
     )
     assert not torch.allclose(a[..., arm_idx], b[..., arm_idx])
     with pytest.raises(KeyError, match="unknown parts"):
@@ -457,8 +462,9 @@ def test_wbvima_weight_decay_only_on_transformer_matrices():
 def test_wbvima_proprio_chassis_flag():
     cfg = tiny_config("wbvima", proprio_chassis=True)
     policy = make_policy(cfg, stats())
-    assert policy.model.proprio_tokenizer.mlp[0].in_features == D
-    assert make_policy(tiny_config("wbvima"), stats()).model.proprio_tokenizer.mlp[0].in_features == D - 3
+    f = policy.features.dim  # 41: the state features with 6-D rotations
+    assert policy.model.proprio_tokenizer.mlp[0].in_features == f
+    assert make_policy(tiny_config("wbvima"), stats()).model.proprio_tokenizer.mlp[0].in_features == f - 3
 
 
 # ------------------------------------------------------------------------------------------- configs

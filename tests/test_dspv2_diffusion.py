@@ -11,6 +11,7 @@ import torch
 
 from dspv2.configs import ConfigError, from_dict, load_config, to_dict
 from dspv2.constants import ACTION, ACTION_IS_PAD, OBS_IMAGES, OBS_STATE, OBS_VOXEL_COORDS, OBS_VOXEL_FEATS
+from dspv2.embodiment import FeatureLayout, get_embodiment
 from dspv2.models.dense_head import DenseHeadConfig
 from dspv2.models.diffusion import DiffusionConfig, UNetConfig
 from dspv2.models.qformer import QFormerConfig
@@ -81,7 +82,8 @@ def obs_of(batch):
 
 
 def stats() -> NormalizationStats:
-    return NormalizationStats.identity({OBS_STATE: D, ACTION: D})
+    f = FeatureLayout(get_embodiment("s1")).dim  # what the policies normalize: rotations as 6-D
+    return NormalizationStats.identity({OBS_STATE: f, ACTION: f})
 
 
 def test_encoder_is_dspv2s_and_the_head_is_the_diffusion_head():

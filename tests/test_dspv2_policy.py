@@ -10,13 +10,13 @@ import torch
 
 from dspv2.configs import ConfigError, from_dict, load_config, to_dict
 from dspv2.constants import ACTION, ACTION_IS_PAD, OBS_IMAGES, OBS_STATE, OBS_VOXEL_COORDS, OBS_VOXEL_FEATS
-from dspv2.embodiment import get_embodiment
+from dspv2.embodiment import FeatureLayout, get_embodiment
 from dspv2.geometry import quat_standardize
 from dspv2.models.dense_head import DenseHeadConfig
 from dspv2.models.qformer import QFormerConfig
 from dspv2.models.readout import ReadoutConfig
 from dspv2.models.vision import VisionEncoderConfig
-from dspv2.normalization import NormalizationStats, compute_stats
+from dspv2.normalization import NormalizationStats, feature_stats
 from dspv2.policies import DSPv2Config, DSPv2Policy, Policy, PolicyConfig
 from dspv2.policies.dspv2.configuration_dspv2 import paper_config, small_config
 
@@ -64,10 +64,7 @@ def obs_of(batch):
 
 
 def stats_for(batch) -> NormalizationStats:
-    flat = batch[ACTION].reshape(-1, EMB.dim).numpy()
-    return NormalizationStats(
-        {OBS_STATE: compute_stats(batch[OBS_STATE].numpy()), ACTION: compute_stats(flat)}
-    )
+    return feature_stats(FeatureLayout(EMB), batch[OBS_STATE].numpy(), batch[ACTION].numpy())
 
 
 def test_predict_units_quaternions_queue_and_passes():
@@ -207,7 +204,7 @@ def test_small_model_overfits_a_few_samples():
     )
     cfg.state_encoder.mask_prob = 0.0
     policy = DSPv2Policy(cfg, stats_for(batch)).train()
-    target = policy.normalizers[ACTION].normalize(batch[ACTION])
+    target = policy.normalize(ACTION, batch[ACTION])
     blind = ((target - target.mean(0, keepdim=True)) ** 2).mean().item()
     opt = torch.optim.AdamW(policy.parameters(), lr=3e-3)
     for _ in range(250):

@@ -2,8 +2,9 @@ import numpy as np
 import pytest
 import torch
 
+from dspv2 import geometry
 from dspv2.configs import ConfigError, from_dict, to_dict
-from dspv2.embodiment import Component, Embodiment, get_embodiment
+from dspv2.embodiment import Component, Embodiment, FeatureLayout, get_embodiment
 
 
 def test_s1_layout_matches_authors():
@@ -69,3 +70,60 @@ def test_embodiment_config_roundtrip_and_shorthand():
     assert fixed.chassis is None and fixed.state_indices() == list(range(8))
     with pytest.raises(ConfigError, match=r"components\[0\].kind"):
         from_dict(Embodiment, {"name": "x", "components": [{"name": "a", "kind": "bogus"}]})
+
+
+# ----------------------------------------------------------------------------- policy features
+def _head_yaws_through_w_zero(n: int = 41) -> np.ndarray:
+    """s1 vectors whose head turns about z from 170 to 190 degrees: w = cos(yaw / 2) crosses 0."""
+    emb = get_embodiment("s1")
+    vec = np.zeros((n, emb.dim))
+    for s in emb.quaternion_slices():
+        vec[:, s.stop - 1] = 1.0
+    yaw = np.radians(np.linspace(170.0, 190.0, n))
+    head = emb.slice("head")
+    vec[:, head.start + 3 : head.stop] = geometry.quat_from_axis_angle(np.array([0.0, 0.0, 1.0]), yaw)
+    return emb.standardize(vec)
+
+
+def test_features_are_continuous_where_sign_canonical_quaternions_jump():
+    emb = get_embodiment("s1")
+    vec = _head_yaws_through_w_zero()
+    head = emb.slice("head")
+    quat = vec[:, head.start + 3 : head.stop]
+    assert np.abs(np.diff(quat, axis=0)).max() > 1.5  # w >= 0 flips the sign at 180 degrees
+    layout = FeatureLayout(emb)  # rot6d by default
+    feats = layout.encode(vec)
+    assert feats.shape == (len(vec), 41) and layout.dim == 41
+    step = np.abs(np.diff(feats, axis=0)).max()
+    assert step < 0.02  # 0.5 degree per frame: every feature moves by less than 0.01
+    back = layout.decode(feats)
+    np.testing.assert_allclose(back, vec, atol=1e-9)  # round trip (standardized quaternions)
+    legacy = FeatureLayout(emb, "quat").encode(vec)
+    assert np.abs(np.diff(legacy, axis=0)).max() > 1.5  # the authors' target keeps the jump
+
+
+def test_mean_of_two_close_orientations_is_close_in_features_not_in_quaternions():
+    """Orientations 2 degrees apart on both sides of w = 0: a regressor trained on both predicts
+    their mean. The mean of the features is between them; the mean of the quaternions is not."""
+    emb = get_embodiment("s1")
+    vec = _head_yaws_through_w_zero(21)[[9, 11]]  # 179 and 181 degrees
+    head = emb.slice("head")
+    q = vec[:, head.start + 3 : head.stop]
+    assert q[0] @ q[1] < 0  # opposite hemispheres after canonicalization
+    for rotation, ok in (("rot6d", True), ("quat", False)):
+        layout = FeatureLayout(emb, rotation)
+        mean = layout.decode(layout.encode(vec).mean(0))
+        err = np.degrees(geometry.quat_angle(mean[head.start + 3 : head.stop], q[0]))
+        assert (err < 2.0) == ok, (rotation, err)
+
+
+def test_feature_layout_state_indices_and_names():
+    layout = FeatureLayout(get_embodiment("s1"))
+    assert layout.state_indices() == list(range(3, 41))  # all but the chassis
+    names = layout.entry_names()
+    assert len(names) == 41 and names[:3] == ["chassis.dx", "chassis.dy", "chassis.dyaw"]
+    assert names[layout.slice("head").start + 3] == "head.r6d[0]"
+    with pytest.raises(ValueError, match="rotation encoding"):
+        FeatureLayout(get_embodiment("s1"), "euler")
+    with pytest.raises(ValueError, match="expected last dimension 41"):
+        layout.decode(np.zeros((2, 33)))

@@ -154,9 +154,11 @@ def test_validation_unnormalized_quaternion(ep: Episode) -> None:
     _expect(ep, "/action[:, 13:17]", "left_arm", "not unit-norm", "frame 2")
 
 
-def test_validation_non_canonical_quaternion(ep: Episode) -> None:
-    ep.state[4, 6:10] *= -1  # torso quaternion, still unit-norm
-    _expect(ep, "/state[:, 9]", "torso", "negative", "w >= 0")
+def test_either_quaternion_sign_is_a_valid_episode(ep: Episode, tmp_path) -> None:
+    ep.state[4, 6:10] *= -1  # torso quaternion, w < 0: the same rotation, as a real recorder may write it
+    ep.validate()
+    back = read_episode(write_episode(tmp_path / "episode_000000.hdf5", ep))
+    np.testing.assert_array_equal(back.state, ep.state)  # stored as recorded, nothing flipped
 
 
 def test_validation_gripper_scale(ep: Episode) -> None:

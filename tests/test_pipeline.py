@@ -51,9 +51,9 @@ class ToyPolicy(Policy):
 
     def __init__(self, config, stats=None):
         super().__init__(config, stats)
-        d = self.embodiment.dim
+        d = self.features.dim
         self.net = nn.Sequential(
-            nn.Linear(len(self.embodiment.state_indices()) + 3 + 3, config.hidden),
+            nn.Linear(len(self.features.state_indices()) + 3 + 3, config.hidden),
             nn.ReLU(),
             nn.Dropout(config.dropout),
             nn.Linear(config.hidden, config.chunk_size * d),
@@ -77,7 +77,7 @@ class ToyPolicy(Policy):
 
     def generate_actions(self, obs):
         b = obs[OBS_STATE].shape[0]
-        return self.net(self._features(obs)).view(b, self.config.chunk_size, self.embodiment.dim)
+        return self.net(self._features(obs)).view(b, self.config.chunk_size, self.features.dim)
 
 
 def _write_episodes(folder: Path, n: int, frames: int = 10) -> list[Path]:
@@ -180,8 +180,8 @@ def test_windows_padding_and_sparse_collate(cache):
     counts = torch.bincount(batch[OBS_VOXEL_COORDS][:, 0].long(), minlength=3).tolist()
     assert counts == [len(samples[0][OBS_VOXEL_COORDS]), 0, len(samples[2][OBS_VOXEL_COORDS])]
     assert batch[OBS_IMAGES].shape == (3, 2, 3, *IMG) and batch[OBS_IMAGES].dtype == torch.uint8
-    # statistics come from the training split
-    assert len(stats.features[ACTION].low) == 33
+    # statistics come from the training split, over the policy's features (6-D rotations)
+    assert len(stats.features[ACTION].low) == 41
 
 
 def test_dataset_rejects_incompatible_cache(cache):

@@ -269,3 +269,26 @@ def test_collate_rejects_inconsistent_samples():
         collate_voxels([(np.zeros((2, 3), int), np.zeros((3, 3)))])
     with pytest.raises(ValueError, match="at least one"):
         collate_voxels([])
+
+
+def test_live_float_depth_gives_the_voxels_of_its_stored_millimetres():
+    """The cache voxelizes uint16 millimetres, live inference gets float metres: one quantization."""
+    from dspv2.observation import cloud_voxels
+    from dspv2.pointcloud import PointCloudConfig, quantize_depth
+
+    rng = np.random.default_rng(0)
+    h, w = 48, 64
+    depth_m = (1.0 + rng.uniform(0, 1.5, (h, w))).astype(np.float32)  # metres, sub-mm detail
+    depth_m[0, :5] = 0.0
+    depth_m[1, :3] = np.nan
+    intr = np.array([50.0, 50.0, w / 2, h / 2])
+    T = np.eye(4)
+    T[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]  # camera looking along +x of the base
+    cfg = PointCloudConfig(voxel_size=0.01, crop_low=(0, -2, -2), crop_high=(3, 2, 2))
+    stored = quantize_depth(depth_m, cfg.depth_scale)
+    assert stored.dtype == np.uint16 and stored[0, 0] == 0 and stored[1, 0] == 0
+    live = cloud_voxels(depth_m, intr, T, cfg, None)
+    cached = cloud_voxels(stored, intr, T, cfg, None)
+    np.testing.assert_array_equal(live[0], cached[0])
+    np.testing.assert_array_equal(live[1], cached[1])
+    assert len(live[0]) > 100

@@ -270,8 +270,18 @@ def test_tokens_sorted_masked_and_deterministic_in_eval():
         assert n > 8  # over the cap
         assert not a.padding_mask[i].any()
         coords = batch.coords[batch.coords[:, 0] == i, 1:].numpy()
-        first = _expected_cells(coords, 32)[:8]  # eval: the first cells in lexicographic order
-        np.testing.assert_allclose(a.centers[i].numpy(), (first * 32 + 16) * 0.01, atol=1e-6)
+        cells = _expected_cells(coords, 32)  # sorted lexicographically
+        kept = cells[_fps_reference(cells, 8)]  # over the cap: farthest point subset, in sorted order
+        np.testing.assert_allclose(a.centers[i].numpy(), (kept * 32 + 16) * 0.01, atol=1e-6)
+
+
+def _fps_reference(points: np.ndarray, k: int) -> np.ndarray:
+    """Farthest point sampling from row 0, written independently of the encoder; sorted indices."""
+    chosen, dist = [0], np.full(len(points), np.inf)
+    for _ in range(k - 1):
+        dist = np.minimum(dist, ((points - points[chosen[-1]]) ** 2).sum(1))
+        chosen.append(int(np.argmax(dist)))
+    return np.sort(chosen)
 
 
 def test_padding_zeros_and_mask_when_under_the_cap():
@@ -286,22 +296,26 @@ def test_padding_zeros_and_mask_when_under_the_cap():
     assert out.tokens[0, :n].abs().sum(-1).min() > 0
 
 
-def test_random_subset_over_the_cap_in_training():
-    batch = _batch(with_empty=False)
-    enc = SparseEncoder(_small_cfg(backend="torch", max_tokens=8), 48).train()
-    coords = batch.coords[batch.coords[:, 0] == 0, 1:].numpy()
-    all_cells = {tuple(c) for c in _expected_cells(coords, 32).tolist()}
-    picks = []
-    for seed in range(3):
-        torch.manual_seed(seed)
-        out = enc(batch.coords, batch.feats, batch.batch_size)
-        assert not out.padding_mask.any()
-        cells = np.round(out.centers[0].detach().numpy() / 0.01 / 32 - 0.5).astype(int)
+def test_over_the_cap_training_and_inference_keep_the_same_spread_out_cells():
+    # 60 cells of a near wall and 3 far cells: a cap of 8 must keep far cells, in train and eval alike
+    near = np.array([[x, y, 0] for x in range(6) for y in range(10)]) * 32
+    far = np.array([[40, 0, 0], [40, 9, 0], [41, 5, 0]]) * 32
+    xyz = np.concatenate([near, far]).astype(np.int32)
+    coords = torch.from_numpy(np.concatenate([np.zeros((len(xyz), 1), np.int32), xyz], 1))
+    feats = torch.from_numpy(xyz.astype(np.float32) * 0.01)
+    enc = SparseEncoder(_small_cfg(backend="torch", max_tokens=8), 48)
+    picked = []
+    for mode in (True, False, True):
+        enc.train(mode)
+        torch.manual_seed(len(picked))
+        with torch.no_grad():
+            out = enc(coords, feats, 1)
+        cells = np.round(out.centers[0].numpy() / 0.01 / 32 - 0.5).astype(int)
         assert [tuple(c) for c in cells.tolist()] == sorted(map(tuple, cells.tolist()))  # sorted subset
-        chosen = {tuple(c) for c in cells.tolist()}
-        assert len(chosen) == 8 and chosen <= all_cells
-        picks.append(chosen)
-    assert len({frozenset(p) for p in picks}) > 1  # different subsets for different seeds
+        picked.append({tuple(c) for c in cells.tolist()})
+    assert picked[0] == picked[1] == picked[2]  # training sees what inference sees
+    assert len(picked[0]) == 8 and sum(c[0] >= 40 for c in picked[0]) >= 2  # far cells survive
+    assert int(out.num_tokens[0]) == 63
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

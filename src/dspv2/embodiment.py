@@ -217,6 +217,102 @@ class Embodiment:
         return from_dict(cls, data)
 
 
+RotationEncoding = Literal["rot6d", "quat"]
+ROTATION_DIMS: dict[str, int] = {"rot6d": 6, "quat": 4}
+
+
+@dataclass(frozen=True)
+class FeatureLayout:
+    """The vector a policy normalizes and regresses, derived from an embodiment's layout.
+
+    Quaternions stay the representation in files, on the wire and at the robot, but they are a poor
+    regression target: q and -q are one rotation, so any sign convention (w >= 0 here) jumps where
+    w crosses 0, and two nearly equal orientations can differ by 2 in every component (their mean is
+    then a rotation 180 degrees away). With ``rotation="rot6d"`` each pose's quaternion is replaced by
+    the first two columns of its rotation matrix, which is continuous (Zhou et al., CVPR 2019);
+    ``"quat"`` keeps the standardized quaternion (the authors' choice). Chassis deltas and scalars
+    are unchanged. ``encode`` maps robot vectors (..., D) to features (..., F); ``decode`` maps back
+    to robot vectors with unit, sign-canonical quaternions.
+    """
+
+    embodiment: Embodiment
+    rotation: RotationEncoding = "rot6d"
+
+    def __post_init__(self) -> None:
+        if self.rotation not in ROTATION_DIMS:
+            raise ValueError(f"rotation encoding {self.rotation!r} not in {sorted(ROTATION_DIMS)}")
+
+    def component_dim(self, comp: Component) -> int:
+        return 3 + ROTATION_DIMS[self.rotation] if comp.kind == "pose" else comp.dim
+
+    @property
+    def dim(self) -> int:
+        return sum(self.component_dim(c) for c in self.embodiment.components)
+
+    def slices(self) -> dict[str, slice]:
+        out, start = {}, 0
+        for c in self.embodiment.components:
+            out[c.name] = slice(start, start + self.component_dim(c))
+            start += self.component_dim(c)
+        return out
+
+    def slice(self, name: str) -> slice:
+        self.embodiment.component(name)
+        return self.slices()[name]
+
+    def state_indices(self) -> list[int]:
+        """Feature entries the policy sees as state: everything but the chassis."""
+        skip = self.embodiment.chassis
+        return [i for n, s in self.slices().items() if n != skip for i in range(s.start, s.stop)]
+
+    def entry_names(self) -> list[str]:
+        """One readable name per feature entry, e.g. ``left_arm.y`` or ``head.r6d[4]``."""
+        names = []
+        for c in self.embodiment.components:
+            if c.kind == "pose":
+                rot = "q" if self.rotation == "quat" else "r6d"
+                names += [f"{c.name}.{a}" for a in "xyz"]
+                names += [f"{c.name}.{rot}[{i}]" for i in range(ROTATION_DIMS[self.rotation])]
+            elif c.kind == "se2_delta":
+                names += [f"{c.name}.{a}" for a in ("dx", "dy", "dyaw")]
+            else:
+                names.append(c.name)
+        return names
+
+    def encode(self, vec: Any) -> Any:
+        """Robot vectors (..., D) -> features (..., F)."""
+        emb = self.embodiment
+        emb.check_vector(vec)
+        vec = vec if geometry._is_torch(vec) else np.asarray(vec, dtype=np.float64)
+        parts = []
+        for c in emb.components:
+            v = vec[..., emb.slice(c.name)]
+            if c.kind == "pose":
+                q = geometry.quat_standardize(v[..., 3:7])
+                rot = q if self.rotation == "quat" else geometry.matrix_to_rot6d(geometry.quat_to_matrix(q))
+                v = geometry._cat([v[..., :3], rot])
+            parts.append(v)
+        return geometry._cat(parts)
+
+    def decode(self, feat: Any) -> Any:
+        """Features (..., F) -> robot vectors (..., D), standardized (:meth:`Embodiment.standardize`)."""
+        shape = tuple(feat.shape)
+        if not shape or shape[-1] != self.dim:
+            raise ValueError(
+                f"features: expected last dimension {self.dim} ({self.embodiment.name} layout, "
+                f"rotation {self.rotation}), got shape {shape}"
+            )
+        feat = feat if geometry._is_torch(feat) else np.asarray(feat, dtype=np.float64)
+        parts = []
+        for c, s in zip(self.embodiment.components, self.slices().values()):
+            v = feat[..., s]
+            if c.kind == "pose" and self.rotation == "rot6d":
+                q = geometry.matrix_to_quat(geometry.rot6d_to_matrix(v[..., 3:9]))
+                v = geometry._cat([v[..., :3], q])
+            parts.append(v)
+        return self.embodiment.standardize(geometry._cat(parts))
+
+
 def _s1() -> Embodiment:
     return Embodiment(
         name="s1",

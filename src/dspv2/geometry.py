@@ -35,6 +35,31 @@ def _where(cond: Array, a: Array, b: Array) -> Array:
     return torch.where(cond, a, b) if _is_torch(cond) else np.where(cond, a, b)
 
 
+def _cat(parts: list[Array], axis: int = -1) -> Array:
+    return torch.cat(parts, dim=axis) if _is_torch(parts[0]) else np.concatenate(parts, axis=axis)
+
+
+def _norm(x: Array) -> Array:
+    return (
+        torch.linalg.norm(x, dim=-1, keepdim=True)
+        if _is_torch(x)
+        else np.linalg.norm(x, axis=-1, keepdims=True)
+    )
+
+
+def _dot(a: Array, b: Array) -> Array:
+    """Inner product over the last axis, keeping it (..., 1)."""
+    return (a * b).sum(-1, keepdim=True) if _is_torch(a) else np.sum(a * b, axis=-1, keepdims=True)
+
+
+def _clamp_min(x: Array, lo: float) -> Array:
+    return torch.clamp(x, min=lo) if _is_torch(x) else np.maximum(x, lo)
+
+
+def _cross(a: Array, b: Array) -> Array:
+    return torch.linalg.cross(a, b, dim=-1) if _is_torch(a) else np.cross(a, b)
+
+
 def _asarray(x: Array) -> Array:
     return x if _is_torch(x) else np.asarray(x, dtype=np.float64)
 
@@ -161,6 +186,38 @@ def matrix_to_quat(m: Array) -> Array:
     for idx, cand in ((1, cand_x), (2, cand_y), (3, cand_z)):
         q = _where((best == idx)[..., None], cand, q)
     return quat_standardize(q)
+
+
+def matrix_to_rot6d(m: Array) -> Array:
+    """(..., 3, 3) rotations -> (..., 6): the first two columns (Zhou et al., CVPR 2019).
+
+    Unlike a quaternion (q and -q are one rotation, so any sign convention jumps somewhere), this
+    representation is continuous: nearby rotations always have nearby vectors. Policies regress it.
+    """
+    m = _asarray(m)
+    return _cat([m[..., :, 0], m[..., :, 1]])
+
+
+def rot6d_to_matrix(r: Array, eps: float = 1e-8) -> Array:
+    """(..., 6) -> (..., 3, 3) by Gram-Schmidt (any non-degenerate 6-vector gives a rotation)."""
+    r = _asarray(r)
+    a, b = r[..., 0:3], r[..., 3:6]
+    x = a / _clamp_min(_norm(a), eps)
+    b = b - _dot(x, b) * x
+    y = b / _clamp_min(_norm(b), eps)
+    z = _cross(x, y)
+    return _stack([x, y, z], axis=-1)
+
+
+def quat_align(q: Array, reference: Array) -> Array:
+    """Flip each quaternion to the hemisphere of ``reference`` (same rotation, q . ref >= 0).
+
+    Averaging or interpolating quaternions is only meaningful after this: q and -q are the same
+    rotation but their mean is not.
+    """
+    q = _asarray(q)
+    ref = _asarray(reference)
+    return _where(_dot(q, ref) < 0, -q, q)
 
 
 def quat_angle(a: Array, b: Array) -> Array:

@@ -16,7 +16,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -76,6 +76,26 @@ def compute_stats(
         max=values.max(0).tolist(),
         count=int(values.shape[0]),
     )
+
+
+def feature_stats(
+    features: Any,
+    states: np.ndarray,
+    actions: np.ndarray,
+    low_q: float = 5.0,
+    high_q: float = 95.0,
+    range_floor: float = 1e-3,
+) -> NormalizationStats:
+    """Statistics of a policy's state and action features from robot vectors (..., D).
+
+    ``features`` is the policy's :class:`~dspv2.embodiment.FeatureLayout`: what the policy
+    normalizes is ``features.encode(vector)`` (rotations in its representation), not the vector.
+    """
+    q = {"low_q": low_q, "high_q": high_q, "range_floor": range_floor}
+    flat = [
+        features.encode(np.asarray(v, np.float64).reshape(-1, np.shape(v)[-1])) for v in (states, actions)
+    ]
+    return NormalizationStats({"state": compute_stats(flat[0], **q), "action": compute_stats(flat[1], **q)})
 
 
 @dataclass

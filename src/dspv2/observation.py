@@ -92,7 +92,12 @@ def resize_images(images: np.ndarray | torch.Tensor, size: tuple[int, int]) -> t
 def cloud_voxels(
     depth: np.ndarray, intrinsics: Any, T_base_cam: np.ndarray, cfg: PointCloudConfig, rgb: np.ndarray | None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Voxel coords (M, 3) int32 and feats (M, 3 | 6) float32 (mean xyz [+ mean rgb in [0, 1]])."""
+    """Voxel coords (M, 3) int32 and feats (M, 3 | 6) float32 (mean xyz [+ mean rgb in [0, 1]]).
+
+    Float depth (metres) is first quantized like episode files store it (:func:`pc.quantize_depth`),
+    so a live frame and its cached copy give identical voxels.
+    """
+    depth = pc.quantize_depth(depth, cfg.depth_scale)
     if rgb is None:
         return pc.process_depth_to_voxels(depth, intrinsics, T_base_cam, cfg)
     if rgb.shape[:2] != depth.shape:

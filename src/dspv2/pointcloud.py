@@ -147,6 +147,22 @@ def depth_to_points(
     return points, rgb[::stride, ::stride][rows, cols]
 
 
+def quantize_depth(depth: np.ndarray, depth_scale: float = 1000.0) -> np.ndarray:
+    """Floating depth in metres (NaN / inf / <= 0 = invalid) -> uint16 in ``1 / depth_scale`` metres
+    (0 = invalid, clipped at 65535 units); integer depth is returned unchanged.
+
+    Episode files store depth this way (uint16 millimetres), so live inference quantizes a float
+    depth image to the same grid before unprojecting it: the cache and the robot then produce the
+    same voxels from the same scene (unquantized metres moved 2-4 % of the voxels across a cell
+    boundary).
+    """
+    depth = np.asarray(depth)
+    if not np.issubdtype(depth.dtype, np.floating):
+        return depth
+    units = np.round(np.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0) * depth_scale)
+    return np.clip(units, 0, 65535).astype(np.uint16)
+
+
 def depth_to_base_points(
     depth: np.ndarray,
     intrinsics: Any,

@@ -41,7 +41,7 @@ from dspv2.constants import (
     OBS_VOXEL_FEATS,
 )
 from dspv2.embodiment import Embodiment
-from dspv2.normalization import NormalizationStats, compute_stats
+from dspv2.normalization import NormalizationStats, feature_stats
 from dspv2.observation import ObservationSpec, resize_images, sample_points
 from dspv2.pointcloud import collate_voxels, crop_mask
 
@@ -391,15 +391,18 @@ def split_episodes(names: Sequence[str], cfg: DatasetConfig, seed: int) -> tuple
 def build_datasets(
     cfg: DatasetConfig, policy_config: Any, seed: int
 ) -> tuple[ChunkDataset, ChunkDataset | None, NormalizationStats]:
-    """Train and validation datasets plus normalization statistics computed on the train split."""
+    """Train and validation datasets plus normalization statistics computed on the train split.
+
+    The statistics describe the policy's features (``policy_config.features.encode`` of the state
+    and action vectors: rotations in the policy's representation), which is what it normalizes.
+    """
     cache = CacheIndex(cfg.cache_dir)
     names = cache.names[: cfg.max_episodes] if cfg.max_episodes else cache.names
     train_names, val_names = split_episodes(names, cfg, seed)
     states = np.concatenate([cache.arrays(n, "state") for n in train_names])
     actions = np.concatenate([cache.arrays(n, "action") for n in train_names])
     lo, hi = policy_config.normalization_quantiles
-    q = {"low_q": lo, "high_q": hi, "range_floor": cfg.stats_range_floor}
-    stats = NormalizationStats({OBS_STATE: compute_stats(states, **q), ACTION: compute_stats(actions, **q)})
+    stats = feature_stats(policy_config.features, states, actions, lo, hi, cfg.stats_range_floor)
     train = ChunkDataset(cache, train_names, policy_config, cfg, seed, train=True)
     val = ChunkDataset(cache, val_names, policy_config, cfg, seed, train=False) if val_names else None
     return train, val, stats

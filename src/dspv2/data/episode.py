@@ -191,7 +191,12 @@ def _check_name(name: Any, what: str) -> None:
 
 
 def _check_vector(arr: np.ndarray, field_: str, emb: Embodiment) -> None:
-    """Layout-aware checks: unit quaternions with w >= 0, wrapped chassis yaw, bounded scalars."""
+    """Layout-aware checks: unit quaternions, wrapped chassis yaw, bounded scalars.
+
+    Either sign of a quaternion is accepted (q and -q are the same rotation; the writers of this
+    project store w >= 0, recorders of real robots need not). Policies never regress the raw sign:
+    they learn a continuous rotation representation (``dspv2.embodiment.FeatureLayout``).
+    """
     for comp, sl in emb.slices().items():
         c = emb.component(comp)
         part = arr[:, sl]
@@ -205,14 +210,6 @@ def _check_vector(arr: np.ndarray, field_: str, emb: Embodiment) -> None:
                     f"{field_}[:, {sl.start + 3}:{sl.stop}]",
                     f"({comp} quaternion) is not unit-norm at frame {t}: |q| = {norm[t]:.6f} "
                     "(use dspv2.geometry.quat_standardize)",
-                )
-            bad = np.flatnonzero(q[:, 3] < 0)
-            if bad.size:
-                t = int(bad[0])
-                _fail(
-                    f"{field_}[:, {sl.stop - 1}]",
-                    f"({comp} quaternion w) is negative at frame {t}: {q[t, 3]:.6f}; quaternions are "
-                    "stored sign-canonical (w >= 0, use dspv2.geometry.quat_standardize)",
                 )
         elif c.kind == "se2_delta":
             yaw = part[:, 2]

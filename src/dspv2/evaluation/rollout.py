@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from dspv2 import geometry
 from dspv2.configs import to_dict
 from dspv2.evaluation.report import bar_chart, markdown_table, stage_rates, write_json
 from dspv2.observation import ObservationProcessor
@@ -89,8 +90,9 @@ def default_output_dir(ckpt: Path) -> Path:
 class TemporalEnsembler:
     """ACT-style: average every past prediction of the current step, weight exp(-k * age_rank)."""
 
-    def __init__(self, decay: float, horizon: int) -> None:
+    def __init__(self, decay: float, horizon: int, quaternion_slices: list[slice] | None = None) -> None:
         self.decay, self.horizon = decay, horizon
+        self.quats = list(quaternion_slices or [])
         self.chunks: deque[tuple[int, torch.Tensor]] = deque()
 
     def reset(self) -> None:
@@ -102,6 +104,8 @@ class TemporalEnsembler:
         while self.chunks and t - self.chunks[0][0] >= self.horizon:
             self.chunks.popleft()
         preds = torch.stack([c[t - t0] for t0, c in self.chunks])  # oldest first
+        for q in self.quats:  # q and -q are one rotation: average in the newest prediction's hemisphere
+            preds[:, q] = geometry.quat_align(preds[:, q], preds[-1, q])
         w = torch.exp(-self.decay * torch.arange(len(preds), dtype=preds.dtype, device=preds.device))
         return (preds * (w / w.sum())[:, None]).sum(0)
 
@@ -127,7 +131,11 @@ def run_episode(
     policy.reset()
     torch.manual_seed(seed)  # sampling policies (diffusion) draw the same noise whatever the run order
     horizon = policy.config.chunk_size - policy.config.first_executed  # chunk rows from now on
-    ensembler = TemporalEnsembler(cfg.ensemble_decay, horizon) if cfg.execution == "ensemble" else None
+    ensembler = (
+        TemporalEnsembler(cfg.ensemble_decay, horizon, policy.embodiment.quaternion_slices())
+        if cfg.execution == "ensemble"
+        else None
+    )
     frames = [tile_cameras(obs)] if record else []
     infer_ms: list[float] = []
     steps, t0 = 0, time.perf_counter()

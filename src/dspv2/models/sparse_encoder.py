@@ -31,7 +31,7 @@ rows [:planes] = conv1, [planes:] = shortcut) — identical maths, and it guaran
 share spconv's output ordering. Parameters: 12.5 M at the paper's widths (ME ResNet14: 14.6 M).
 
 Tokens per sample are sorted lexicographically by their (x, y, z) cell, capped at ``max_tokens``
-(training: a random subset when over the cap, then sorted; eval: the first ones, deterministic),
+(when over the cap, a farthest-point subset of the cells, identical in training and at inference),
 zero-padded, and returned with a 3D sine-cosine embedding of the cell's lower corner in input-voxel
 units (the authors' convention) and a padding mask (True = padding). A sample with no voxels gets
 one learned "empty" token (not masked), so attention downstream always has a key and the batch
@@ -132,6 +132,27 @@ class VoxelTokens:
     padding_mask: Tensor
     centers: Tensor
     num_tokens: Tensor
+
+
+def farthest_point_indices(points: Tensor, k: int) -> Tensor:
+    """Indices of ``k`` of the (N, 3) ``points`` chosen by farthest point sampling, in ascending order.
+
+    Deterministic (it starts from point 0, the lowest cell in sort order), so the tokens kept from an
+    over-full cloud are the same in training and at inference, and they cover the whole cloud: a
+    far object is not dropped the way a nearest-first cut would drop it.
+    """
+    n = points.shape[0]
+    if k >= n:
+        return torch.arange(n, device=points.device)
+    p = points.to(torch.float32)
+    chosen = torch.empty(k, dtype=torch.long, device=points.device)
+    dist = torch.full((n,), float("inf"), device=points.device)
+    last = torch.zeros((), dtype=torch.long, device=points.device)
+    for j in range(k):  # no host sync inside the loop (the index stays a device tensor)
+        chosen[j] = last
+        dist = torch.minimum(dist, ((p - p[last]) ** 2).sum(1))
+        last = torch.argmax(dist)
+    return torch.sort(chosen).values
 
 
 class DownBlock(nn.Module):
@@ -300,15 +321,14 @@ class SparseEncoder(nn.Module):
             order = torch.argsort(linear_key(torch.cat([batch[:, None], cells - lo], 1), shape))
             batch, cells, feats = batch[order], cells[order], feats[order]
         num_tokens = torch.bincount(batch, minlength=batch_size)
-        if self.training and n and bool((num_tokens > cap).any()):
-            # a uniformly random subset of each over-full sample: rank tokens by (sample, random key)
-            perm = torch.argsort(batch.to(torch.float64) + torch.rand(n, device=dev, dtype=torch.float64))
-            starts = torch.cumsum(num_tokens, 0) - num_tokens
-            rank = torch.empty_like(batch)
-            rank[perm] = torch.arange(n, device=dev) - starts[batch[perm]]
-        else:
-            rank = torch.arange(n, device=dev) - (torch.cumsum(num_tokens, 0) - num_tokens)[batch]
-        keep = rank < cap
+        starts = torch.cumsum(num_tokens, 0) - num_tokens
+        keep = torch.ones(n, dtype=torch.bool, device=dev)
+        for i in torch.nonzero(num_tokens > cap).flatten().tolist():
+            # over the cap: a spatially even subset, the same in training and at inference
+            a = int(starts[i])
+            chosen = farthest_point_indices(cells[a : a + int(num_tokens[i])], cap)
+            keep[a : a + int(num_tokens[i])] = False
+            keep[a + chosen] = True
         batch, cells, feats = batch[keep], cells[keep], feats[keep]
         kept = torch.bincount(batch, minlength=batch_size)
         slot = torch.arange(batch.shape[0], device=dev) - (torch.cumsum(kept, 0) - kept)[batch]

@@ -1,7 +1,8 @@
 """The policy API every method implements (DESIGN §4), modelled on LeRobot's ``PreTrainedPolicy``.
 
 - ``forward(batch) -> (loss, metrics)`` for training; ``batch`` is in robot units.
-- ``predict_action_chunk(obs) -> (B, T, D)`` in robot units, quaternions normalized (w >= 0).
+- ``predict_action_chunk(obs) -> (B, T, D)`` in robot units, quaternions normalized (w >= 0);
+  inside, the network sees state/action features with a continuous rotation representation.
 - ``select_action(obs) -> (B, D)`` pops from an internal queue refilled one chunk at a time.
 - ``reset()`` clears the queue at the start of an episode.
 - ``save_pretrained(dir)`` / ``from_pretrained(dir)``: ``config.json`` (the full typed config),
@@ -37,7 +38,7 @@ from dspv2.constants import (
     OBS_VOXEL_FEATS,
     WEIGHTS_NAME,
 )
-from dspv2.embodiment import Embodiment, get_embodiment
+from dspv2.embodiment import Embodiment, FeatureLayout, RotationEncoding, get_embodiment
 from dspv2.normalization import NormalizationStats, Normalizer, NormMode
 from dspv2.observation import ObservationSpec
 
@@ -81,6 +82,10 @@ class PolicyConfig(ChoiceRegistry):
             tensors carry a time axis after the batch axis, e.g. ``state (B, To, D)``, and the chunk
             starts at the oldest observed frame (Diffusion Policy's convention), so the executed
             slice is ``[To - 1, To - 1 + Ta)``.
+        rotation: how a pose's orientation is represented inside the policy (what is normalized and
+            regressed): ``rot6d``, the continuous 6-D representation, or ``quat``, the standardized
+            quaternion (the authors' choice; discontinuous where w = 0). Inputs and outputs are
+            always robot vectors with xyzw quaternions (:class:`~dspv2.embodiment.FeatureLayout`).
         normalization: how state and action are mapped before the network.
         normalization_quantiles: the per-dimension percentiles mapped to the ends of that range
             (authors: 5 / 95; diffusion heads that clip samples to [-1, 1] may prefer 0 / 100).
@@ -95,6 +100,7 @@ class PolicyConfig(ChoiceRegistry):
     chunk_size: int = 16
     n_action_steps: int = 16
     n_obs_steps: int = 1
+    rotation: RotationEncoding = "rot6d"
     normalization: NormMode = "min_max_01"
     normalization_quantiles: tuple[float, float] = (5.0, 95.0)
     image_augmentation: bool = True
@@ -106,6 +112,7 @@ class PolicyConfig(ChoiceRegistry):
             raise ValueError(f"chunk_size must be >= 1, got {self.chunk_size}")
         if self.n_obs_steps < 1:
             raise ValueError(f"n_obs_steps must be >= 1, got {self.n_obs_steps}")
+        self.features  # noqa: B018  (validates ``rotation``)
         lo, hi = self.normalization_quantiles
         if not 0 <= lo < hi <= 100:
             raise ValueError(f"normalization_quantiles must satisfy 0 <= lo < hi <= 100, got {(lo, hi)}")
@@ -146,6 +153,11 @@ class PolicyConfig(ChoiceRegistry):
         return self.embodiment.dim
 
     @property
+    def features(self) -> FeatureLayout:
+        """The layout of the vectors the network normalizes and regresses (see ``rotation``)."""
+        return FeatureLayout(self.embodiment, self.rotation)
+
+    @property
     def input_keys(self) -> tuple[str, ...]:
         """The observation keys the policy consumes (and the dataset must provide)."""
         keys = [OBS_STATE]
@@ -181,7 +193,8 @@ class Policy(nn.Module, abc.ABC):
         config = copy.deepcopy(config)  # the policy owns its config (it may record facts into it)
         self.config = config
         self.embodiment = config.embodiment
-        dim = self.embodiment.dim
+        self.features = config.features  # the network's side of state and action
+        dim = self.features.dim
         if stats is None:
             stats = NormalizationStats.identity({OBS_STATE: dim, ACTION: dim})
         for key in (OBS_STATE, ACTION):
@@ -189,14 +202,15 @@ class Policy(nn.Module, abc.ABC):
                 raise KeyError(f"normalization statistics lack {key!r}; have {sorted(stats.features)}")
             if stats.features[key].dim != dim:
                 raise ValueError(
-                    f"normalization statistics for {key!r} have {stats.features[key].dim} dims, "
-                    f"embodiment {self.embodiment.name!r} has {dim}"
+                    f"normalization statistics for {key!r} have {stats.features[key].dim} dims, but "
+                    f"embodiment {self.embodiment.name!r} with rotation={config.rotation!r} has {dim} "
+                    "feature dims (statistics are computed on FeatureLayout.encode(vectors))"
                 )
         self.stats = stats
         self.normalizers = nn.ModuleDict(
             {k: Normalizer(stats.features[k], config.normalization) for k in (OBS_STATE, ACTION)}
         )
-        self._state_index = torch.tensor(self.embodiment.state_indices(), dtype=torch.long)
+        self._state_index = torch.tensor(self.features.state_indices(), dtype=torch.long)
         self._queue: deque[torch.Tensor] = deque()
         self._obs_history: deque[dict[str, Any]] = deque(maxlen=config.n_obs_steps)
 
@@ -217,27 +231,35 @@ class Policy(nn.Module, abc.ABC):
         return torch.device("cpu")
 
     def policy_state(self, state_normalized: torch.Tensor) -> torch.Tensor:
-        """The entries of the normalized state the network sees (the chassis is excluded)."""
+        """The entries of the normalized state features the network sees (the chassis is excluded)."""
         return state_normalized.index_select(-1, self._state_index.to(state_normalized.device))
 
     def forward(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
         self.validate_batch(batch, training=True)
         batch = dict(batch)
-        batch[OBS_STATE] = self.normalizers[OBS_STATE].normalize(batch[OBS_STATE].float())
-        batch[ACTION] = self.normalizers[ACTION].normalize(batch[ACTION].float())
+        batch[OBS_STATE] = self.normalize(OBS_STATE, batch[OBS_STATE])
+        batch[ACTION] = self.normalize(ACTION, batch[ACTION])
         return self.compute_loss(batch)
+
+    def normalize(self, key: str, vec: torch.Tensor) -> torch.Tensor:
+        """Robot vectors (..., D) -> normalized features (..., F) (encoded in float64, then float32)."""
+        return self.normalizers[key].normalize(self.features.encode(vec.double()).float())
+
+    def unnormalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        """Normalized action features (..., F) -> robot vectors (..., D), standardized."""
+        return self.features.decode(self.normalizers[ACTION].unnormalize(actions.float()).double())
 
     @torch.no_grad()
     def predict_action_chunk(self, obs: dict[str, Any]) -> torch.Tensor:
         """(B, T, D) actions in robot units with standardized quaternions and wrapped yaw."""
         self.validate_batch(obs, training=False)
         obs = dict(obs)
-        obs[OBS_STATE] = self.normalizers[OBS_STATE].normalize(obs[OBS_STATE].float())
+        obs[OBS_STATE] = self.normalize(OBS_STATE, obs[OBS_STATE])
         actions = self.generate_actions(obs)
-        expected = (obs[OBS_STATE].shape[0], self.config.chunk_size, self.embodiment.dim)
+        expected = (obs[OBS_STATE].shape[0], self.config.chunk_size, self.features.dim)
         if tuple(actions.shape) != expected:
             raise RuntimeError(f"{self.name}: generated actions {tuple(actions.shape)}, expected {expected}")
-        return self.embodiment.standardize(self.normalizers[ACTION].unnormalize(actions))
+        return self.unnormalize_actions(actions).float()
 
     @torch.no_grad()
     def select_action(self, obs: dict[str, Any]) -> torch.Tensor:

@@ -1,7 +1,7 @@
 """``dspv2 collect``: record scripted-expert demonstrations in the simulator as episode files.
 
     dspv2 collect --task PickAndPlace --episodes 100 --out data/pick_and_place [--variant light]
-        [--image-size 96] [--seed-start 0] [--noise 0.5] [--keep-failures]
+        [--image-size 96] [--seed-start 0] [--noise 0.5] [--clean-labels] [--keep-failures]
 
 Each episode is seeded by its index (``seed = seed_start + i``) and written to
 ``<out>/episode_<seed>.hdf5`` (DESIGN §3; see :mod:`dspv2.data.episode`), so parallel collectors
@@ -22,16 +22,22 @@ import numpy as np
 from tqdm import tqdm
 
 from dspv2.data.episode import CameraData, Episode, episode_filename, write_episode
+from dspv2.pointcloud import quantize_depth
 
 
 def depth_to_mm(depth: np.ndarray) -> np.ndarray:
     """float32 metres (0 = invalid) -> uint16 millimetres (0 = invalid, clipped at 65.535 m)."""
-    mm = np.round(np.nan_to_num(depth, nan=0.0, posinf=0.0) * 1000.0)
-    return np.clip(mm, 0, 65535).astype(np.uint16)
+    return quantize_depth(depth, 1000.0)
 
 
-def record_episode(env: Any, seed: int, expert_kwargs: dict[str, Any] | None = None) -> Episode:
-    """Roll out the task's expert for one seed and return the episode (rendering must be on)."""
+def record_episode(
+    env: Any, seed: int, expert_kwargs: dict[str, Any] | None = None, clean_labels: bool = False
+) -> Episode:
+    """Roll out the task's expert for one seed and return the episode (rendering must be on).
+
+    ``clean_labels``: record the expert's noise-free command as the action while the noisy one is
+    executed (DART-style recovery data); by default the executed action is recorded.
+    """
     obs, info = env.reset(seed=seed)
     expert = env.make_expert(**(expert_kwargs or {}))
     expert.reset(obs)
@@ -43,7 +49,7 @@ def record_episode(env: Any, seed: int, expert_kwargs: dict[str, Any] | None = N
     for _ in range(env.max_steps):
         action = expert.act(obs)
         states.append(obs["state"])
-        actions.append(action)
+        actions.append(expert.clean_action if clean_labels else action)
         chassis.append(obs["chassis_world"])
         stage_rows.append([info["stages"][s] for s in env.task.stages])
         for c in env.cameras:
@@ -85,6 +91,7 @@ def record_episode(env: Any, seed: int, expert_kwargs: dict[str, Any] | None = N
             "image_size": int(env.config.image_size),
             "expert": type(expert).__name__,
             "expert_kwargs": json.dumps(expert_kwargs or {}),
+            "labels": "clean" if clean_labels else "executed",
         },
     )
 
@@ -108,7 +115,7 @@ def _record_seed(seed: int) -> dict[str, Any]:
     path = Path(job["out"]) / episode_filename(seed)
     if path.exists() and not job["overwrite"]:
         return {"seed": seed, "status": "skipped"}
-    episode = record_episode(job["env"], seed, job["expert_kwargs"])
+    episode = record_episode(job["env"], seed, job["expert_kwargs"], job["clean_labels"])
     if not episode.success and not job["keep_failures"]:
         return {"seed": seed, "status": "unsuccessful"}
     write_episode(path, episode, overwrite=job["overwrite"])
@@ -145,6 +152,7 @@ def collect(
     seed_start: int = 0,
     image_size: int = 96,
     noise: float | None = None,
+    clean_labels: bool = False,
     keep_failures: bool = False,
     overwrite: bool = False,
     workers: int = 1,
@@ -178,6 +186,7 @@ def collect(
         "out": str(out),
         "image_size": image_size,
         "expert_kwargs": {} if noise is None else {"noise": noise},
+        "clean_labels": clean_labels,
         "keep_failures": keep_failures,
         "overwrite": overwrite,
     }
@@ -226,6 +235,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--noise", type=float, default=None, help="expert action-noise scale (default: the expert's)"
     )
+    parser.add_argument(
+        "--clean-labels",
+        action="store_true",
+        help="record the expert's noise-free command as the action (DART-style recovery data)",
+    )
     parser.add_argument("--keep-failures", action="store_true", help="also write unsuccessful episodes")
     parser.add_argument("--overwrite", action="store_true", help="replace existing episode files")
     parser.add_argument("--workers", type=int, default=1, help="parallel processes (one environment each)")
@@ -241,6 +255,7 @@ def main(argv: list[str] | None = None) -> int:
             seed_start=args.seed_start,
             image_size=args.image_size,
             noise=args.noise,
+            clean_labels=args.clean_labels,
             keep_failures=args.keep_failures,
             overwrite=args.overwrite,
             workers=args.workers,

@@ -96,12 +96,17 @@ class ControllerConfig:
 
 # nominal posture: torso upright, elbows bent, forearms forward and a little down
 NOMINAL_ARM = (-0.45, 0.0, 0.0, 1.5, 0.0, 0.0, 0.0)
+# head tilted 0.5 rad down at reset: a level head sees nothing inside the policies' crop box on the
+# first frame in 4 of 5 tasks (0-220 points at 84 px); tilted, it sees 1.5-3k points of the workspace
+NOMINAL_HEAD = {"head_j1": 0.0, "head_j2": 0.5}
 
 
 def nominal_joints() -> dict[str, float]:
+    """Reset posture of the robot (also the IK's posture target for the joints it solves)."""
     q = dict.fromkeys(R.TORSO_JOINTS, 0.0)
     for side in R.ARMS:
         q.update(dict(zip(R.arm_joints(side), NOMINAL_ARM)))
+    q.update(NOMINAL_HEAD)
     return q
 
 

@@ -13,7 +13,10 @@ generator that sets commands and ``yield``s once per control step::
 Commands persist between steps (``self.cmd``), component motions run concurrently (a ``plan``
 continues while the chassis drives), and ``look_at`` keeps the head pointed at a world point.
 Diversity comes from the caller's RNG (task-specific parameter jitter) and optional smooth action
-noise (``noise`` = scale of an AR(1) perturbation on the chassis and tool-point commands).
+noise (``noise`` = scale of an AR(1) perturbation on the chassis and tool-point commands). The
+noise-free command of every step is kept in ``clean_action``: recording it as the label while the
+noisy action is executed gives DART-style recovery data (the states drift off the expert's path,
+the labels lead back to it; Laskey et al., 2017).
 """
 
 from __future__ import annotations
@@ -248,22 +251,28 @@ class Expert(abc.ABC):
             self.cmd["head"] = head
 
     def _action(self) -> np.ndarray:
-        a = np.zeros(self.sim.controller.emb.dim)
+        """The executed (noisy) action; the noise-free command is kept in ``clean_action``."""
+        emb = self.sim.controller.emb
         rho = 0.8
         if self.noise > 0:
             k = math.sqrt(1 - rho * rho) * self.noise
             self._noise_chassis = rho * self._noise_chassis + k * self.rng.normal(0, [0.003, 0.003, 0.005])
             for arm in self._noise_arms:
                 self._noise_arms[arm] = rho * self._noise_arms[arm] + k * self.rng.normal(0, 0.003, 3)
-        chassis = self.chassis_cmd.copy()
-        if np.any(chassis != 0):
-            chassis = chassis + self._noise_chassis
-        a[self.slices["chassis"]] = chassis
+        clean, noisy = np.zeros(emb.dim), np.zeros(emb.dim)
+        clean[self.slices["chassis"]] = self.chassis_cmd
+        noisy[self.slices["chassis"]] = self.chassis_cmd
+        if np.any(self.chassis_cmd != 0):
+            noisy[self.slices["chassis"]] += self._noise_chassis
         for c in POSE_COMPONENTS:
-            T = self.cmd[c].copy()
+            T = self.cmd[c]
+            clean[self.slices[c]] = geometry.matrix_to_pose(T)
             if c in self._noise_arms:
+                T = T.copy()
                 T[:3, 3] += self._noise_arms[c]
-            a[self.slices[c]] = geometry.matrix_to_pose(T)
+            noisy[self.slices[c]] = geometry.matrix_to_pose(T)
         for g in GRIPPERS:
-            a[self.slices[g]] = self.cmd[g]
-        return self.sim.controller.emb.standardize(a)
+            clean[self.slices[g]] = noisy[self.slices[g]] = self.cmd[g]
+        # what the expert meant, whatever noise was executed: the label of DART-style recovery data
+        self.clean_action = emb.standardize(clean)
+        return emb.standardize(noisy)

@@ -97,7 +97,7 @@ class DPPolicy(Policy):
 
     def __init__(self, config: DPConfig, stats: NormalizationStats | None = None) -> None:
         super().__init__(config, stats)
-        self.model = DPModel(config, len(self.embodiment.state_indices()), self.embodiment.dim)
+        self.model = DPModel(config, len(self.features.state_indices()), self.features.dim)
         self.generator: torch.Generator | None = None
 
     def _obs_state(self, obs: dict[str, Any]) -> Tensor:

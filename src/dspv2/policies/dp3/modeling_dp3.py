@@ -99,7 +99,7 @@ class DP3Policy(Policy):
 
     def __init__(self, config: DP3Config, stats: NormalizationStats | None = None) -> None:
         super().__init__(config, stats)
-        self.model = DP3Model(config, len(self.embodiment.state_indices()), self.embodiment.dim)
+        self.model = DP3Model(config, len(self.features.state_indices()), self.features.dim)
         self.generator: torch.Generator | None = None
 
     def _inputs(self, obs: dict[str, Any]) -> tuple[Tensor, Tensor]:

@@ -119,16 +119,14 @@ class DSPv2Policy(Policy):
         """``restore=True`` (from_pretrained) rebuilds the recorded backbone architecture with random
         weights instead of fetching ``vision.pretrained``: the checkpoint holds the weights."""
         super().__init__(config, stats)
-        emb = self.embodiment
-        names = []
-        for comp in emb.components:
-            if comp.name != emb.chassis:
-                names += [f"{comp.name}[{i}]" for i in range(comp.dim)]
+        feats = self.features
+        all_names = feats.entry_names()
+        names = [all_names[i] for i in feats.state_indices()]
         config = self.config  # the policy's own copy
         backbone = None
         if restore and config.vision_backbone is not None:
             backbone = Dinov2Config(**config.vision_backbone)
-        self.model = self.model_class(config, len(emb.state_indices()), emb.dim, names, backbone)
+        self.model = self.model_class(config, len(names), feats.dim, names, backbone)
         config.vision_backbone = self.model.vision_encoder.backbone.config.to_dict()
 
     @classmethod

@@ -246,15 +246,15 @@ class WBVIMAPolicy(Policy):
 
     def __init__(self, config: WBVIMAConfig, stats: NormalizationStats | None = None) -> None:
         super().__init__(config, stats)
-        emb = self.embodiment
+        feats = self.features
         parts = [
-            [i for c in p.components for i in range(emb.slice(c).start, emb.slice(c).stop)]
+            [i for c in p.components for i in range(feats.slice(c).start, feats.slice(c).stop)]
             for p in config.parts
         ]
         self._state_index = (
-            torch.arange(emb.dim, dtype=torch.long) if config.proprio_chassis else self._state_index
+            torch.arange(feats.dim, dtype=torch.long) if config.proprio_chassis else self._state_index
         )
-        self.model = WBVIMAModel(config, len(self._state_index), parts, emb.dim)
+        self.model = WBVIMAModel(config, len(self._state_index), parts, feats.dim)
         self.generator: torch.Generator | None = None
 
     def _inputs(self, obs: dict[str, Any]) -> tuple[Tensor, Tensor]:
