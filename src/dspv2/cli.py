@@ -15,7 +15,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "collect demos, preprocess, train a CPU config, evaluate, print the table",
     ),
     "collect": ("dspv2.sim.collect", "record scripted-expert demonstrations in the simulator"),
-    "import": ("dspv2.data.importers.cli", "convert recordings (Astribot HDF5, LeRobot datasets) to episodes"),
+    "import": (
+        "dspv2.data.importers.cli",
+        "convert recordings (Astribot HDF5, LeRobot datasets) to episodes",
+    ),
     "export": ("dspv2.data.exporters.lerobot", "write episodes as a LeRobotDataset v3.0 folder"),
     "preprocess": ("dspv2.data.preprocess", "build the training cache (voxels, images, statistics)"),
     "train": ("dspv2.training.cli", "train a policy (CPU, one GPU, or many via torchrun/accelerate)"),
@@ -23,7 +26,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "compare": ("dspv2.evaluation.compare", "train and evaluate several methods on several tasks"),
     "serve": ("dspv2.serving.server", "serve a checkpoint over websocket + msgpack"),
     "render": ("dspv2.sim.render", "write an mp4 / contact sheet of an episode file"),
-    "view": ("dspv2.viewer", "rerun recording (.rrd) of an episode, a cache entry, or a policy on an episode"),
+    "view": (
+        "dspv2.viewer",
+        "rerun recording (.rrd) of an episode, a cache entry, or a policy on an episode",
+    ),
 }
 
 

@@ -228,12 +228,34 @@ def _worker(args: tuple[Path, PreprocessConfig, str]) -> dict[str, Any]:
         return {"name": source.stem, "status": "error", "error": f"{type(err).__name__}: {err}"}
 
 
+def check_depth_available(source: Path, camera: str) -> None:
+    """Fail once, before any work, when the episodes cannot give the point cloud the settings ask
+    for (e.g. a LeRobot dataset imported without depth or without camera calibration)."""
+    with EpisodeReader(source, validate=False) as ep:
+        if camera not in ep.camera_names:
+            problem = f"have no camera {camera!r} (cameras: {ep.camera_names})"
+        elif not ep.has_depth(camera):
+            problem = f"have no depth for camera {camera!r}"
+        elif not ep.extrinsics_known(camera) or not np.any(ep.intrinsics(camera)):
+            problem = f"have no calibration (intrinsics and T_base_cam) for camera {camera!r}"
+        else:
+            return
+    raise ConfigError(
+        f"the episodes ({source.name}, ...) {problem}, but these settings build point clouds from it "
+        f"(pointcloud, depth_camera={camera!r}): a policy with 3D input (dspv2, dp3, wbvima) cannot "
+        "train on them. Import depth and calibration with the episodes, choose another depth_camera, "
+        "or build an image-only cache with pointcloud=null for an image-only policy (dp)."
+    )
+
+
 def preprocess(cfg: PreprocessConfig) -> dict[str, Any]:
     """Build or update the cache; returns the summary written to ``meta.json``."""
     out = Path(cfg.out)
     sources = list_episodes(cfg.episodes)
     if not sources:
         raise FileNotFoundError(f"no episode files in {cfg.episodes}")
+    if cfg.pointcloud is not None:
+        check_depth_available(sources[0], cfg.depth_camera)
     config_hash = cfg.content_hash()
     meta_path = out / "meta.json"
     if meta_path.is_file() and not cfg.overwrite:

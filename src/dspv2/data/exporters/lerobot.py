@@ -52,6 +52,7 @@ from dspv2.data.importers.lerobot_format import (
     VideoWriter,
     _pyarrow,
     depth_mm_to_codes,
+    is_depth_feature,
 )
 from dspv2.embodiment import Embodiment
 
@@ -96,7 +97,11 @@ class LeRobotExportConfig:
 
 def vector_names(emb: Embodiment) -> list[str]:
     """``info.json`` names of the state/action entries, e.g. ``left_arm.qw``, ``chassis.dyaw``."""
-    entries = {"se2_delta": ("dx", "dy", "dyaw"), "pose": ("x", "y", "z", "qx", "qy", "qz", "qw"), "scalar": ("pos",)}
+    entries = {
+        "se2_delta": ("dx", "dy", "dyaw"),
+        "pose": ("x", "y", "z", "qx", "qy", "qz", "qw"),
+        "scalar": ("pos",),
+    }
     return [f"{c.name}.{e}" for c in emb.components for e in entries[c.kind]]
 
 
@@ -169,6 +174,46 @@ class _Sharded:
         self.file += 1
         if self.file == self.chunks_size:
             self.chunk, self.file = self.chunk + 1, 0
+
+
+class _VideoFiles:
+    """The open mp4 of each video key; episodes are appended, a full file is closed and the next
+    one started (LeRobot's ``video_files_size_in_mb``)."""
+
+    def __init__(self, root: Path, fps: float, cfg: LeRobotExportConfig) -> None:
+        self.root, self.fps, self.cfg = root, fps, cfg
+        self.shards: dict[str, _Sharded] = {}
+        self.writers: dict[str, VideoWriter] = {}
+
+    def _path(self, key: str) -> Path:
+        shard = self.shards[key]
+        return self.root / VIDEO_PATH.format(video_key=key, chunk_index=shard.chunk, file_index=shard.file)
+
+    def append(self, key: str, frames: Any, n: int, size: tuple[int, int], depth: bool) -> dict[str, Any]:
+        """Write ``n`` frames (an iterable) of one episode; returns its ``videos/<key>/*`` columns."""
+        shard = self.shards.setdefault(key, _Sharded(self.cfg.chunks_size, self.cfg.video_files_size_in_mb))
+        if key in self.writers and shard.full(self._path(key)):
+            self.writers.pop(key).close()
+            shard.advance()
+        if key not in self.writers:
+            h, w = size
+            self.writers[key] = VideoWriter(
+                self._path(key), w, h, self.fps, self.cfg.codec, depth, self.cfg.crf
+            )
+        writer = self.writers[key]
+        start = writer.frames / self.fps
+        for frame in frames:
+            writer.write(frame)
+        return {
+            f"videos/{key}/chunk_index": shard.chunk,
+            f"videos/{key}/file_index": shard.file,
+            f"videos/{key}/from_timestamp": start,
+            f"videos/{key}/to_timestamp": start + n / self.fps,
+        }
+
+    def close(self) -> None:
+        for writer in self.writers.values():
+            writer.close()
 
 
 def _schema_of(reader: EpisodeReader, cfg: LeRobotExportConfig) -> dict[str, Any]:
@@ -292,13 +337,29 @@ def _tasks_table(tasks: dict[str, int]) -> Any:
     pandas_meta = {
         "index_columns": ["task"],
         "column_indexes": [
-            {"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object", "metadata": None}
+            {
+                "name": None,
+                "field_name": None,
+                "pandas_type": "unicode",
+                "numpy_type": "object",
+                "metadata": None,
+            }
         ],
         "columns": [
-            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64",
-             "metadata": None},
-            {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object",
-             "metadata": None},
+            {
+                "name": "task_index",
+                "field_name": "task_index",
+                "pandas_type": "int64",
+                "numpy_type": "int64",
+                "metadata": None,
+            },
+            {
+                "name": "task",
+                "field_name": "task",
+                "pandas_type": "unicode",
+                "numpy_type": "object",
+                "metadata": None,
+            },
         ],
         "creator": {"library": "pyarrow", "version": pa.__version__},
         "pandas_version": "2.2.0",
@@ -335,7 +396,9 @@ def export_lerobot(episodes: str | Path, out: str | Path, cfg: LeRobotExportConf
         schema = _schema_of(first, cfg)
         emb = first.embodiment
     if emb is None:
-        raise ValueError(f"{files[0].name}: embodiment {schema['embodiment']!r} is not a preset; cannot name entries")
+        raise ValueError(
+            f"{files[0].name}: embodiment {schema['embodiment']!r} is not a preset; cannot name entries"
+        )
     depth_step = _depth_step(files, cfg)
     features = _features(schema, emb, cfg, depth_step)
     tmp = out.parent / f".{out.name}.{uuid.uuid4().hex[:8]}.tmp"
@@ -365,11 +428,14 @@ def _write_dataset(
     video_keys = [k for k, f in features.items() if f["dtype"] == "video"]
     numeric = [k for k, f in features.items() if f["dtype"] not in ("video", "image")]
     stats = {k: _Stats() for k in numeric}
-    image_stats = {k: _ImageStats(1000.0 if "depth" in k else 255.0) for k, f in features.items() if f["dtype"] in ("video", "image")}
+    image_stats = {
+        k: _ImageStats(1000.0 if is_depth_feature(f) else 255.0)
+        for k, f in features.items()
+        if f["dtype"] in ("video", "image")
+    }
     tasks: dict[str, int] = {}
     data_shard = _Sharded(cfg.chunks_size, cfg.data_files_size_in_mb)
-    video_shards = {k: _Sharded(cfg.chunks_size, cfg.video_files_size_in_mb) for k in video_keys}
-    writers: dict[str, VideoWriter] = {}
+    videos = _VideoFiles(root, fps, cfg)
     data_writer: Any = None
     data_path: Path | None = None
     episodes_rows: list[dict[str, Any]] = []
@@ -412,51 +478,19 @@ def _write_dataset(
             sample = np.unique(np.linspace(0, n - 1, min(n, cfg.image_stats_frames)).round().astype(int))
             for cam, c in schema["cameras"].items():
                 key = f"observation.images.{cam}"
-                shard = video_shards[key]
-                vpath = root / VIDEO_PATH.format(video_key=key, chunk_index=shard.chunk, file_index=shard.file)
-                if key in writers and shard.full(vpath):
-                    writers.pop(key).close()
-                    shard.advance()
-                    vpath = root / VIDEO_PATH.format(video_key=key, chunk_index=shard.chunk, file_index=shard.file)
-                if key not in writers:
-                    h, w = c["size"]
-                    writers[key] = VideoWriter(vpath, w, h, fps, cfg.codec, depth=False, crf=cfg.crf)
-                start = writers[key].frames / fps
-                for t in range(n):
-                    writers[key].write(r.rgb(cam, t))
+                rgb = (r.rgb(cam, t) for t in range(n))
+                ep_row.update(videos.append(key, rgb, n, c["size"], depth=False))
                 image_stats[key].add(r.rgb(cam, sample.tolist()))
-                ep_row.update({
-                    f"videos/{key}/chunk_index": shard.chunk,
-                    f"videos/{key}/file_index": shard.file,
-                    f"videos/{key}/from_timestamp": start,
-                    f"videos/{key}/to_timestamp": start + n / fps,
-                })
                 if c["depth"]:
-                    dkey = f"observation.images.{cam}_depth"
+                    dkey = f"{key}_depth"
                     image_stats[dkey].add(r.depth(cam, sample.tolist()))
                     if cfg.depth == "png":
                         cols[dkey] = [{"bytes": _png16(r.depth(cam, t)), "path": None} for t in range(n)]
                     else:
-                        dshard = video_shards[dkey]
-                        dpath = root / VIDEO_PATH.format(video_key=dkey, chunk_index=dshard.chunk, file_index=dshard.file)
-                        if dkey in writers and dshard.full(dpath):
-                            writers.pop(dkey).close()
-                            dshard.advance()
-                            dpath = root / VIDEO_PATH.format(video_key=dkey, chunk_index=dshard.chunk, file_index=dshard.file)
-                        if dkey not in writers:
-                            h, w = c["size"]
-                            writers[dkey] = VideoWriter(dpath, w, h, fps, "hevc", depth=True, crf=0)
-                        dstart = writers[dkey].frames / fps
-                        for t in range(n):
-                            writers[dkey].write(depth_mm_to_codes(r.depth(cam, t), depth_step))
-                        ep_row.update({
-                            f"videos/{dkey}/chunk_index": dshard.chunk,
-                            f"videos/{dkey}/file_index": dshard.file,
-                            f"videos/{dkey}/from_timestamp": dstart,
-                            f"videos/{dkey}/to_timestamp": dstart + n / fps,
-                        })
+                        codes = (depth_mm_to_codes(r.depth(cam, t), depth_step) for t in range(n))
+                        ep_row.update(videos.append(dkey, codes, n, c["size"], depth=True))
             table = pa.table({k: _arrow_column(v, features[k]) for k, v in cols.items()})
-            table = table.select([k for k in schema_pa.names]).cast(schema_pa)
+            table = table.select(list(schema_pa.names)).cast(schema_pa)
             if data_writer is not None and data_shard.full(data_path):
                 data_writer.close()
                 data_writer = None
@@ -466,12 +500,14 @@ def _write_dataset(
                 data_path.parent.mkdir(parents=True, exist_ok=True)
                 data_writer = pq.ParquetWriter(data_path, schema_pa, compression="snappy")
             data_writer.write_table(table)
-            ep_row.update({
-                "data/chunk_index": data_shard.chunk,
-                "data/file_index": data_shard.file,
-                "dataset_from_index": global_index,
-                "dataset_to_index": global_index + n,
-            })
+            ep_row.update(
+                {
+                    "data/chunk_index": data_shard.chunk,
+                    "data/file_index": data_shard.file,
+                    "dataset_from_index": global_index,
+                    "dataset_to_index": global_index + n,
+                }
+            )
             for k in numeric:
                 values = np.asarray(cols[k], dtype=np.float64).reshape(n, -1)
                 stats[k].add(values)
@@ -489,7 +525,10 @@ def _write_dataset(
                 "source": r.source,
                 "metadata": r.metadata,
                 "cameras": {
-                    cam: {"intrinsics": r.intrinsics(cam).tolist(), "extrinsics_known": r.extrinsics_known(cam)}
+                    cam: {
+                        "intrinsics": r.intrinsics(cam).tolist(),
+                        "extrinsics_known": r.extrinsics_known(cam),
+                    }
                     for cam in schema["cameras"]
                 },
                 "constant_extras": {
@@ -499,8 +538,7 @@ def _write_dataset(
                 },
             }
             global_index += n
-    for w in writers.values():
-        w.close()
+    videos.close()
     if data_writer is not None:
         data_writer.close()
     for row in episodes_rows:
@@ -538,12 +576,16 @@ def main(argv: list[str]) -> int:
         description="Write dspv2 episode files in another dataset format (docs/lerobot.md).",
     )
     sub = p.add_subparsers(dest="target", metavar="TARGET", required=True)
-    lr = sub.add_parser("lerobot", help="LeRobotDataset v3.0 (parquet + mp4)", description=__doc__.split("\n\n")[0])
+    lr = sub.add_parser(
+        "lerobot", help="LeRobotDataset v3.0 (parquet + mp4)", description=__doc__.split("\n\n")[0]
+    )
     lr.add_argument("--episodes", required=True, help="folder of episode files")
     lr.add_argument("--out", required=True, help="new dataset folder (must not exist or be empty)")
     lr.add_argument("--config", help="YAML with LeRobotExportConfig fields")
     lr.add_argument("--no-progress", action="store_true")
-    lr.add_argument("overrides", nargs="*", metavar="key=value", help="e.g. codec=h264 depth=video dtype=float32")
+    lr.add_argument(
+        "overrides", nargs="*", metavar="key=value", help="e.g. codec=h264 depth=video dtype=float32"
+    )
     args = p.parse_args(argv)
     overrides = list(args.overrides) + (["progress=false"] if args.no_progress else [])
     try:
@@ -553,5 +595,8 @@ def main(argv: list[str]) -> int:
         print(f"dspv2 export: {err}", file=sys.stderr)
         return 2
     info = json.loads((out / INFO_PATH).read_text())
-    print(f"wrote {out}: {info['total_episodes']} episodes, {info['total_frames']} frames, LeRobotDataset {CODEBASE_VERSION}")
+    print(
+        f"wrote {out}: {info['total_episodes']} episodes, {info['total_frames']} frames "
+        f"(LeRobotDataset {CODEBASE_VERSION})"
+    )
     return 0

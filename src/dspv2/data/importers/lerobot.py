@@ -165,7 +165,9 @@ class LeRobotImportConfig:
                 if comp.kind == "pose":
                     quat = src.rotation.startswith("quat")
                     if src.width != (7 if quat else 6):
-                        raise ValueError(f"{label}.{name}: rotation {src.rotation} needs {7 if quat else 6} entries")
+                        raise ValueError(
+                            f"{label}.{name}: rotation {src.rotation} needs {7 if quat else 6} entries"
+                        )
                 if comp.kind == "se2_delta" and src.width == 2 and src.chassis != "body_velocity":
                     raise ValueError(f"{label}.{name}: 2 entries only for body_velocity (vx, wz)")
         missing = [c for c in emb.component_names if c not in self.state]
@@ -256,7 +258,9 @@ def _columns(reader: LeRobotDatasetReader, src: VectorSource, where: str) -> np.
     if src.indices is not None:
         bad = [i for i in src.indices if not 0 <= i < size]
         if bad:
-            raise SourceFormatError(reader.root, src.feature, f"{where}: indices {bad} outside its {size} entries")
+            raise SourceFormatError(
+                reader.root, src.feature, f"{where}: indices {bad} outside its {size} entries"
+            )
         return np.asarray(src.indices)
     names = reader.names(src.feature)
     if names is None:
@@ -297,10 +301,14 @@ def _twist_steps(vel: np.ndarray, dt: float) -> np.ndarray:
     return np.stack([dx, dy, geometry.wrap_angle(th)], -1)
 
 
-def _component(values: np.ndarray, src: VectorSource, kind: str, fps: float) -> tuple[np.ndarray, np.ndarray | None]:
+def _component(
+    values: np.ndarray, src: VectorSource, kind: str, fps: float
+) -> tuple[np.ndarray, np.ndarray | None]:
     """Dataset entries (N, k) -> our component (N, dim); the chassis also returns its world path."""
     if kind == "pose":
-        return np.concatenate([values[:, :3] * src.position_scale, _rotation_to_quat(values[:, 3:], src)], 1), None
+        return np.concatenate(
+            [values[:, :3] * src.position_scale, _rotation_to_quat(values[:, 3:], src)], 1
+        ), None
     if kind == "scalar":
         return (values - src.raw_closed) / (src.raw_open - src.raw_closed), None
     if src.chassis == "world_pose":
@@ -343,13 +351,12 @@ def _intrinsics(cam: LeRobotCameraConfig, known: list[float] | None, hw: tuple[i
     return np.array([fx, fy, cx, cy])
 
 
-def build_lerobot_episode(reader: LeRobotDatasetReader, index: int, cfg: LeRobotImportConfig) -> Episode:
-    """One dataset episode as an in-memory :class:`Episode` (images decoded)."""
-    emb = cfg.embodiment_spec
-    entry = reader.episode(index)
-    fps = reader.fps
-    side = _sidecar(reader) if cfg.use_dspv2_metadata else {}
-    side_ep = side.get("episodes", {}).get(str(index), {})
+def check_mapping(
+    reader: LeRobotDatasetReader, cfg: LeRobotImportConfig
+) -> tuple[dict[str, LeRobotCameraConfig], dict[str, VectorSource], dict[str, np.ndarray], dict[str, str]]:
+    """Every feature and entry the mapping names, resolved against ``info.json`` (or a
+    :class:`SourceFormatError` naming the first that the dataset lacks): the cameras to import,
+    the vector sources with their entry positions, and the extras to keep."""
     cameras = {}
     for view, cam in cfg.cameras.items():
         wanted = [k for k in (cam.rgb, cam.depth, cam.T_base_cam_feature) if k]
@@ -359,18 +366,36 @@ def build_lerobot_episode(reader: LeRobotDatasetReader, index: int, cfg: LeRobot
         cameras[view] = cam
         for key in wanted:
             reader.feature(key, f"cameras.{view}")
-    sources = {**{f"state.{k}": v for k, v in cfg.state.items()}, **{f"action.{k}": v for k, v in cfg.action.items()}}
+    sources = {
+        **{f"state.{k}": v for k, v in cfg.state.items()},
+        **{f"action.{k}": v for k, v in cfg.action.items()},
+    }
     if cfg.chassis_world is not None:
         sources["chassis_world"] = cfg.chassis_world
     cols = {where: _columns(reader, src, where) for where, src in sources.items()}
     extras = dict(cfg.extras)
     if cfg.dspv2_extras:
-        extras.update({k[len("dspv2.extras.") :]: k for k in reader.features if k.startswith("dspv2.extras.")})
+        extras.update(
+            {k[len("dspv2.extras.") :]: k for k in reader.features if k.startswith("dspv2.extras.")}
+        )
     for key, feature in extras.items():
         reader.feature(feature, f"extras.{key}")
+    return cameras, sources, cols, extras
+
+
+def build_lerobot_episode(reader: LeRobotDatasetReader, index: int, cfg: LeRobotImportConfig) -> Episode:
+    """One dataset episode as an in-memory :class:`Episode` (images decoded)."""
+    emb = cfg.embodiment_spec
+    entry = reader.episode(index)
+    fps = reader.fps
+    side = _sidecar(reader) if cfg.use_dspv2_metadata else {}
+    side_ep = side.get("episodes", {}).get(str(index), {})
+    cameras, sources, cols, extras = check_mapping(reader, cfg)
     columns = {s.feature for s in sources.values()} | set(extras.values()) | {"timestamp"}
     columns |= {c.T_base_cam_feature for c in cameras.values() if c.T_base_cam_feature}
-    columns |= {k for c in cameras.values() for k in (c.rgb, c.depth) if k and reader.features[k]["dtype"] == "image"}
+    columns |= {
+        k for c in cameras.values() for k in (c.rgb, c.depth) if k and reader.features[k]["dtype"] == "image"
+    }
     data = reader.frames(index, sorted(columns))
     n = entry.length
     if n < 1:
@@ -388,7 +413,9 @@ def build_lerobot_episode(reader: LeRobotDatasetReader, index: int, cfg: LeRobot
     for comp in emb.components:
         src = cfg.state[comp.name]
         value, path = _component(entries(f"state.{comp.name}", src), src, comp.kind, fps)
-        if comp.kind == "se2_delta" and src.chassis == "body_velocity":  # steps t->t+1: state is the step into t
+        if (
+            comp.kind == "se2_delta" and src.chassis == "body_velocity"
+        ):  # steps t->t+1: state is the step into t
             value = np.concatenate([np.zeros((1, 3)), value[:-1]], 0)
         state_parts[comp.name] = value
         world = path if path is not None else world
@@ -421,7 +448,9 @@ def build_lerobot_episode(reader: LeRobotDatasetReader, index: int, cfg: LeRobot
                 depth = np.rint(depth * cam.depth_unit_mm).clip(0, 65535).astype(np.uint16)
             if depth.shape[1:] != rgb.shape[1:3]:
                 raise SourceFormatError(
-                    reader.root, cam.depth, f"depth frames are {depth.shape[1:]}, colour {rgb.shape[1:3]}: not registered"
+                    reader.root,
+                    cam.depth,
+                    f"depth frames are {depth.shape[1:]}, colour {rgb.shape[1:3]}: not registered",
                 )
         side_cam = side_ep.get("cameras", {}).get(view, {})
         if cam.T_base_cam_feature:
@@ -437,10 +466,16 @@ def build_lerobot_episode(reader: LeRobotDatasetReader, index: int, cfg: LeRobot
     ep_extras = {k: np.asarray(data[f]) for k, f in extras.items()}
     for k, spec in side_ep.get("constant_extras", {}).items():
         ep_extras.setdefault(k, np.asarray(spec["data"], dtype=spec["dtype"]))
-    action_source = "dataset" if set(cfg.action) == set(emb.component_names) else (
-        "next_state" if not cfg.action else "dataset+next_state"
+    action_source = (
+        "dataset"
+        if set(cfg.action) == set(emb.component_names)
+        else ("next_state" if not cfg.action else "dataset+next_state")
     )
-    task = cfg.task or (entry.tasks[0] if entry.tasks else reader.tasks.get(int(np.asarray(data.get("task_index", [0]))[0]), ""))
+    task = cfg.task or (
+        entry.tasks[0]
+        if entry.tasks
+        else reader.tasks.get(int(np.asarray(data.get("task_index", [0]))[0]), "")
+    )
     metadata = {
         **{k: v for k, v in side_ep.get("metadata", {}).items() if isinstance(v, (str, int, float, bool))},
         "importer": "dspv2.data.importers.lerobot",
@@ -482,7 +517,11 @@ def output_name(reader: LeRobotDatasetReader, index: int) -> str:
     """``episode_<index>.hdf5``, or the original file name a dspv2 export recorded."""
     side = _sidecar(reader).get("episodes", {}).get(str(index), {})
     name = side.get("source_file")
-    return name if isinstance(name, str) and name.endswith(".hdf5") and "/" not in name else f"episode_{index:06d}.hdf5"
+    return (
+        name
+        if isinstance(name, str) and name.endswith(".hdf5") and "/" not in name
+        else f"episode_{index:06d}.hdf5"
+    )
 
 
 def import_lerobot_episode(
@@ -495,7 +534,9 @@ def import_lerobot_episode(
             dst, ep, overwrite=overwrite, compression=cfg.compression, compression_level=cfg.compression_level
         )
     except EpisodeError as err:
-        raise SourceFormatError(reader.root, f"episode {index}", f"converted episode is invalid: {err}") from None
+        raise SourceFormatError(
+            reader.root, f"episode {index}", f"converted episode is invalid: {err}"
+        ) from None
 
 
 def _job(src: Path, dst: Path, cfg: LeRobotImportConfig, overwrite: bool) -> Path:
@@ -520,6 +561,7 @@ def import_lerobot(
     indices = list(reader.episodes) if cfg.episodes is None else list(cfg.episodes)
     for i in indices:
         reader.episode(i)
+    check_mapping(reader, cfg)  # a mapping that does not fit fails once, before any episode
     jobs = [(reader.root / f"episode_{i:06d}", out_dir / output_name(reader, i)) for i in indices]
     out_dir.mkdir(parents=True, exist_ok=True)
     return run_batch(_job, jobs, cfg, overwrite=overwrite, workers=workers, progress=progress, desc="lerobot")

@@ -84,7 +84,9 @@ def _av() -> Any:
 def is_depth_feature(feature: dict[str, Any]) -> bool:
     info = feature.get("info") or {}
     dtype = feature.get("dtype", "")
-    return bool(info.get("is_depth_map") or info.get(f"{dtype}.is_depth_map") or info.get("video.is_depth_map"))
+    return bool(
+        info.get("is_depth_map") or info.get(f"{dtype}.is_depth_map") or info.get("video.is_depth_map")
+    )
 
 
 def depth_codes_to_mm(codes: np.ndarray, info: dict[str, Any]) -> np.ndarray:
@@ -244,8 +246,9 @@ class LeRobotDatasetReader:
         info_path = self.root / INFO_PATH
         if not info_path.is_file():
             raise SourceFormatError(
-                self.root, INFO_PATH, "is missing: not a LeRobot dataset folder (expected meta/info.json, "
-                "data/ and videos/)"
+                self.root,
+                INFO_PATH,
+                "is missing: not a LeRobot dataset folder (expected meta/info.json, data/ and videos/)",
             )
         try:
             self.info: dict[str, Any] = json.loads(info_path.read_text())
@@ -303,7 +306,9 @@ class LeRobotDatasetReader:
         cols = self._read_parquet(TASKS_PATH).to_pydict()
         text = cols.get("task", cols.get("__index_level_0__"))
         if text is None or "task_index" not in cols:
-            raise SourceFormatError(self.root, TASKS_PATH, f"needs columns task and task_index, has {list(cols)}")
+            raise SourceFormatError(
+                self.root, TASKS_PATH, f"needs columns task and task_index, has {list(cols)}"
+            )
         return {int(i): str(t) for i, t in zip(cols["task_index"], text)}
 
     def _load_episodes(self) -> dict[int, EpisodeEntry]:
@@ -343,7 +348,8 @@ class LeRobotDatasetReader:
             raise SourceFormatError(
                 self.root,
                 key,
-                f"feature {key!r} (named by {where}) is not in the dataset; features: {sorted(self.features)}",
+                f"feature {key!r} (named by {where}) is not in the dataset; "
+                f"features: {sorted(self.features)}",
             )
         return self.features[key]
 
@@ -360,7 +366,9 @@ class LeRobotDatasetReader:
     def episode(self, index: int) -> EpisodeEntry:
         if index not in self.episodes:
             raise SourceFormatError(
-                self.root, "episode_index", f"episode {index} is not in the dataset ({len(self.episodes)} episodes)"
+                self.root,
+                "episode_index",
+                f"episode {index} is not in the dataset ({len(self.episodes)} episodes)",
             )
         return self.episodes[index]
 
@@ -369,7 +377,8 @@ class LeRobotDatasetReader:
         template = self.info["data_path"]
         if self.v3:
             return template.format(
-                chunk_index=int(ep.row.get("data/chunk_index", 0)), file_index=int(ep.row.get("data/file_index", 0))
+                chunk_index=int(ep.row.get("data/chunk_index", 0)),
+                file_index=int(ep.row.get("data/file_index", 0)),
             )
         return template.format(episode_chunk=ep.index // self.chunks_size, episode_index=ep.index)
 
@@ -394,7 +403,8 @@ class LeRobotDatasetReader:
             raise SourceFormatError(
                 self.root,
                 rel,
-                f"episode {index} has {n} frame rows but its metadata says length {ep.length}: mismatched frame counts",
+                f"episode {index} has {n} frame rows but its metadata says length {ep.length}: "
+                "mismatched frame counts",
             )
         out: dict[str, np.ndarray] = {}
         for c in cols:
@@ -420,10 +430,15 @@ class LeRobotDatasetReader:
             raise ValueError("image features are decoded from the data rows")  # pragma: no cover
         template = self.info.get("video_path")
         if not template:
-            raise SourceFormatError(self.root, INFO_PATH, "has no video_path but the dataset has video features")
+            raise SourceFormatError(
+                self.root, INFO_PATH, "has no video_path but the dataset has video features"
+            )
         if self.v3:
             try:
-                chunk, file = int(ep.row[f"videos/{key}/chunk_index"]), int(ep.row[f"videos/{key}/file_index"])
+                chunk, file = (
+                    int(ep.row[f"videos/{key}/chunk_index"]),
+                    int(ep.row[f"videos/{key}/file_index"]),
+                )
                 start = float(ep.row[f"videos/{key}/from_timestamp"])
             except KeyError as err:
                 raise SourceFormatError(
@@ -431,7 +446,10 @@ class LeRobotDatasetReader:
                 ) from None
             rel = template.format(video_key=key, chunk_index=chunk, file_index=file)
         else:
-            rel, start = template.format(video_key=key, episode_chunk=index // self.chunks_size, episode_index=index), 0.0
+            rel, start = (
+                template.format(video_key=key, episode_chunk=index // self.chunks_size, episode_index=index),
+                0.0,
+            )
         frames = decode_video(self.root / rel, start, timestamps, depth, self.fps, (self.root, key))
         if depth:
             return depth_codes_to_mm(frames, feature.get("info") or {})
