@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# One-shot set-up on a fresh Debian/Ubuntu machine: system libraries for offscreen rendering,
-# a virtual environment in .venv, PyTorch, and dspv2 with every extra.
+# One-shot set-up on a fresh Debian/Ubuntu machine: system libraries for offscreen rendering and
+# chromium (headless, renders the HTML reports in the tests), a virtual environment in .venv,
+# PyTorch, and dspv2 with every extra.
 #
 #   TORCH_SPEC   torch requirement to install (default: torch==2.13.0, the CPU build this project
 #                is tested with). GPU users: TORCH_SPEC="torch==2.13.0" TORCH_INDEX=https://download.pytorch.org/whl/cu126
@@ -11,7 +12,7 @@ cd "$(dirname "$0")/.."
 
 if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
   missing=()
-  for pkg in libegl1 libgl1-mesa-dri libegl-mesa0; do
+  for pkg in libegl1 libgl1-mesa-dri libegl-mesa0 chromium; do
     dpkg -s "$pkg" >/dev/null 2>&1 || missing+=("$pkg")
   done
   if [ ${#missing[@]} -gt 0 ]; then
@@ -26,5 +27,5 @@ PY=${PYTHON:-python3}
 torch_args=()
 [ -n "${TORCH_INDEX:-}" ] && torch_args+=(--extra-index-url "$TORCH_INDEX")
 .venv/bin/python -m pip install -q "${TORCH_SPEC:-torch==2.13.0}" "${torch_args[@]}"
-.venv/bin/python -m pip install -q -e ".[sim,train,serve,dev]" "${SPARSE_SPEC:-spconv==2.3.8}"
+.venv/bin/python -m pip install -q -e ".[sim,train,serve,lerobot,viz,dev]" "${SPARSE_SPEC:-spconv==2.3.8}"
 .venv/bin/python -c "import torch, dspv2; print('dspv2', dspv2.__version__, 'torch', torch.__version__)"

@@ -24,6 +24,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("dspv2.training.cli", "train a policy (CPU, one GPU, or many via torchrun/accelerate)"),
     "eval": ("dspv2.evaluation.cli", "evaluate a checkpoint in the simulator"),
     "compare": ("dspv2.evaluation.compare", "train and evaluate several methods on several tasks"),
+    "report": (
+        "dspv2.evaluation.report_html",
+        "HTML page of an eval or compare folder (tables, chart, videos)",
+    ),
     "serve": ("dspv2.serving.server", "serve a checkpoint over websocket + msgpack"),
     "render": ("dspv2.sim.render", "write an mp4 / contact sheet of an episode file"),
     "view": (

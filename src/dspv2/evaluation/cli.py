@@ -43,6 +43,9 @@ def main(argv: list[str]) -> int:
         return 2
     from pathlib import Path
 
+    from dspv2.evaluation.report_html import write_eval_report
+
+    report = write_eval_report(summary["out"])
     print((Path(summary["out"]) / "eval.md").read_text())
-    print(f"results: {summary['out']}")
+    print(f"results: {summary['out']} (page: {report})")
     return 0

@@ -269,6 +269,9 @@ def main(argv: list[str]) -> int:
     except (ConfigError, FileNotFoundError, ValueError, KeyError) as err:
         print(f"dspv2 compare: {err}", file=sys.stderr)
         return 2
+    from dspv2.evaluation.report_html import write_compare_report
+
+    report = write_compare_report(cfg.out)
     print(comparison_markdown(results))
-    print(f"results: {Path(cfg.out) / 'comparison.json'}")
+    print(f"results: {Path(cfg.out) / 'comparison.json'} (page: {report})")
     return 0

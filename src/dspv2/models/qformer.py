@@ -18,6 +18,9 @@ with an input LayerNorm + dropout on Q as BERT's embedding layer does). Differen
 
 from __future__ import annotations
 
+import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
@@ -109,3 +112,34 @@ class QFormer(nn.Module):
         if voxel_padding_mask is not None:
             fused = fused.masked_fill(voxel_padding_mask[..., None], 0.0)
         return fused
+
+
+@contextmanager
+def capture_cross_attention(qformer: QFormer) -> Iterator[list[Tensor]]:
+    """Record the Q-former's cross-attention weights while the context is open (viewer, analysis).
+
+    Yields a list that receives, for every forward pass and layer, the weights (B, heads, N voxel
+    queries, M image tokens), each row summing to 1. They are recomputed in a forward hook from the
+    inputs each cross-attention layer received, so the default forward pass (fused
+    scaled-dot-product attention) is the same computation at the same speed with or without it.
+    """
+    weights: list[Tensor] = []
+
+    def hook(module: nn.Module, args: tuple[Tensor, ...], output: Tensor) -> None:
+        query, key = args[0], args[1]
+        mask = args[3] if len(args) > 3 else None
+        heads = module.num_heads
+        B, Lq, D = query.shape
+        q = module.q_proj(query).view(B, Lq, heads, D // heads).transpose(1, 2)
+        k = module.k_proj(key).view(B, key.shape[1], heads, D // heads).transpose(1, 2)
+        logits = (q @ k.transpose(-1, -2)) / math.sqrt(D // heads)
+        if mask is not None:
+            logits = logits.masked_fill(mask[:, None, None, :], float("-inf"))
+        weights.append(logits.softmax(-1).detach())
+
+    handles = [layer.cross_attn.register_forward_hook(hook) for layer in qformer.layers]
+    try:
+        yield weights
+    finally:
+        for handle in handles:
+            handle.remove()
