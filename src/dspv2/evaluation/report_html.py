@@ -156,11 +156,11 @@ def write_eval_report(eval_dir: str | Path, diagnose: str | Path | None = None) 
         "<h2>Success per stage</h2>",
         _table({label: rates}, ""),
         f"<img alt='success per stage' src='{_png_file(chart)}'>",
-        "<h2>Videos</h2>",
-        _videos(eval_dir, eval_dir, summary.get("episodes", []), ""),
         _diagnosis(
             [Path(diagnose)] if diagnose else [eval_dir / "diagnose.png", eval_dir.parent / "diagnose.png"]
         ),
+        "<h2>Videos</h2>",
+        _videos(eval_dir, eval_dir, summary.get("episodes", []), ""),
     ]
     out = eval_dir / "report.html"
     out.write_text(_page(f"Evaluation: {summary.get('name', '')}", "".join(body)))
@@ -172,7 +172,7 @@ def write_compare_report(compare_dir: str | Path, diagnose: str | Path | None = 
     every setting, then each method's videos and diagnosis plots."""
     compare_dir = Path(compare_dir)
     results = json.loads((compare_dir / "comparison.json").read_text())
-    body: list[str] = []
+    body: list[str] = [_diagnosis([Path(diagnose)] if diagnose else [compare_dir / "diagnose.png"])]
     for task, methods in results["tasks"].items():
         body.append(f"<h2>{html.escape(task)}</h2>")
         settings = list(next(iter(methods.values()))["evals"])
@@ -193,7 +193,6 @@ def write_compare_report(compare_dir: str | Path, diagnose: str | Path | None = 
                 body.append(_videos(ev_dir, compare_dir, episodes, f"{method}, {setting}"))
             run = Path(r.get("run", ""))
             body.append(_diagnosis([run / "diagnose.png", run / "diagnose" / "diagnose.png"]))
-    body.append(_diagnosis([Path(diagnose)] if diagnose else [compare_dir / "diagnose.png"]))
     out = compare_dir / "report.html"
     out.write_text(_page("Comparison", "".join(body)))
     return out
