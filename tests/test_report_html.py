@@ -31,7 +31,9 @@ def _video(path: Path, colour: tuple[int, int, int]) -> None:
             w.append_data(frame)
 
 
-def _eval_dir(folder: Path, outcomes: list[bool], checkpoint: str = "runs/x/checkpoints/last/pretrained") -> Path:
+def _eval_dir(
+    folder: Path, outcomes: list[bool], checkpoint: str = "runs/x/checkpoints/last/pretrained"
+) -> Path:
     """An evaluation folder laid out as ``dspv2 eval`` writes it (eval.json, success.png, videos)."""
     episodes = [
         {"seed": 100 + i, "stages": {"pick": ok or i == 1, "place": ok}, "success": ok, "steps": 50 + i}

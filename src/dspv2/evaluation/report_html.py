@@ -145,8 +145,8 @@ def write_eval_report(eval_dir: str | Path, diagnose: str | Path | None = None) 
     eval_dir = Path(eval_dir)
     summary = json.loads((eval_dir / "eval.json").read_text())
     rates = {k: _rate(v) for k, v in summary["stages"].items()}
-    policy = Path(summary.get("checkpoint", "policy")).parts[-3:]
-    label = "/".join(policy)
+    parts = Path(summary.get("checkpoint", "policy")).parts
+    label = parts[parts.index("checkpoints") - 1] if "checkpoints" in parts[1:] else "/".join(parts[-2:])
     chart = eval_dir / "success.png"
     if not chart.is_file():
         bar_chart({label: rates}, chart, title=summary.get("name", ""))
