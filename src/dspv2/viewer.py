@@ -282,21 +282,19 @@ def view_episode(
     rr = _rerun()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    rr.init("dspv2", recording_id=f"view-{Path(path).stem}", spawn=False)
+    rr.init("dspv2", spawn=False)
     with EpisodeReader(path) as r:
-        views = (
-            list(policy.config.observation.views)
-            if policy is not None and hasattr(policy.model, "qformer")
-            else []
-        )
+        has_qformer = getattr(getattr(policy, "model", None), "qformer", None) is not None
+        views = list(policy.config.observation.views) if has_qformer else []
         rr.save(str(out), default_blueprint=blueprint(r.camera_names, views))
         emb = r.embodiment or get_embodiment("s1")
         log = _Logger(emb, r.fps, opts)
         cfg = opts.pointcloud or (policy.config.observation.pointcloud if policy is not None else None)
         cfg = cfg or pc.PointCloudConfig()
-        if policy is not None and getattr(policy.model, "sparse_encoder", None) is not None:
-            opts.token_stride = policy.model.sparse_encoder.cfg.total_stride
-            opts.max_tokens = policy.model.sparse_encoder.cfg.max_tokens
+        encoder = getattr(getattr(policy, "model", None), "sparse_encoder", None)
+        if encoder is not None:
+            opts.token_stride = encoder.cfg.total_stride
+            opts.max_tokens = encoder.cfg.max_tokens
         log.statics(r.chassis_world)
         depth_cam = emb.depth_camera if emb.depth_camera in r.camera_names else None
         stop = min(r.num_frames, opts.stop if opts.stop is not None else r.num_frames)
@@ -342,7 +340,7 @@ class _PolicyRunner:
         self.policy, self.r, self.emb, self.log, self.opts = policy, reader, emb, log, opts
         self.spec = policy.config.observation
         self.processor = ObservationProcessor(self.spec, policy.device)
-        self.attention = getattr(policy.model, "qformer", None) is not None
+        self.attention = getattr(getattr(policy, "model", None), "qformer", None) is not None
         policy.reset()
 
     def raw(self, t: int) -> dict[str, Any]:
@@ -440,7 +438,7 @@ def view_cache(cache: str | Path, entry: str, out: str | Path, opts: ViewOptions
     voxel = float(pcfg["voxel_size"]) if pcfg else 0.005
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    rr.init("dspv2", recording_id=f"cache-{entry}", spawn=False)
+    rr.init("dspv2", spawn=False)
     fps = float(meta["episodes"].get(entry, {}).get("fps", 10.0))
     log = _Logger(emb, fps, opts)
     with h5py.File(path, "r") as f:

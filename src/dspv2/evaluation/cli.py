@@ -29,6 +29,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--videos", type=int)
     p.add_argument("--out", help="output folder")
     p.add_argument("--config", help="YAML with EvalConfig fields")
+    p.add_argument(
+        "--diagnose", help="diagnose.png of `dspv2 diagnose` for report.html (default: one next to it)"
+    )
     p.add_argument("overrides", nargs="*", help="dotted overrides, e.g. env_kwargs.control_hz=10")
     args = p.parse_args(argv)
     overrides = [f"checkpoint={args.checkpoint}", *args.overrides]
@@ -45,7 +48,7 @@ def main(argv: list[str]) -> int:
 
     from dspv2.evaluation.report_html import write_eval_report
 
-    report = write_eval_report(summary["out"])
+    report = write_eval_report(summary["out"], args.diagnose)
     print((Path(summary["out"]) / "eval.md").read_text())
     print(f"results: {summary['out']} (page: {report})")
     return 0
