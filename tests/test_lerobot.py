@@ -557,3 +557,24 @@ def test_preprocess_refuses_clouds_from_an_import_without_depth(tmp_path):
         progress=False,
     )
     assert preprocess(image_only)["counts"]["written"] == 1
+
+
+def test_export_and_import_commands(tmp_path, capsys):
+    from dspv2.cli import main
+
+    _our_episodes(tmp_path / "ours", count=1)
+    assert main(["export", "lerobot", "--episodes", str(tmp_path / "ours"), "--out", str(tmp_path / "v3"),
+                 "--no-progress", "codec=h264"]) == 0  # fmt: skip
+    assert "1 episodes, 6 frames" in capsys.readouterr().out
+    assert (
+        main(["export", "lerobot", "--episodes", str(tmp_path / "ours"), "--out", str(tmp_path / "v3")]) == 2
+    )
+    assert "already exists and is not empty" in capsys.readouterr().err
+    assert main(["import", "lerobot", "--src", str(tmp_path / "v3"), "--out", str(tmp_path / "back"),
+                 "--no-progress"]) == 0  # fmt: skip
+    np.testing.assert_array_equal(
+        read_episode(tmp_path / "back/episode_000000.hdf5").state,
+        read_episode(tmp_path / "ours/episode_000000.hdf5").state,
+    )
+    assert main(["import", "lerobot", "--src", str(tmp_path / "ours"), "--out", str(tmp_path / "x")]) == 2
+    assert "meta/info.json: is missing" in capsys.readouterr().err

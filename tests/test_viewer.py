@@ -175,3 +175,13 @@ def test_cache_entry_recording(tmp_path):
     } <= names
     with pytest.raises(FileNotFoundError, match="no cache entry 'nope'"):
         view_cache(tmp_path / "cache", "nope", tmp_path / "x.rrd")
+
+
+def test_view_command(tmp_path, capsys):
+    from dspv2.cli import main
+
+    path = _episode(tmp_path)
+    assert main(["view", "--episode", str(path), "--out", str(tmp_path / "v.rrd"), "--frames", "1:3"]) == 0
+    assert (tmp_path / "v.rrd").is_file() and "rerun" in capsys.readouterr().out
+    assert main(["view", "--episode", str(tmp_path / "missing.hdf5"), "--out", str(tmp_path / "m.rrd")]) == 2
+    assert "episode file not found" in capsys.readouterr().err
