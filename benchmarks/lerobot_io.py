@@ -16,8 +16,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import machine, write_result
 
+from common import machine, write_result
 from dspv2.data.episode import write_episode
 from dspv2.data.exporters.lerobot import LeRobotExportConfig, export_lerobot
 from dspv2.data.importers.lerobot import import_lerobot
