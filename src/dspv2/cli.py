@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "preprocess": ("dspv2.data.preprocess", "build the training cache (voxels, images, statistics)"),
     "train": ("dspv2.training.cli", "train a policy (CPU, one GPU, or many via torchrun/accelerate)"),
     "eval": ("dspv2.evaluation.cli", "evaluate a checkpoint in the simulator"),
+    "diagnose": ("dspv2.evaluation.diagnose", "open-loop action error of a checkpoint on held-out episodes"),
     "compare": ("dspv2.evaluation.compare", "train and evaluate several methods on several tasks"),
     "report": (
         "dspv2.evaluation.report_html",

@@ -1,0 +1,213 @@
+"""Closed-loop learning curves and ablations of a policy on one simulator task.
+
+Each *cell* is (variant, demonstrations, training steps): it trains the variant on the first N
+episodes of a cache (``dataset.max_episodes``; 10 % of them held out), diagnoses the checkpoint
+open loop on the held-out episodes (``dspv2 diagnose``), and evaluates it closed loop on unseen seeds
+(``dspv2 eval``, temporal ensembling unless the variant says otherwise). Every stage resumes: a
+killed campaign continues where it stopped, and a finished cell is not run again. One JSON line per
+finished cell goes to ``<out>/results.jsonl`` (success per stage with Wilson intervals, open-loop
+errors, timings, the machine and its load) and ``<out>/summary.md`` is rewritten.
+
+    python benchmarks/learning_curve.py --cache data/pnp/cache --episodes data/pnp/episodes \\
+        --out benchmarks/runs/pnp --cells base:24:1500 base:100:3000 base:200:3000 --eval-episodes 20
+
+Variants are named lists of dotted training overrides (``VARIANTS`` below, or ``--variant
+name=override,override``); ``base`` is the CPU configuration the quickstart trains.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import machine  # noqa: E402
+
+# dotted overrides of the training config (policy.* = the policy); "base" is the quickstart's CPU config
+VARIANTS: dict[str, list[str]] = {
+    "base": [],
+}
+
+
+def parse_cell(text: str) -> tuple[str, int, int]:
+    try:
+        name, demos, steps = text.split(":")
+        return name, int(demos), int(steps)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"cell {text!r} must be variant:demos:steps") from None
+
+
+def train_config(variant: list[str], cache: str, demos: int, steps: int, run_dir: Path) -> Any:
+    """The quickstart's training settings on ``demos`` episodes of ``cache``, then the variant's overrides."""
+    from dspv2.configs import load_config, to_dict
+    from dspv2.quickstart import QuickstartConfig
+    from dspv2.training.config import TrainConfig
+
+    base = QuickstartConfig()
+    data = {
+        "policy": to_dict(base.policy),
+        "dataset": {"cache_dir": cache, "max_episodes": demos, "val_fraction": 0.1},
+        "output_dir": str(run_dir.parent),
+        "run_name": run_dir.name,
+        "steps": steps,
+        "batch_size": base.batch_size,
+        "num_workers": base.num_workers,
+        "save_freq": max(250, steps // 4),
+        "val_freq": max(250, steps // 4),
+        "val_batches": 5,
+        "log_freq": 50,
+        "progress": False,
+    }
+    return load_config(TrainConfig, None, variant, base=data)
+
+
+def run_cell(
+    args: argparse.Namespace, name: str, demos: int, steps: int, overrides: list[str]
+) -> dict[str, Any]:
+    from dspv2.evaluation.diagnose import DiagnoseConfig, diagnose
+    from dspv2.evaluation.rollout import EvalConfig, evaluate
+    from dspv2.training.checkpoint import last_checkpoint
+    from dspv2.training.trainer import check_same_run, train
+
+    cell = Path(args.out) / f"{name}-d{demos}-s{steps}"
+    run_dir = cell / "run"
+    timings: dict[str, float] = {}
+    cfg = train_config(overrides, args.cache, demos, steps, run_dir)
+    t = time.perf_counter()
+    ckpt = last_checkpoint(run_dir)
+    if ckpt is not None:
+        check_same_run(run_dir, cfg)
+    done = (
+        ckpt is not None and json.loads((ckpt / "training_state" / "state.json").read_text())["step"] >= steps
+    )
+    if not done:
+        train(cfg, resume=ckpt is not None)
+    timings["train_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    diag_path = cell / "diagnose" / "diagnose.json"
+    if diag_path.is_file():
+        diag = json.loads(diag_path.read_text())
+    else:
+        diag = diagnose(
+            DiagnoseConfig(
+                checkpoint=str(run_dir),
+                episodes=args.episodes,
+                out=str(cell / "diagnose"),
+                max_episodes=args.diagnose_episodes,
+                progress=False,
+            )
+        )
+    timings["diagnose_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    results = {}
+    for setting in args.settings:
+        variant = None if setting == "original" else setting
+        ev = EvalConfig(
+            checkpoint=str(run_dir),
+            task=args.task,
+            variant=variant,
+            episodes=args.eval_episodes,
+            execution=args.execution,
+            videos=args.videos,
+            max_steps=args.max_steps,
+            out=str(cell / "eval" / setting),
+            progress=False,
+        )
+        summary = evaluate(ev)
+        results[setting] = {"stages": summary["stages"], "success": summary["success"]}
+    timings["eval_s"] = time.perf_counter() - t
+    return {
+        "cell": cell.name,
+        "variant": name,
+        "overrides": overrides,
+        "demos": demos,
+        "steps": steps,
+        "task": args.task,
+        "execution": args.execution,
+        "eval_episodes": args.eval_episodes,
+        "results": results,
+        "open_loop": {
+            "normalized_mse": diag["normalized_mse"],
+            "flagged": diag["flagged"],
+            "grasp_window": {
+                m: {k: v["mean"] for k, v in g["grasp"].items()} for m, g in diag["errors"].items()
+            },
+        },
+        "timings": timings,
+        "machine": machine(),
+    }
+
+
+def write_summary(out: Path) -> None:
+    """``summary.md``: one row per cell and setting (stage success with 95 % Wilson intervals)."""
+    rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines() if line.strip()]
+    lines = [
+        "| cell | setting | success per stage (%, 95 % CI) | open-loop nMSE policy / blind | train min |",
+        "|---|---|---|---|---|",
+    ]
+    for r in rows:
+        mse = r["open_loop"]["normalized_mse"]
+        nmse = f"{mse['policy']:.4f} / {mse.get('blind', float('nan')):.4f}"
+        for setting, res in r["results"].items():
+            stages = ", ".join(
+                f"{k} {100 * v['rate']:.0f} [{100 * v['ci95'][0]:.0f}, {100 * v['ci95'][1]:.0f}]"
+                for k, v in res["stages"].items()
+            )
+            train_min = r["timings"]["train_s"] / 60
+            lines.append(f"| {r['cell']} | {setting} | {stages} | {nmse} | {train_min:.1f} |")
+    (out / "summary.md").write_text("\n".join(lines) + "\n")
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--cache", required=True)
+    p.add_argument(
+        "--episodes", required=True, help="the cache's episode folder (for the open-loop diagnosis)"
+    )
+    p.add_argument("--out", required=True)
+    p.add_argument("--cells", nargs="+", type=parse_cell, required=True, help="variant:demos:steps")
+    p.add_argument("--variant", action="append", default=[], help="name=override,override (adds a variant)")
+    p.add_argument("--task", default="PickAndPlace")
+    p.add_argument("--settings", nargs="+", default=["original"], help="original and/or variants, e.g. light")
+    p.add_argument("--eval-episodes", type=int, default=20)
+    p.add_argument("--diagnose-episodes", type=int, default=5)
+    p.add_argument("--execution", default="ensemble", choices=["ensemble", "open_loop"])
+    p.add_argument("--videos", type=int, default=1)
+    p.add_argument("--max-steps", type=int, default=None, help="cut evaluation episodes short (smoke tests)")
+    p.add_argument("--threads", type=int, default=2)
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    variants = dict(VARIANTS)
+    for spec in args.variant:
+        name, _, body = spec.partition("=")
+        variants[name] = [o for o in body.split(",") if o]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = out / "results.jsonl"
+    finished = set()
+    if results.is_file():
+        finished = {json.loads(line)["cell"] for line in results.read_text().splitlines() if line.strip()}
+    for name, demos, steps in args.cells:
+        if name not in variants:
+            raise SystemExit(f"unknown variant {name!r}; known: {sorted(variants)}")
+        cell = f"{name}-d{demos}-s{steps}"
+        if cell in finished:
+            print(f"{cell}: done, skipped")
+            continue
+        print(f"{cell}: {variants[name]}", flush=True)
+        record = run_cell(args, name, demos, steps, variants[name])
+        with results.open("a") as f:
+            f.write(json.dumps(record) + "\n")
+        write_summary(out)
+        print(json.dumps({k: record[k] for k in ("cell", "results", "open_loop", "timings")}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
