@@ -32,6 +32,8 @@ from common import machine  # noqa: E402
 # dotted overrides of the training config (policy.* = the policy); "base" is the quickstart's CPU config
 VARIANTS: dict[str, list[str]] = {
     "base": [],
+    # every value inside [0, 1]: 5/95 % quantiles put rare grasp-time orientations at z = 30
+    "norm0100": ["policy.normalization_quantiles=[0,100]", "dataset.stats_range_floor=0.02"],
 }
 
 
