@@ -12,6 +12,7 @@ import urllib.request
 import numpy as np
 import pytest
 
+from dspv2.policies.dspv2 import DSPv2Policy
 from dspv2.serving.client import ChunkExecutor, PolicyClient
 from dspv2.serving.protocol import pack, unpack
 
@@ -35,9 +36,9 @@ def test_client_imports_without_torch():
 @pytest.fixture()
 def server(tmp_path):
     from dspv2.serving.server import PolicyRuntime, serve
-    from tests_helpers import tiny_dspv2_policy
+    from tests_helpers import robot_range_stats, tiny_dspv2_config
 
-    tiny_dspv2_policy(image=28).save_pretrained(tmp_path / "ckpt")
+    DSPv2Policy(tiny_dspv2_config(image=28), robot_range_stats()).save_pretrained(tmp_path / "ckpt")
     runtime = PolicyRuntime(tmp_path / "ckpt")
     ready = threading.Event()
     loop = asyncio.new_event_loop()
@@ -74,7 +75,7 @@ def test_serve_metadata_inference_errors_and_health(server):
         chunk = client.infer(obs)
         assert chunk.shape == (8, 33) and np.isfinite(chunk).all()
         assert np.allclose(np.linalg.norm(chunk[:, 6:10], axis=1), 1, atol=1e-5)
-        with pytest.raises(RuntimeError, match="lacks rgb for views"):
+        with pytest.raises(RuntimeError, match=r"observation rgb: missing \(the policy reads rgb\[.head.\]\)"):
             client.infer({"state": obs["state"]})
         assert client.infer(obs).shape == (8, 33), "a bad request must not break the connection"
         ex = ChunkExecutor(client, mode="ensemble")
@@ -88,10 +89,11 @@ def test_serve_metadata_inference_errors_and_health(server):
 
 def test_serve_a_policy_with_observation_history(tmp_path):
     """DP3 looks at two frames: the client keeps the history and sends it; the server stacks it."""
+    from dspv2.policies.base import make_policy
     from dspv2.serving.server import PolicyRuntime
-    from tests_helpers import tiny_dp3_policy
+    from tests_helpers import robot_range_stats, tiny_dp3_config
 
-    tiny_dp3_policy().save_pretrained(tmp_path / "dp3")
+    make_policy(tiny_dp3_config(), robot_range_stats()).save_pretrained(tmp_path / "dp3")
     runtime = PolicyRuntime(tmp_path / "dp3")
     obs = observation(None)
     assert runtime.metadata["n_obs_steps"] == 2

@@ -61,3 +61,26 @@ def tiny_dp3_policy(**kw):
     from dspv2.policies.base import make_policy
 
     return make_policy(tiny_dp3_config(**kw))
+
+
+def robot_range_stats(embodiment=None):
+    """Normalization statistics spanning plausible robot ranges (chassis steps of a few cm, poses
+    within half a metre, grippers 0..1), so a random-init policy emits commands inside the
+    embodiment's limits, as a trained one does (identity statistics would give chassis steps of ~1)."""
+    from dspv2.constants import ACTION, OBS_STATE
+    from dspv2.embodiment import get_embodiment
+    from dspv2.normalization import FeatureStats, NormalizationStats
+
+    emb = embodiment or get_embodiment("s1")
+    low, high = [], []
+    for c in emb.components:
+        if c.kind == "se2_delta":
+            low += [-0.02, -0.02, -0.05]
+            high += [0.02, 0.02, 0.05]
+        elif c.kind == "pose":
+            low += [0.2, -0.3, 0.6, -1.0, -1.0, -1.0, 0.0]
+            high += [0.5, 0.3, 1.0, 1.0, 1.0, 1.0, 1.0]
+        else:
+            low.append(c.low if c.low is not None else -1.0)
+            high.append(c.high if c.high is not None else 1.0)
+    return NormalizationStats({k: FeatureStats(low=list(low), high=list(high)) for k in (OBS_STATE, ACTION)})

@@ -22,6 +22,9 @@ from dspv2 import geometry
 
 ComponentKind = Literal["se2_delta", "pose", "scalar"]
 KIND_DIMS: dict[str, int] = {"se2_delta": 3, "pose": 7, "scalar": 1}
+# Outer bounds of a legal state or command when a component sets no ``limit``: a pose within 3 m of
+# the base, a chassis step of at most 0.5 m / 0.5 rad per control step (5 m/s at 10 Hz).
+DEFAULT_LIMITS: dict[str, float] = {"pose": 3.0, "se2_delta": 0.5}
 
 
 @dataclass(frozen=True)
@@ -32,12 +35,16 @@ class Component:
         name: unique component name, e.g. ``left_arm``.
         kind: ``se2_delta``, ``pose`` or ``scalar``.
         low/high: optional physical range of a scalar (e.g. gripper 0..1), used for clipping commands.
+        limit: the largest legal magnitude of a pose's position (metres from the base) or of each
+            chassis step coordinate (dx, dy in metres, dyaw in radians, per control step); the policy
+            server refuses states and commands beyond it. None = :data:`DEFAULT_LIMITS` of the kind.
     """
 
     name: str
     kind: ComponentKind
     low: float | None = None
     high: float | None = None
+    limit: float | None = None
 
     def __post_init__(self) -> None:
         if not self.name or not self.name.replace("_", "").isalnum():
@@ -48,6 +55,13 @@ class Component:
             raise ValueError(f"component {self.name!r}: give both low and high or neither")
         if self.low is not None and self.high is not None and not self.low < self.high:
             raise ValueError(f"component {self.name!r}: low {self.low} must be < high {self.high}")
+        if self.limit is not None and not (np.isfinite(self.limit) and self.limit > 0):
+            raise ValueError(f"component {self.name!r}: limit must be a finite number > 0, got {self.limit}")
+
+    @property
+    def max_magnitude(self) -> float | None:
+        """:attr:`limit`, or the kind's default (None for scalars: they have low/high)."""
+        return self.limit if self.limit is not None else DEFAULT_LIMITS.get(self.kind)
 
     @property
     def dim(self) -> int:
@@ -189,6 +203,65 @@ class Embodiment:
             raise ValueError(
                 f"{what}: expected last dimension {self.dim} ({self.name} layout), got shape {shape}"
             )
+
+    def check_values(
+        self, vec: Any, what: str = "action", quaternion_tol: float | None = None, scalar_tol: float = 1e-6
+    ) -> None:
+        """Raise ValueError naming the entry when ``vec (..., D)`` is non-finite or beyond the limits.
+
+        Checks: every entry finite; pose positions within the component's limit of the base; chassis
+        steps within its limit; bounded scalars within ``[low - tol, high + tol]`` (``scalar_tol`` is a
+        fraction of the range); with ``quaternion_tol``, quaternions unit-norm within it.
+        """
+        arr = np.asarray(vec, dtype=np.float64)
+        self.check_vector(arr, what)
+        rows = arr.reshape(-1, self.dim)
+
+        def where(row: int, s: slice) -> str:
+            index = f"{row}, " if arr.ndim > 1 else ""
+            return f"{what}[{index}{s.start}:{s.stop}]"
+
+        for c in self.components:
+            s = self.slice(c.name)
+            part = rows[:, s]
+            bad = np.flatnonzero(~np.isfinite(part).all(1))
+            if bad.size:
+                raise ValueError(f"{where(int(bad[0]), s)} ({c.name}) is not finite: {part[bad[0]].tolist()}")
+            limit = c.max_magnitude
+            if c.kind == "pose":
+                dist = np.linalg.norm(part[:, :3], axis=1)
+                bad = np.flatnonzero(dist > limit)
+                if bad.size:
+                    r = int(bad[0])
+                    raise ValueError(
+                        f"{where(r, s)} ({c.name} position) is {dist[r]:.3g} m from the base, beyond the "
+                        f"embodiment's limit of {limit:g} m"
+                    )
+                if quaternion_tol is not None:
+                    norm = np.linalg.norm(part[:, 3:7], axis=1)
+                    bad = np.flatnonzero(np.abs(norm - 1) > quaternion_tol)
+                    if bad.size:
+                        r = int(bad[0])
+                        raise ValueError(
+                            f"{where(r, s)} ({c.name} quaternion) has norm {norm[r]:.4g}, not 1 "
+                            f"(tolerance {quaternion_tol:g})"
+                        )
+            elif c.kind == "se2_delta":
+                bad = np.flatnonzero(np.abs(part).max(1) > limit)
+                if bad.size:
+                    r = int(bad[0])
+                    raise ValueError(
+                        f"{where(r, s)} ({c.name} step dx, dy, dyaw) is {part[r].round(4).tolist()}, beyond "
+                        f"the embodiment's limit of {limit:g} (m, m, rad) per control step"
+                    )
+            elif c.low is not None and c.high is not None:
+                tol = scalar_tol * (c.high - c.low)
+                bad = np.flatnonzero((part[:, 0] < c.low - tol) | (part[:, 0] > c.high + tol))
+                if bad.size:
+                    r = int(bad[0])
+                    raise ValueError(
+                        f"{where(r, s)} ({c.name}) is {part[r, 0]:.4g}, outside [{c.low}, {c.high}]"
+                    )
 
     # -- conventions --------------------------------------------------------------------------
     def standardize(self, vec: Any) -> Any:

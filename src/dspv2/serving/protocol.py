@@ -39,3 +39,6 @@ def pack(message: Any) -> bytes:
 
 def unpack(data: bytes) -> Any:
     return msgpack.unpackb(data, object_hook=_hook, raw=False, strict_map_key=False)
+
+
+TOKEN_ENV = "DSPV2_TOKEN"  # the shared token, for both ``dspv2 serve`` and the client
