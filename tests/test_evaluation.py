@@ -1,17 +1,15 @@
-"""Success statistics, reports, temporal ensembling, and a real rollout campaign in the simulator."""
+"""Success statistics, reports, and real rollout campaigns in the simulator (every executor)."""
 
 from __future__ import annotations
 
 import json
 
-import numpy as np
 import pytest
-import torch
 
 from dspv2.evaluation.compare import comparison_markdown
 from dspv2.evaluation.metrics import success_rate, wilson_interval
 from dspv2.evaluation.report import markdown_table, stage_rates
-from dspv2.evaluation.rollout import EvalConfig, TemporalEnsembler, evaluate
+from dspv2.evaluation.rollout import EvalConfig, evaluate
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 
@@ -52,15 +50,6 @@ def test_stage_rates_and_tables():
     assert "| dspv2 | 75 |" in md and "| dspv2 | 75 → 50 |" in md
 
 
-def test_temporal_ensembler_weights_older_predictions_more():
-    ens = TemporalEnsembler(decay=0.5, horizon=4)
-    a0 = ens.step(0, torch.tensor([[0.0], [1.0], [2.0], [3.0]]))
-    assert a0.item() == 0.0
-    a1 = ens.step(1, torch.tensor([[10.0], [11.0], [12.0], [13.0]]))
-    w = np.exp(-0.5 * np.arange(2))
-    assert a1.item() == pytest.approx((w[0] * 1.0 + w[1] * 10.0) / w.sum())
-
-
 def test_evaluate_one_episode_writes_reports_and_resumes(tmp_path):
     from tests_helpers import tiny_dspv2_policy
 
@@ -84,7 +73,7 @@ def test_evaluate_one_episode_writes_reports_and_resumes(tmp_path):
     ensemble = evaluate(
         EvalConfig(**{**cfg.__dict__, "execution": "ensemble", "videos": 0, "out": str(tmp_path / "ens")})
     )
-    assert ensemble["episodes"][0]["steps"] == 12
+    assert ensemble["episodes"][0]["steps"] == 12 and ensemble["episodes"][0]["requests"] == 12
     assert json.loads((tmp_path / "eval" / "eval.json").read_text())["checkpoint"].endswith("ckpt")
 
 
@@ -109,3 +98,29 @@ def test_ensemble_with_observation_history_runs_past_one_chunk(tmp_path):
     # changing a setting that changes outcomes starts the campaign afresh instead of mixing results
     again = evaluate(EvalConfig(**{**cfg.__dict__, "n_action_steps": 2, "execution": "open_loop"}))
     assert again["config"]["execution"] == "open_loop" and len(again["episodes"]) == 1
+
+
+def test_eval_executors_with_simulated_latency(tmp_path):
+    """``dspv2 eval --executor X --latency-ms N``: the robot holds while a synchronous chunk is
+    computed, the async executor keeps moving; seams and holds are recorded per episode."""
+    from dspv2.evaluation.cli import main
+    from tests_helpers import tiny_dspv2_policy
+
+    tiny_dspv2_policy(image=28).save_pretrained(tmp_path / "ckpt")  # chunk 8, executes 8; 10 Hz sim
+    args = ["--checkpoint", str(tmp_path / "ckpt"), "--episodes", "1", "--videos", "0", "max_steps=20"]
+    args += ["progress=false"]
+    assert main([*args, "--executor", "open_loop", "--latency-ms", "200", "--out", str(tmp_path / "ol")]) == 0
+    ol = json.loads((tmp_path / "ol" / "eval.json").read_text())
+    ep = ol["episodes"][0]
+    # ask at 0, hold 0-1, rows at 2-9, ask at 10, hold 10-11, rows at 12-19
+    assert (ep["steps"], ep["requests"], ep["hold_steps"]) == (20, 2, 4)
+    assert ol["config"]["execution"] == "open_loop" and ol["config"]["latency_ms"] == 200
+    assert set(ep["jumps"]["seam"]) == {"chassis", "torso", "left_arm", "left_gripper", "right_arm",
+                                        "right_gripper", "head"}  # fmt: skip
+    assert (
+        set(ep["jumps"]["seam"]["left_arm"]) == {"cm", "deg"} and ol["jumps"]["seam"]["left_arm"]["cm"] >= 0
+    )
+    out = str(tmp_path / "as")
+    assert main([*args, "--executor", "async", "--latency-ms", "200", "--request-at", "4", "--out", out]) == 0
+    ep = json.loads((tmp_path / "as" / "eval.json").read_text())["episodes"][0]
+    assert ep["hold_steps"] == 2 and ep["requests"] == 5  # asks at 0, 4, 8, 12, 16; waits only at 0

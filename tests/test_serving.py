@@ -75,11 +75,12 @@ def test_serve_metadata_inference_errors_and_health(server):
         chunk = client.infer(obs)
         assert chunk.shape == (8, 33) and np.isfinite(chunk).all()
         assert np.allclose(np.linalg.norm(chunk[:, 6:10], axis=1), 1, atol=1e-5)
-        with pytest.raises(RuntimeError, match=r"observation rgb: missing \(the policy reads rgb\[.head.\]\)"):
+        with pytest.raises(RuntimeError, match=r"observation rgb: missing \(the policy reads rgb\['head'\]"):
             client.infer({"state": obs["state"]})
         assert client.infer(obs).shape == (8, 33), "a bad request must not break the connection"
         ex = ChunkExecutor(client, mode="ensemble")
         assert ex.act(obs).shape == (33,) and ex.act(obs).shape == (33,)
+        ex.close()  # waits for a request still in flight
         ol = ChunkExecutor(client, mode="open_loop")
         first = [ol.act(obs) for _ in range(8)]
         np.testing.assert_allclose(np.stack(first), client.infer(obs), atol=1e-5)

@@ -343,3 +343,51 @@ def latency_steps(latency_ms: float, control_hz: float) -> int:
     if latency_ms < 0 or control_hz <= 0:
         raise ValueError(f"latency_ms must be >= 0 and control_hz > 0, got {latency_ms}, {control_hz}")
     return int(np.floor(latency_ms * control_hz / 1000.0 + 0.5))
+
+
+# ----------------------------------------------------------------------------- seams
+
+
+def action_jumps(actions: Any, layout: ActionLayout) -> dict[str, dict[str, np.ndarray]]:
+    """Per component, how much each executed action differs from the one before: ``(N - 1,)`` arrays.
+
+    Poses: ``cm`` (position) and ``deg`` (rotation angle); the chassis step: ``cm`` (dx, dy) and
+    ``deg`` (dyaw); scalars: ``value``.
+    """
+    a = np.asarray(actions, dtype=np.float64)
+    d = np.diff(a, axis=0)
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for name, kind, start, stop in layout.components:
+        if kind == "pose":
+            q = standardize_quaternions(a[:, start + 3 : stop])
+            dot = np.abs((q[1:] * q[:-1]).sum(-1))
+            out[name] = {
+                "cm": 100 * np.linalg.norm(d[:, start : start + 3], axis=1),
+                "deg": np.degrees(2 * np.arccos(np.clip(dot, 0.0, 1.0))),
+            }
+        elif kind == "se2_delta":
+            dyaw = np.mod(d[:, start + 2] + np.pi, 2 * np.pi) - np.pi
+            out[name] = {
+                "cm": 100 * np.linalg.norm(d[:, start : start + 2], axis=1),
+                "deg": np.degrees(np.abs(dyaw)),
+            }
+        else:
+            out[name] = {"value": np.abs(d[:, start])}
+    return out
+
+
+def seam_jumps(actions: Any, seams: Any, layout: ActionLayout) -> dict[str, dict[str, dict[str, float]]]:
+    """The largest jump per component into a seam step (``seam``) and between other steps (``within``).
+
+    ``seams[i]`` flags step i as the first step of a new chunk (or inside a blend); the jump into
+    step i is ``actions[i] - actions[i - 1]``. A kind of step that never happened gives no entry.
+    """
+    flags = np.asarray(seams, dtype=bool)[1:]
+    out: dict[str, dict[str, dict[str, float]]] = {"seam": {}, "within": {}}
+    if len(flags) == 0:
+        return out
+    for name, units in action_jumps(actions, layout).items():
+        for key, mask in (("seam", flags), ("within", ~flags)):
+            if mask.any():
+                out[key][name] = {unit: float(v[mask].max()) for unit, v in units.items()}
+    return out

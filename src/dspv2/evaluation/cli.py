@@ -3,7 +3,13 @@
 Example::
 
     dspv2 eval --checkpoint runs/quickstart --task PickAndPlace --episodes 20
-    dspv2 eval --checkpoint runs/quickstart --task PickAndPlace --variant light --execution ensemble
+    dspv2 eval --checkpoint runs/quickstart --task PickAndPlace --variant light --executor open_loop
+    dspv2 eval --checkpoint runs/quickstart --task PickAndPlace --executor async --latency-ms 200
+
+Executors (the robot client runs the same code): ``open_loop`` executes n_action_steps of each
+chunk and waits for the next; ``ensemble`` averages every prediction of the current step;
+``async`` asks for the next chunk while the current one executes and blends into it.
+``--latency-ms`` simulates the inference delay in control steps.
 """
 
 from __future__ import annotations
@@ -25,14 +31,22 @@ def main(argv: list[str]) -> int:
     p.add_argument("--variant", help="generalization variant (light, spatial, color, shape, scene)")
     p.add_argument("--episodes", type=int)
     p.add_argument("--seed", type=int, help="first episode seed")
-    p.add_argument("--execution", choices=["open_loop", "ensemble"])
+    p.add_argument("--executor", "--execution", dest="execution", choices=["open_loop", "ensemble", "async"])
+    p.add_argument("--latency-ms", dest="latency_ms", type=float, help="simulated inference latency")
+    p.add_argument(
+        "--request-at", dest="request_at", type=int, help="async: ask when this many actions remain"
+    )
+    p.add_argument(
+        "--blend-steps", dest="blend_steps", type=int, help="async: steps to blend into a new chunk"
+    )
     p.add_argument("--videos", type=int)
     p.add_argument("--out", help="output folder")
     p.add_argument("--config", help="YAML with EvalConfig fields")
     p.add_argument("overrides", nargs="*", help="dotted overrides, e.g. env_kwargs.control_hz=10")
     args = p.parse_args(argv)
     overrides = [f"checkpoint={args.checkpoint}", *args.overrides]
-    for key in ("task", "variant", "episodes", "seed", "execution", "videos", "out"):
+    keys = ("task", "variant", "episodes", "seed", "execution", "latency_ms", "request_at", "blend_steps")
+    for key in (*keys, "videos", "out"):
         if getattr(args, key) is not None:
             overrides.append(f"{key}={getattr(args, key)}")
     try:

@@ -1,8 +1,12 @@
 """Policy rollouts in the simulator and the evaluation campaign behind ``dspv2 eval``.
 
-Execution follows the authors by default: predict a chunk, execute it open loop (all
-``n_action_steps``), observe, predict again. ``execution="ensemble"`` queries the policy every step
-and averages the overlapping predictions for the current step with ACT's exponential weights.
+Chunks are turned into actions by :class:`dspv2.execution.ActionScheduler`, the executor the
+robot client runs too: ``open_loop`` (the authors': predict, execute ``n_action_steps``, predict
+again), ``ensemble`` (ACT's temporal ensembling, a prediction every step) or ``async`` (the next
+chunk is requested while the current one executes and blended in). ``latency_ms`` simulates the
+inference delay: a chunk requested at step t arrives ``round(latency_ms * control_hz / 1000)``
+steps later, and the robot holds or keeps executing meanwhile as it would on the real robot. Each
+episode records the largest action jump at chunk seams per component (cm, degrees).
 
 A campaign writes ``eval.json`` (per-episode records + summary, rewritten after every episode so
 that an interrupted run resumes), ``eval.md`` (the table), ``success.png`` and a few mp4 videos.
@@ -12,7 +16,6 @@ from __future__ import annotations
 
 import json
 import time
-from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -23,6 +26,7 @@ from tqdm.auto import tqdm
 
 from dspv2.configs import to_dict
 from dspv2.evaluation.report import bar_chart, markdown_table, stage_rates, write_json
+from dspv2.execution import ActionLayout, ActionScheduler, SimulatedLatency, latency_steps, seam_jumps
 from dspv2.observation import ObservationProcessor
 from dspv2.policies.base import Policy
 
@@ -35,7 +39,12 @@ class EvalConfig:
         checkpoint: a ``pretrained`` folder, a ``checkpoints/<step>`` folder or a run folder (its last).
         seed: first episode seed; episode i uses ``seed + i`` (demonstrations use small seeds, so the
             default keeps evaluation scenes disjoint from training scenes).
-        execution: ``open_loop`` chunks (authors) or ``ensemble`` (temporal ensembling every step).
+        execution: the executor (``dspv2 eval --executor``): ``open_loop`` chunks (authors),
+            ``ensemble`` (temporal ensembling) or ``async`` (next chunk requested while executing).
+        latency_ms: simulated inference latency (0 = the chunk is there at the step it is asked for).
+        request_at: ``async``: ask for the next chunk when this many actions remain (None = the
+            latency in steps plus ``blend_steps``).
+        blend_steps: ``async``: steps over which the old chunk is blended into the new one.
         n_action_steps: override the policy's executed steps per chunk.
         videos: record this many episodes as mp4.
         out: output folder (default ``<run or checkpoint>/eval/<task>[-<variant>]``).
@@ -47,8 +56,11 @@ class EvalConfig:
     episodes: int = 20
     seed: int = 100_000
     max_steps: int | None = None
-    execution: Literal["open_loop", "ensemble"] = "open_loop"
+    execution: Literal["open_loop", "ensemble", "async"] = "ensemble"
     ensemble_decay: float = 0.01
+    latency_ms: float = 0.0
+    request_at: int | None = None
+    blend_steps: int = 3
     n_action_steps: int | None = None
     videos: int = 3
     out: str | None = None
@@ -61,6 +73,12 @@ class EvalConfig:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
         if self.videos < 0 or self.ensemble_decay < 0:
             raise ValueError("videos and ensemble_decay must be >= 0")
+        if (
+            self.latency_ms < 0
+            or self.blend_steps < 0
+            or (self.request_at is not None and self.request_at < 1)
+        ):
+            raise ValueError("latency_ms and blend_steps must be >= 0, request_at >= 1")
 
 
 # EvalConfig fields that do not change an episode's outcome (a campaign may resume across them)
@@ -86,24 +104,24 @@ def default_output_dir(ckpt: Path) -> Path:
     return ckpt / "eval"
 
 
-class TemporalEnsembler:
-    """ACT-style: average every past prediction of the current step, weight exp(-k * age_rank)."""
+def make_scheduler(policy: Policy, cfg: EvalConfig) -> ActionScheduler:
+    """The executor of ``cfg`` for ``policy``'s chunks (rows from the current step on)."""
+    pc = policy.config
+    return ActionScheduler(
+        ActionLayout.from_embodiment(policy.embodiment),
+        horizon=pc.chunk_size - pc.first_executed,
+        n_action_steps=pc.n_action_steps,
+        mode=cfg.execution,
+        ensemble_decay=cfg.ensemble_decay,
+        request_at=cfg.request_at,
+        blend_steps=cfg.blend_steps,
+    )
 
-    def __init__(self, decay: float, horizon: int) -> None:
-        self.decay, self.horizon = decay, horizon
-        self.chunks: deque[tuple[int, torch.Tensor]] = deque()
 
-    def reset(self) -> None:
-        self.chunks.clear()
-
-    def step(self, t: int, chunk: torch.Tensor) -> torch.Tensor:
-        """chunk (T, D) predicted at step t, its row 0 being step t -> the action for step t (D,)."""
-        self.chunks.append((t, chunk))
-        while self.chunks and t - self.chunks[0][0] >= self.horizon:
-            self.chunks.popleft()
-        preds = torch.stack([c[t - t0] for t0, c in self.chunks])  # oldest first
-        w = torch.exp(-self.decay * torch.arange(len(preds), dtype=preds.dtype, device=preds.device))
-        return (preds * (w / w.sum())[:, None]).sum(0)
+def control_hz(env: Any) -> float:
+    """The environment's action rate (the simulator's ``control_hz``)."""
+    config = getattr(env.unwrapped, "config", None)
+    return float(getattr(config, "control_hz", None) or env.metadata.get("render_fps", 10.0))
 
 
 def tile_cameras(obs: dict[str, Any]) -> np.ndarray:
@@ -122,31 +140,33 @@ def run_episode(
     cfg: EvalConfig,
     record: bool = False,
 ) -> tuple[dict[str, Any], list[np.ndarray]]:
-    """One rollout; returns its record (stages, success, steps, timings) and video frames."""
+    """One rollout; returns its record (stages, success, steps, timings, seam jumps) and video frames."""
     obs, info = env.reset(seed=seed)
     policy.reset()
     torch.manual_seed(seed)  # sampling policies (diffusion) draw the same noise whatever the run order
-    horizon = policy.config.chunk_size - policy.config.first_executed  # chunk rows from now on
-    ensembler = TemporalEnsembler(cfg.ensemble_decay, horizon) if cfg.execution == "ensemble" else None
+    first = policy.config.first_executed
+    history = policy.config.n_obs_steps > 1  # every frame must enter the policy's history
+    driver = SimulatedLatency(make_scheduler(policy, cfg), latency_steps(cfg.latency_ms, control_hz(env)))
     frames = [tile_cameras(obs)] if record else []
     infer_ms: list[float] = []
+    actions: list[np.ndarray] = []
+    seams: list[bool] = []
     steps, t0 = 0, time.perf_counter()
     limit = cfg.max_steps or getattr(env.spec, "max_episode_steps", None) or 10_000
     stages = dict(info.get("stages", {}))
     while steps < limit:
-        batch = processor(obs)
-        tic = time.perf_counter()
-        if ensembler is None:
-            queued = len(policy._queue)
-            action = policy.select_action(batch)[0]
-            if not queued:
-                infer_ms.append(1000 * (time.perf_counter() - tic))
-        else:
-            batch = policy.observe(batch)
-            chunk = policy.predict_action_chunk(batch)[0, policy.config.first_executed :]
-            action = policy.embodiment.standardize(ensembler.step(steps, chunk))
+        batch = policy.observe(processor(obs)) if history else None
+
+        def infer(obs: Any = obs, batch: Any = batch) -> np.ndarray:
+            tic = time.perf_counter()
+            chunk = policy.predict_action_chunk(batch if batch is not None else processor(obs))[0, first:]
             infer_ms.append(1000 * (time.perf_counter() - tic))
-        obs, _, terminated, truncated, info = env.step(action.cpu().numpy().astype(np.float64))
+            return chunk.float().cpu().numpy()
+
+        action = driver.step(infer, state=obs["state"])
+        actions.append(action)
+        seams.append(driver.scheduler.seam)
+        obs, _, terminated, truncated, info = env.step(action)
         steps += 1
         stages = dict(info.get("stages", stages))
         if record:
@@ -160,6 +180,9 @@ def run_episode(
         "steps": steps,
         "wall_s": time.perf_counter() - t0,
         "inference_ms_mean": float(np.mean(infer_ms)) if infer_ms else None,
+        "requests": driver.requests,
+        "hold_steps": driver.scheduler.holds,
+        "jumps": seam_jumps(np.stack(actions), seams, driver.scheduler.layout) if actions else {},
     }
     return record_, frames
 
@@ -189,7 +212,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     if cfg.variant:
         env_kwargs["variant"] = cfg.variant
     env = gym.make(f"dspv2/{cfg.task}-v0", **env_kwargs)
-    processor = ObservationProcessor(spec, device)
+    processor = ObservationProcessor(spec, device, embodiment=policy.embodiment)
 
     result_path = out / "eval.json"
     done: dict[int, dict[str, Any]] = {}
@@ -233,8 +256,21 @@ def _summary(cfg: EvalConfig, ckpt: Path, episodes: list[dict[str, Any]], name: 
         "config": to_dict(cfg),
         "stages": {k: v.to_dict() for k, v in rates.items()},
         "success": {"rate": float(np.mean([r["success"] for r in episodes])) if episodes else None},
+        "jumps": largest_jumps(episodes),
         "episodes": episodes,
     }
+
+
+def largest_jumps(episodes: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, float]]]:
+    """The largest per-episode jump of every component and unit, at seams and within chunks."""
+    out: dict[str, dict[str, dict[str, float]]] = {"seam": {}, "within": {}}
+    for ep in episodes:
+        for where, comps in ep.get("jumps", {}).items():
+            for comp, units in comps.items():
+                slot = out.setdefault(where, {}).setdefault(comp, {})
+                for unit, value in units.items():
+                    slot[unit] = max(slot.get(unit, 0.0), value)
+    return out
 
 
 def _write_video(frames: list[np.ndarray], path: Path, fps: float) -> None:

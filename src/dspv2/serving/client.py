@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
 import time
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -76,6 +77,7 @@ class PolicyClient:
         self.metadata: dict[str, Any] = first["metadata"]
         self.timeout = timeout
         self.last_timing: dict[str, float] = {}
+        self._lock = threading.Lock()  # one request at a time on the connection, whichever thread asks
 
     def trim(self, obs: dict[str, Any]) -> dict[str, Any]:
         """Only what the policy reads (its views, its depth camera, the state): less to send."""
@@ -103,17 +105,19 @@ class PolicyClient:
                 f"observation is {len(data)} bytes, the server accepts at most {limit}: "
                 "are the images larger than the cameras the policy was trained for?"
             )
-        tic = time.perf_counter()
-        try:
-            self._ws.send(data)
-            reply = unpack(self._ws.recv(timeout=self.timeout))
-        except ConnectionClosed as err:
-            raise ConnectionError(f"policy server closed the connection: {err}") from err
+        with self._lock:
+            tic = time.perf_counter()
+            try:
+                self._ws.send(data)
+                reply = unpack(self._ws.recv(timeout=self.timeout))
+            except ConnectionClosed as err:
+                raise ConnectionError(f"policy server closed the connection: {err}") from err
+            round_trip = time.perf_counter() - tic
         if "error" in reply:
             if reply.get("busy"):
                 raise ServerBusy(f"policy server: {reply['error']}")
             raise RuntimeError(f"policy server: {reply['error']}")
-        self.last_timing = {**reply.get("timing", {}), "round_trip_ms": 1000 * (time.perf_counter() - tic)}
+        self.last_timing = {**reply.get("timing", {}), "round_trip_ms": 1000 * round_trip}
         return np.asarray(reply["actions"])
 
     def close(self) -> None:
