@@ -2,11 +2,8 @@
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
 import subprocess
 import sys
-import threading
 import urllib.request
 
 import numpy as np
@@ -35,25 +32,12 @@ def test_client_imports_without_torch():
 
 @pytest.fixture()
 def server(tmp_path):
-    from dspv2.serving.server import PolicyRuntime, serve
-    from tests_helpers import robot_range_stats, tiny_dspv2_config
+    from dspv2.serving.server import PolicyRuntime
+    from tests_helpers import robot_range_stats, serve_in_thread, tiny_dspv2_config
 
     DSPv2Policy(tiny_dspv2_config(image=28), robot_range_stats()).save_pretrained(tmp_path / "ckpt")
-    runtime = PolicyRuntime(tmp_path / "ckpt")
-    ready = threading.Event()
-    loop = asyncio.new_event_loop()
-
-    async def run():
-        with contextlib.suppress(asyncio.CancelledError):
-            await serve(runtime, "127.0.0.1", 0, ready)
-
-    task = loop.create_task(run())
-    thread = threading.Thread(target=loop.run_until_complete, args=(task,), daemon=True)
-    thread.start()
-    assert ready.wait(30)
-    yield f"127.0.0.1:{ready.port}"
-    loop.call_soon_threadsafe(task.cancel)
-    thread.join(10)
+    with serve_in_thread(PolicyRuntime(tmp_path / "ckpt")) as address:
+        yield address
 
 
 def observation(rng):

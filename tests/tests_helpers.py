@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import threading
+
 from dspv2.models.dense_head import DenseHeadConfig
 from dspv2.models.qformer import QFormerConfig
 from dspv2.models.readout import ReadoutConfig
@@ -84,3 +88,27 @@ def robot_range_stats(embodiment=None):
             low.append(c.low if c.low is not None else -1.0)
             high.append(c.high if c.high is not None else 1.0)
     return NormalizationStats({k: FeatureStats(low=list(low), high=list(high)) for k in (OBS_STATE, ACTION)})
+
+
+@contextlib.contextmanager
+def serve_in_thread(runtime, **kwargs):
+    """``dspv2.serving.server.serve(runtime, "127.0.0.1", 0, **kwargs)`` in a thread; yields "host:port"."""
+    from dspv2.serving.server import serve
+
+    ready = threading.Event()
+    loop = asyncio.new_event_loop()
+
+    async def run():
+        with contextlib.suppress(asyncio.CancelledError):
+            await serve(runtime, "127.0.0.1", 0, ready, **kwargs)
+
+    task = loop.create_task(run())
+    thread = threading.Thread(target=loop.run_until_complete, args=(task,), daemon=True)
+    thread.start()
+    assert ready.wait(30), "the server did not start"
+    try:
+        yield f"127.0.0.1:{ready.port}"
+    finally:
+        loop.call_soon_threadsafe(task.cancel)
+        thread.join(10)
+        loop.close()

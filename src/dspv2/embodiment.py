@@ -221,47 +221,50 @@ class Embodiment:
             index = f"{row}, " if arr.ndim > 1 else ""
             return f"{what}[{index}{s.start}:{s.stop}]"
 
-        for c in self.components:
-            s = self.slice(c.name)
-            part = rows[:, s]
-            bad = np.flatnonzero(~np.isfinite(part).all(1))
-            if bad.size:
-                raise ValueError(f"{where(int(bad[0]), s)} ({c.name}) is not finite: {part[bad[0]].tolist()}")
-            limit = c.max_magnitude
-            if c.kind == "pose":
-                dist = np.linalg.norm(part[:, :3], axis=1)
-                bad = np.flatnonzero(dist > limit)
+        with np.errstate(over="ignore", invalid="ignore"):  # 1e300 is refused, not warned about
+            for c in self.components:
+                s = self.slice(c.name)
+                part = rows[:, s]
+                bad = np.flatnonzero(~np.isfinite(part).all(1))
                 if bad.size:
-                    r = int(bad[0])
                     raise ValueError(
-                        f"{where(r, s)} ({c.name} position) is {dist[r]:.3g} m from the base, beyond the "
-                        f"embodiment's limit of {limit:g} m"
+                        f"{where(int(bad[0]), s)} ({c.name}) is not finite: {part[bad[0]].tolist()}"
                     )
-                if quaternion_tol is not None:
-                    norm = np.linalg.norm(part[:, 3:7], axis=1)
-                    bad = np.flatnonzero(np.abs(norm - 1) > quaternion_tol)
+                limit = c.max_magnitude
+                if c.kind == "pose":
+                    dist = np.linalg.norm(part[:, :3], axis=1)
+                    bad = np.flatnonzero(dist > limit)
                     if bad.size:
                         r = int(bad[0])
                         raise ValueError(
-                            f"{where(r, s)} ({c.name} quaternion) has norm {norm[r]:.4g}, not 1 "
-                            f"(tolerance {quaternion_tol:g})"
+                            f"{where(r, s)} ({c.name} position) is {dist[r]:.3g} m from the base, beyond the "
+                            f"embodiment's limit of {limit:g} m"
                         )
-            elif c.kind == "se2_delta":
-                bad = np.flatnonzero(np.abs(part).max(1) > limit)
-                if bad.size:
-                    r = int(bad[0])
-                    raise ValueError(
-                        f"{where(r, s)} ({c.name} step dx, dy, dyaw) is {part[r].round(4).tolist()}, beyond "
-                        f"the embodiment's limit of {limit:g} (m, m, rad) per control step"
-                    )
-            elif c.low is not None and c.high is not None:
-                tol = scalar_tol * (c.high - c.low)
-                bad = np.flatnonzero((part[:, 0] < c.low - tol) | (part[:, 0] > c.high + tol))
-                if bad.size:
-                    r = int(bad[0])
-                    raise ValueError(
-                        f"{where(r, s)} ({c.name}) is {part[r, 0]:.4g}, outside [{c.low}, {c.high}]"
-                    )
+                    if quaternion_tol is not None:
+                        norm = np.linalg.norm(part[:, 3:7], axis=1)
+                        bad = np.flatnonzero(np.abs(norm - 1) > quaternion_tol)
+                        if bad.size:
+                            r = int(bad[0])
+                            raise ValueError(
+                                f"{where(r, s)} ({c.name} quaternion) has norm {norm[r]:.4g}, not 1 "
+                                f"(tolerance {quaternion_tol:g})"
+                            )
+                elif c.kind == "se2_delta":
+                    bad = np.flatnonzero(np.abs(part).max(1) > limit)
+                    if bad.size:
+                        r = int(bad[0])
+                        raise ValueError(
+                            f"{where(r, s)} ({c.name} step dx, dy, dyaw) is {part[r].round(4).tolist()}, "
+                            f"beyond the embodiment's limit of {limit:g} (m, m, rad) per control step"
+                        )
+                elif c.low is not None and c.high is not None:
+                    tol = scalar_tol * (c.high - c.low)
+                    bad = np.flatnonzero((part[:, 0] < c.low - tol) | (part[:, 0] > c.high + tol))
+                    if bad.size:
+                        r = int(bad[0])
+                        raise ValueError(
+                            f"{where(r, s)} ({c.name}) is {part[r, 0]:.4g}, outside [{c.low}, {c.high}]"
+                        )
 
     # -- conventions --------------------------------------------------------------------------
     def standardize(self, vec: Any) -> Any:

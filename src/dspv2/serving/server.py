@@ -262,7 +262,7 @@ def _resolution(text: str) -> tuple[int, int]:
     return w, h
 
 
-def main(argv: list[str]) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="dspv2 serve", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -275,6 +275,11 @@ def main(argv: list[str]) -> int:
     p.add_argument(
         "--max-camera-resolution", type=_resolution, help="WIDTHxHEIGHT of the largest frame accepted"
     )
+    return p
+
+
+def main(argv: list[str]) -> int:
+    p = build_parser()
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     if args.max_queue < 1:
