@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("dspv2.evaluation.cli", "evaluate a checkpoint in the simulator"),
     "compare": ("dspv2.evaluation.compare", "train and evaluate several methods on several tasks"),
     "serve": ("dspv2.serving.server", "serve a checkpoint over websocket + msgpack"),
+    "bench": ("dspv2.bench", "measure on this machine: bench serve (client round trip, server, network)"),
     "render": ("dspv2.sim.render", "write an mp4 / contact sheet of an episode file"),
 }
 

@@ -179,6 +179,7 @@ class ActionScheduler:
         self.rejected = 0  # chunks refused because they held NaN / inf
         self.holds = 0  # steps that sent the hold action
         self.seam = False  # whether the last action was at (or blending across) a chunk seam
+        self.held = False  # whether the last action was the hold action
         self._fresh = False
 
     # -- requests ----------------------------------------------------------------------------
@@ -288,7 +289,8 @@ class ActionScheduler:
         """The action for the current step (the hold action when no chunk covers it); advances a step."""
         self.seam = False
         action = self._planned(self.t)
-        if action is None or not np.isfinite(action).all():
+        self.held = action is None or not np.isfinite(action).all()
+        if self.held:
             action = self.hold_action(state)
             self.holds += 1
         else:

@@ -14,8 +14,6 @@ import os
 import random
 import re
 import socket
-import subprocess
-import sys
 import threading
 import time
 import urllib.request
@@ -577,37 +575,22 @@ def _rss_mib(pid: int) -> float:
     fault="fuzz: 10,000 random, truncated, bit-flipped and mutated messages from 3 clients to `dspv2 serve`",
     expected="0 crashes, 0 non-finite replies, no traceback logged, memory bounded, still serving after",
 )
-def test_fuzz_live_server(checkpoint, sim_obs, tmp_path, fault_observed):
+def test_fuzz_live_server(checkpoint, sim_obs, tmp_path, monkeypatch, fault_observed):
     """fault: 10,000 hostile messages on loopback to a real ``dspv2 serve`` process (3 connections,
     --max-queue 2, a tiny random-init policy). Bounded in time (about 30-60 s on 2 busy cores).
     expected: every message answered (an error, 'busy', finite actions, or a 1009 close for an
     oversized frame); the process alive, /healthz 200, RSS growth after warm-up < 64 MiB.
     observed: the counts in the row."""
+    from dspv2.serving.bench import start_server, stop_server
+
     log_path = tmp_path / "serve.log"
-    env = {
-        **os.environ,
-        "PYTHONPATH": os.pathsep.join(
-            [str(Path(__file__).parents[2] / "src"), os.environ.get("PYTHONPATH", "")]
-        ),
-    }
-    cmd = [sys.executable, "-m", "dspv2.cli", "serve", "--checkpoint", str(checkpoint), "--port", "0"]
-    with open(log_path, "w") as log_file:
-        proc = subprocess.Popen(
-            cmd + ["--max-queue", "2", "--device", "cpu"],
-            stdout=log_file,
-            stderr=subprocess.STDOUT,
-            env={**env, "OMP_NUM_THREADS": "1"},
-        )
+    src = str(Path(__file__).parents[2] / "src")
+    monkeypatch.setenv(
+        "PYTHONPATH", os.pathsep.join([src, os.environ.get("PYTHONPATH", "")])
+    )  # this checkout
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    proc, port, _ = start_server(checkpoint, ["--max-queue", "2", "--device", "cpu"], log_path)
     try:
-        deadline = time.monotonic() + 120
-        port = None
-        while time.monotonic() < deadline and port is None:
-            found = re.search(r"on ws://127\.0\.0\.1:(\d+)", log_path.read_text())
-            port = int(found.group(1)) if found else None
-            if proc.poll() is not None:
-                pytest.fail(f"dspv2 serve exited: {log_path.read_text()[-2000:]}")
-            time.sleep(0.1)
-        assert port is not None, "the server did not start within 120 s"
         address = f"ws://127.0.0.1:{port}"
         counts = {"sent": 0, "error": 0, "busy": 0, "actions": 0, "closed": 0, "non_finite": 0}
         lock = threading.Lock()
@@ -679,11 +662,7 @@ def test_fuzz_live_server(checkpoint, sim_obs, tmp_path, fault_observed):
         assert "Traceback" not in log_text, log_text[log_text.index("Traceback") - 500 :][:3000]
         (tmp_path / "fuzz.json").write_text(json.dumps({**counts, "seconds": elapsed, "rss_mib": rss}))
     finally:
-        proc.terminate()
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_server(proc)
     fault_observed(
         f"{counts['sent']} messages in {elapsed:.0f} s: {counts['error']} errors, {counts['busy']} busy, "
         f"{counts['actions']} finite chunks, {counts['closed']} closed (oversized/garbled frames); "

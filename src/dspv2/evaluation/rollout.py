@@ -149,7 +149,7 @@ def run_episode(
     driver = SimulatedLatency(make_scheduler(policy, cfg), latency_steps(cfg.latency_ms, control_hz(env)))
     frames = [tile_cameras(obs)] if record else []
     infer_ms: list[float] = []
-    actions: list[np.ndarray] = []
+    actions: list[np.ndarray] = []  # from the first action that came from a chunk (not the first wait)
     seams: list[bool] = []
     steps, t0 = 0, time.perf_counter()
     limit = cfg.max_steps or getattr(env.spec, "max_episode_steps", None) or 10_000
@@ -164,8 +164,9 @@ def run_episode(
             return chunk.float().cpu().numpy()
 
         action = driver.step(infer, state=obs["state"])
-        actions.append(action)
-        seams.append(driver.scheduler.seam)
+        if actions or not driver.scheduler.held:
+            actions.append(action)
+            seams.append(driver.scheduler.seam)
         obs, _, terminated, truncated, info = env.step(action)
         steps += 1
         stages = dict(info.get("stages", stages))
