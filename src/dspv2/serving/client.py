@@ -81,9 +81,11 @@ class PolicyClient:
 
     def trim(self, obs: dict[str, Any]) -> dict[str, Any]:
         """Only what the policy reads (its views, its depth camera, the state): less to send."""
+        if "views" not in self.metadata:  # a server that does not say: send everything
+            return obs
         if "history" in obs:
             return {"history": [self.trim(o) for o in obs["history"]]}
-        views = list(self.metadata.get("views", []))
+        views = list(self.metadata["views"])
         depth = self.metadata.get("depth_camera")
         cams = set(views) | ({depth} if depth else set())
         out: dict[str, Any] = {k: v for k, v in obs.items() if k == "state"}
