@@ -101,3 +101,24 @@ def test_serve_a_policy_with_observation_history(tmp_path):
     for _ in range(3):
         assert ex.act(obs).shape == (33,)
     assert len(client.sent) == 1 and len(client.sent[0]["history"]) == 2
+
+
+def test_bench_frames_resampled_to_native_sizes_keep_the_scene():
+    """``dspv2 bench serve --frames native``: the simulator frame resampled to the S1 camera sizes
+    is a legal observation for the server and unprojects to the same points."""
+    from dspv2.embodiment import get_embodiment
+    from dspv2.observation import ObservationSpec, check_raw_observation, legal_image_sizes
+    from dspv2.pointcloud import depth_to_base_points
+    from dspv2.serving.bench import resample_frames
+
+    obs = observation(None)
+    native = resample_frames(obs, {"head": (720, 1280), "left_wrist": (360, 640)})
+    assert native["rgb"]["head"].shape == (720, 1280, 3) and native["depth"]["head"].shape == (720, 1280)
+    spec = ObservationSpec(views=["head", "left_wrist"], image_size=(28, 28))
+    emb = get_embodiment("s1")
+    check_raw_observation(native, spec, emb, legal_image_sizes(spec, emb))
+    before, after = (
+        depth_to_base_points(o["depth"]["head"], o["intrinsics"]["head"], o["T_base_cam"]["head"])
+        for o in (obs, native)
+    )
+    np.testing.assert_allclose(after.mean(0), before.mean(0), atol=0.02)
