@@ -214,7 +214,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     if cfg.variant:
         env_kwargs["variant"] = cfg.variant
     env = gym.make(f"dspv2/{cfg.task}-v0", **env_kwargs)
-    processor = ObservationProcessor(spec, device, embodiment=policy.embodiment)
+    processor = ObservationProcessor(spec, device)  # the simulator is trusted: no robot limits
 
     result_path = out / "eval.json"
     done: dict[int, dict[str, Any]] = {}
