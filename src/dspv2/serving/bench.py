@@ -5,8 +5,9 @@ and from several at once (each client its own process, as robots would be), and 
 request, as p50 / p95 / p99 in milliseconds:
 
 - ``round_trip``: the client's send -> reply (what the control loop waits for);
-- ``server``: message received -> reply ready, of which ``queue`` (waiting for the one inference
-  slot), ``preprocess`` (checks, resizing, voxelization) and ``policy`` (the network);
+- ``server``: message received -> reply ready, of which ``decode`` (msgpack and the input checks),
+  ``queue`` (waiting for the one inference slot), ``preprocess`` (resizing, voxelization) and
+  ``policy`` (the network);
 - ``network``: ``round_trip - server`` (transport and msgpack both ways on loopback);
 - ``client_pack``: packing the observation before sending.
 
@@ -37,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-METRICS = ("round_trip", "server", "queue", "preprocess", "policy", "network", "client_pack")
+METRICS = ("round_trip", "server", "decode", "queue", "preprocess", "policy", "network", "client_pack")
 
 
 def start_server(
@@ -116,6 +117,7 @@ def _client(
                 {
                     "round_trip": t["round_trip_ms"],
                     "server": t["server_ms"],
+                    "decode": t["decode_ms"],
                     "queue": t["queue_ms"],
                     "preprocess": t["preprocess_ms"],
                     "policy": t["policy_ms"],

@@ -195,6 +195,7 @@ async def serve(
                 raise TypeError("send binary msgpack frames, not text")
             obs = unpack(message)
             runtime.check(obs)
+            decoded = time.perf_counter()
         except Exception as err:  # a bad message: answer it, keep serving
             log.warning("%s: bad request: %s", peer, err)
             return {"error": f"{type(err).__name__}: {err}"}
@@ -214,7 +215,8 @@ async def serve(
             return {"error": f"{type(err).__name__}: {err}"}
         finally:
             admitted -= 1
-        reply["timing"]["queue_ms"] = 1000 * (started - received)
+        reply["timing"]["decode_ms"] = 1000 * (decoded - received)  # msgpack and the input checks
+        reply["timing"]["queue_ms"] = 1000 * (started - decoded)  # waiting for the inference slot
         reply["timing"]["server_ms"] = 1000 * (time.perf_counter() - received)
         return reply
 
