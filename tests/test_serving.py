@@ -35,7 +35,8 @@ def server(tmp_path):
     from dspv2.serving.server import PolicyRuntime
     from tests_helpers import robot_range_stats, serve_in_thread, tiny_dspv2_config
 
-    DSPv2Policy(tiny_dspv2_config(image=28), robot_range_stats()).save_pretrained(tmp_path / "ckpt")
+    cfg = tiny_dspv2_config(image=28)
+    DSPv2Policy(cfg, robot_range_stats(cfg)).save_pretrained(tmp_path / "ckpt")
     with serve_in_thread(PolicyRuntime(tmp_path / "ckpt")) as address:
         yield address
 
@@ -78,7 +79,8 @@ def test_serve_a_policy_with_observation_history(tmp_path):
     from dspv2.serving.server import PolicyRuntime
     from tests_helpers import robot_range_stats, tiny_dp3_config
 
-    make_policy(tiny_dp3_config(), robot_range_stats()).save_pretrained(tmp_path / "dp3")
+    cfg = tiny_dp3_config()
+    make_policy(cfg, robot_range_stats(cfg)).save_pretrained(tmp_path / "dp3")
     runtime = PolicyRuntime(tmp_path / "dp3")
     obs = observation(None)
     assert runtime.metadata["n_obs_steps"] == 2

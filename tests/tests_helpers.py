@@ -6,6 +6,8 @@ import asyncio
 import contextlib
 import threading
 
+import numpy as np
+
 from dspv2.models.dense_head import DenseHeadConfig
 from dspv2.models.qformer import QFormerConfig
 from dspv2.models.readout import ReadoutConfig
@@ -67,27 +69,30 @@ def tiny_dp3_policy(**kw):
     return make_policy(tiny_dp3_config(**kw))
 
 
-def robot_range_stats(embodiment=None):
-    """Normalization statistics spanning plausible robot ranges (chassis steps of a few cm, poses
-    within half a metre, grippers 0..1), so a random-init policy emits commands inside the
-    embodiment's limits, as a trained one does (identity statistics would give chassis steps of ~1)."""
-    from dspv2.constants import ACTION, OBS_STATE
-    from dspv2.embodiment import get_embodiment
-    from dspv2.normalization import FeatureStats, NormalizationStats
+def robot_range_stats(config=None):
+    """Normalization statistics of plausible robot vectors (chassis steps of a few cm, poses within
+    half a metre with any orientation, grippers 0..1) in ``config``'s feature layout (default: the
+    s1 embodiment, rot6d), so a random-init policy emits commands inside the embodiment's limits, as
+    a trained one does (identity statistics would give chassis steps of ~1 per control step)."""
+    from dspv2.embodiment import FeatureLayout, get_embodiment
+    from dspv2.normalization import feature_stats
 
-    emb = embodiment or get_embodiment("s1")
-    low, high = [], []
+    features = config.features if config is not None else FeatureLayout(get_embodiment("s1"))
+    emb, rng, n = features.embodiment, np.random.default_rng(0), 256
+    vectors = np.zeros((n, emb.dim))
     for c in emb.components:
+        s = emb.slice(c.name)
         if c.kind == "se2_delta":
-            low += [-0.02, -0.02, -0.05]
-            high += [0.02, 0.02, 0.05]
+            vectors[:, s] = rng.uniform([-0.02, -0.02, -0.05], [0.02, 0.02, 0.05], (n, 3))
         elif c.kind == "pose":
-            low += [0.2, -0.3, 0.6, -1.0, -1.0, -1.0, 0.0]
-            high += [0.5, 0.3, 1.0, 1.0, 1.0, 1.0, 1.0]
+            vectors[:, s.start : s.start + 3] = rng.uniform([0.2, -0.3, 0.6], [0.5, 0.3, 1.0], (n, 3))
+            q = rng.normal(size=(n, 4))
+            vectors[:, s.start + 3 : s.stop] = q / np.linalg.norm(q, axis=1, keepdims=True)
         else:
-            low.append(c.low if c.low is not None else -1.0)
-            high.append(c.high if c.high is not None else 1.0)
-    return NormalizationStats({k: FeatureStats(low=list(low), high=list(high)) for k in (OBS_STATE, ACTION)})
+            vectors[:, s] = rng.uniform(
+                c.low if c.low is not None else -1, c.high if c.high is not None else 1, (n, 1)
+            )
+    return feature_stats(features, vectors, vectors)
 
 
 @contextlib.contextmanager

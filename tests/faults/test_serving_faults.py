@@ -49,7 +49,8 @@ def checkpoint(tmp_path_factory):
     from tests_helpers import robot_range_stats, tiny_dspv2_config
 
     path = tmp_path_factory.mktemp("serving") / "ckpt"
-    DSPv2Policy(tiny_dspv2_config(image=28), robot_range_stats()).save_pretrained(path)
+    cfg = tiny_dspv2_config(image=28)
+    DSPv2Policy(cfg, robot_range_stats(cfg)).save_pretrained(path)
     return path
 
 

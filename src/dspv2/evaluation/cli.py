@@ -42,6 +42,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--videos", type=int)
     p.add_argument("--out", help="output folder")
     p.add_argument("--config", help="YAML with EvalConfig fields")
+    p.add_argument(
+        "--diagnose", help="diagnose.png of `dspv2 diagnose` for report.html (default: one next to it)"
+    )
     p.add_argument("overrides", nargs="*", help="dotted overrides, e.g. env_kwargs.control_hz=10")
     args = p.parse_args(argv)
     overrides = [f"checkpoint={args.checkpoint}", *args.overrides]
@@ -57,6 +60,9 @@ def main(argv: list[str]) -> int:
         return 2
     from pathlib import Path
 
+    from dspv2.evaluation.report_html import write_eval_report
+
+    report = write_eval_report(summary["out"], args.diagnose)
     print((Path(summary["out"]) / "eval.md").read_text())
-    print(f"results: {summary['out']}")
+    print(f"results: {summary['out']} (page: {report})")
     return 0
