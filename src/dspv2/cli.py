@@ -30,6 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "HTML page of an eval or compare folder (tables, chart, videos)",
     ),
     "serve": ("dspv2.serving.server", "serve a checkpoint over websocket + msgpack"),
+    "bench": ("dspv2.bench", "measure on this machine: bench serve (client round trip, server, network)"),
     "render": ("dspv2.sim.render", "write an mp4 / contact sheet of an episode file"),
     "view": (
         "dspv2.viewer",
