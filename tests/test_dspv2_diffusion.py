@@ -91,7 +91,9 @@ def test_encoder_is_dspv2s_and_the_head_is_the_diffusion_head():
     policy = make_policy(cfg, stats())
     assert isinstance(policy, DSPv2DiffusionPolicy)
     fields = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(DSPv2Config) if f.init}
-    dense = DSPv2Model(DSPv2Config(**{**fields, "head": DenseHeadConfig(num_layers=1, num_heads=4)}), 30, D)
+    feats = cfg.features  # state features without the chassis, actions with 6-D rotations
+    dense_cfg = DSPv2Config(**{**fields, "head": DenseHeadConfig(num_layers=1, num_heads=4)})
+    dense = DSPv2Model(dense_cfg, len(feats.state_indices()), feats.dim)
 
     def encoder_shapes(model):
         return {k: v.shape for k, v in model.state_dict().items() if not k.startswith("head.")}

@@ -59,9 +59,10 @@ def test_observation_layout(env):
     assert obs["state"].shape == (33,) and obs["state"].dtype == np.float64
     assert obs["chassis_world"].shape == (3,) and obs["chassis_world"].dtype == np.float64
     assert env.observation_space.contains(obs)
-    # head camera at ~1.67 m, looking forward (OpenCV +z) when the robot stands upright
+    # head camera ~1.6 m up, looking forward and 0.5 rad down (the reset tilt) at the workspace
     T = obs["T_base_cam"]["head"]
-    assert abs(T[2, 3] + 0.095 - 1.667) < 0.01 and T[0, 2] > 0.9
+    assert abs(T[2, 3] + 0.095 - 1.612) < 0.01
+    np.testing.assert_allclose(T[:3, 2], [np.cos(0.5), 0.0, -np.sin(0.5)], atol=0.02)
 
 
 def test_reset_is_deterministic_per_seed(env):

@@ -16,10 +16,13 @@ pytest.importorskip("rerun")
 
 from dspv2.data.episode import read_episode, write_episode  # noqa: E402
 from dspv2.data.synthetic import make_synthetic_episode  # noqa: E402
-from dspv2.embodiment import get_embodiment  # noqa: E402
+from dspv2.embodiment import (
+    FeatureLayout,  # noqa: E402
+    get_embodiment,  # noqa: E402
+)
 from dspv2.models.qformer import QFormer, QFormerConfig, capture_cross_attention  # noqa: E402
 from dspv2.models.sparse_encoder import SparseEncoder, SparseEncoderConfig  # noqa: E402
-from dspv2.normalization import NormalizationStats, compute_stats  # noqa: E402
+from dspv2.normalization import feature_stats  # noqa: E402
 from dspv2.policies.dspv2 import DSPv2Policy  # noqa: E402
 from dspv2.viewer import (  # noqa: E402
     ViewOptions,
@@ -74,7 +77,7 @@ def test_episode_recording_holds_cameras_cloud_voxels_tokens_frames_and_series(t
 def test_policy_recording_adds_predictions_errors_and_attention(tmp_path):
     path = _episode(tmp_path)
     ep = read_episode(path)
-    stats = NormalizationStats({"state": compute_stats(ep.state), "action": compute_stats(ep.action)})
+    stats = feature_stats(FeatureLayout(get_embodiment("s1")), ep.state, ep.action)
     policy = DSPv2Policy(tiny_dspv2_config(image=28, views=("head", "left_wrist")), stats).eval()
     out = view_episode(path, tmp_path / "policy.rrd", ViewOptions(stride=2, tokens=2), policy)
     names = _entities(out)

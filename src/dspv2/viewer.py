@@ -70,11 +70,18 @@ class ViewOptions:
 def token_cells(coords: np.ndarray, stride: int, max_tokens: int) -> tuple[np.ndarray, np.ndarray]:
     """Voxel coords (M, 3) -> (kept, dropped) token cells of a sparse encoder of total stride
     ``stride``: each stride-2 level keeps ``unique(floor(c / 2))``, so the cells are
-    ``unique(floor(c / stride))``, sorted lexicographically and capped at ``max_tokens``."""
+    ``unique(floor(c / stride))``, sorted lexicographically; over ``max_tokens`` the encoder keeps
+    its farthest-point subset (:func:`~dspv2.models.sparse_encoder.farthest_point_indices`)."""
+    import torch
+
+    from dspv2.models.sparse_encoder import farthest_point_indices
+
     if len(coords) == 0:
         return np.zeros((0, 3), np.int64), np.zeros((0, 3), np.int64)
     cells = np.unique(np.floor_divide(coords.astype(np.int64), stride), axis=0)  # lexicographic
-    return cells[:max_tokens], cells[max_tokens:]
+    keep = np.zeros(len(cells), bool)
+    keep[farthest_point_indices(torch.as_tensor(cells), max_tokens).numpy()] = True
+    return cells[keep], cells[~keep]
 
 
 def component_errors(emb: Embodiment, predicted: np.ndarray, recorded: np.ndarray) -> dict[str, float]:

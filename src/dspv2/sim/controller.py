@@ -102,11 +102,11 @@ NOMINAL_HEAD = {"head_j1": 0.0, "head_j2": 0.5}
 
 
 def nominal_joints() -> dict[str, float]:
-    """Reset posture of the robot (also the IK's posture target for the joints it solves)."""
+    """Nominal torso and arm posture: the IK's posture target and, with :data:`NOMINAL_HEAD`, the
+    robot's reset posture."""
     q = dict.fromkeys(R.TORSO_JOINTS, 0.0)
     for side in R.ARMS:
         q.update(dict(zip(R.arm_joints(side), NOMINAL_ARM)))
-    q.update(NOMINAL_HEAD)
     return q
 
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from dspv2 import geometry
 from dspv2.sim import robot as R
-from dspv2.sim.controller import ControllerConfig, WholeBodyController, nominal_joints
+from dspv2.sim.controller import NOMINAL_HEAD, ControllerConfig, WholeBodyController, nominal_joints
 from dspv2.sim.mjcf import SceneBuilder
 
 
@@ -77,7 +77,7 @@ class Simulation:
         q = self.data.qpos
         for name, value in zip(R.CHASSIS_JOINTS, (x, y, yaw)):
             q[self._jq[name]] = value
-        for name, value in {**nominal_joints(), **(joints or {})}.items():
+        for name, value in {**nominal_joints(), **NOMINAL_HEAD, **(joints or {})}.items():
             q[self._jq[name]] = value
         travel = float(np.clip(gripper_opening, 0, 1)) * self.controller.kin.finger_travel
         for side in R.ARMS:
