@@ -89,6 +89,7 @@ def run(cfg: QuickstartConfig) -> dict:
 
 def _run(cfg: QuickstartConfig) -> dict:
     from dspv2.data.preprocess import PreprocessConfig, preprocess
+    from dspv2.evaluation.diagnose import DiagnoseConfig, diagnose, format_report
     from dspv2.evaluation.rollout import EvalConfig, evaluate
     from dspv2.sim.collect import collect
     from dspv2.training.checkpoint import last_checkpoint
@@ -100,12 +101,12 @@ def _run(cfg: QuickstartConfig) -> dict:
     obs = cfg.policy.observation
 
     t = time.perf_counter()
-    print(f"[1/4] collecting {cfg.episodes} {cfg.task} demonstrations -> {out / 'episodes'}")
+    print(f"[1/5] collecting {cfg.episodes} {cfg.task} demonstrations -> {out / 'episodes'}")
     collect(cfg.task, cfg.episodes, out / "episodes", image_size=int(obs.image_size[0]), workers=cfg.workers)
     timings["collect_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    print(f"[2/4] preprocessing -> {out / 'cache'}")
+    print(f"[2/5] preprocessing -> {out / 'cache'}")
     meta = preprocess(
         PreprocessConfig(
             episodes=str(out / "episodes"),
@@ -142,12 +143,20 @@ def _run(cfg: QuickstartConfig) -> dict:
         and json.loads((ckpt / "training_state" / "state.json").read_text())["step"] >= cfg.steps
     )
     if not done:
-        print(f"[3/4] training DSPv2 (small) for {cfg.steps} steps on {frames} frames -> {run_dir}")
+        print(f"[3/5] training DSPv2 (small) for {cfg.steps} steps on {frames} frames -> {run_dir}")
         train(train_cfg, resume=ckpt is not None)
     timings["train_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    print(f"[4/4] evaluating on {cfg.eval_episodes} unseen {cfg.task} scenes")
+    print("[4/5] open-loop check on the held-out demonstrations (dspv2 diagnose)")
+    diag = diagnose(
+        DiagnoseConfig(checkpoint=str(run_dir), episodes=str(out / "episodes"), out=str(out / "diagnose"))
+    )
+    print(format_report(diag))
+    timings["diagnose_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    print(f"[5/5] evaluating on {cfg.eval_episodes} unseen {cfg.task} scenes")
     summary = evaluate(
         EvalConfig(
             checkpoint=str(run_dir),
@@ -159,7 +168,12 @@ def _run(cfg: QuickstartConfig) -> dict:
         )
     )
     timings["eval_s"] = time.perf_counter() - t
-    report = {"timings_s": timings, "frames": frames, "eval": {k: summary[k] for k in ("stages", "success")}}
+    report = {
+        "timings_s": timings,
+        "frames": frames,
+        "open_loop": {"normalized_mse": diag["normalized_mse"], "flagged": diag["flagged"]},
+        "eval": {k: summary[k] for k in ("stages", "success")},
+    }
     (out / "quickstart.json").write_text(json.dumps({"config": to_dict(cfg), **report}, indent=2))
     print((Path(summary["out"]) / "eval.md").read_text())
     print("timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()))

@@ -1,0 +1,76 @@
+"""``dspv2 diagnose``: errors in robot units, the grasp window, the references and the flag."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from dspv2 import geometry
+from dspv2.data.episode import write_episode
+from dspv2.data.synthetic import make_synthetic_episode
+from dspv2.embodiment import get_embodiment
+from dspv2.evaluation.diagnose import (
+    DiagnoseConfig,
+    component_errors,
+    diagnose,
+    grasp_frames,
+    hold_chunk,
+)
+from tests_helpers import tiny_dspv2_policy
+
+EMB = get_embodiment("s1")
+
+
+def test_component_errors_are_in_cm_and_degrees():
+    target = np.zeros((4, EMB.dim))
+    for s in EMB.quaternion_slices():
+        target[:, s.stop - 1] = 1.0
+    pred = target.copy()
+    arm = EMB.slice("left_arm")
+    pred[:, arm.start] += 0.03  # 3 cm along x
+    pred[:, arm.start + 3 : arm.stop] = geometry.quat_from_axis_angle(np.array([0, 0, 1.0]), math.radians(10))
+    pred[:, EMB.slice("chassis").start] = 0.01  # 1 cm per step: the integrated path drifts 1, 2, 3, 4 cm
+    pred[:, EMB.slice("right_gripper").start] = 0.25
+    err = component_errors(EMB, pred, target)
+    np.testing.assert_allclose(err["left_arm.pos_cm"], 3.0, atol=1e-9)
+    np.testing.assert_allclose(err["left_arm.rot_deg"], 10.0, atol=1e-6)
+    np.testing.assert_allclose(err["chassis.pos_cm"], [1, 2, 3, 4], atol=1e-9)
+    np.testing.assert_allclose(err["right_gripper"], 0.25)
+    assert err["torso.pos_cm"].max() == 0 and err["head.rot_deg"].max() < 1e-6
+
+
+def test_grasp_window_surrounds_each_closing():
+    action = np.zeros((60, EMB.dim))
+    g = EMB.slice("left_gripper").start
+    action[:, g] = 1.0
+    action[30:, g] = 0.0  # closes at frame 30
+    window = grasp_frames(action, EMB, fps=10.0)
+    assert window[10:36].all() and not window[:10].any() and not window[36:].any()
+
+
+def test_hold_reference_stands_still():
+    state = np.arange(EMB.dim, dtype=float)
+    chunk = hold_chunk(EMB, state, 5)
+    assert chunk.shape == (5, EMB.dim) and (chunk[:, :3] == 0).all() and (chunk[:, 3:] == state[3:]).all()
+
+
+def test_an_untrained_policy_is_flagged_and_the_report_is_written(tmp_path):
+    policy = tiny_dspv2_policy(image=28)
+    ckpt = policy.save_pretrained(tmp_path / "ckpt")
+    episodes = tmp_path / "episodes"
+    for i in range(2):
+        write_episode(episodes / f"episode_{i:06d}.hdf5", make_synthetic_episode(12, (28, 28), seed=i))
+    report = diagnose(
+        DiagnoseConfig(checkpoint=str(ckpt), episodes=str(episodes), out=str(tmp_path / "d"), progress=False)
+    )
+    assert report["which_episodes"].startswith("all episodes") and len(report["episodes"]) == 2
+    assert report["flag_reference"] == "hold" and report["flagged"]  # random weights: worse than holding
+    saved = json.loads((tmp_path / "d" / "diagnose.json").read_text())
+    assert set(saved["errors"]) == {"policy", "hold"}
+    assert "left_arm.pos_cm" in saved["errors"]["policy"]["all"]
+    assert (tmp_path / "d" / "diagnose.png").stat().st_size > 10_000
+    with pytest.raises(FileNotFoundError, match="no episode files"):
+        diagnose(DiagnoseConfig(checkpoint=str(ckpt), episodes=str(tmp_path / "d"), progress=False))
