@@ -452,6 +452,7 @@ def test_spconv_falls_back_to_torch_where_the_wheel_does_not_serve_the_device(mo
     assert layers.spconv_supports(torch.device("cpu")) == bool(layers.SPCONV_CPU_ONLY)
     batch = _batch()
     enc = SparseEncoder(_small_cfg(backend="spconv"), 48).eval()
+    enc.cpu_inference_kernels = False  # else CPU inference takes the torch kernels anyway
     with torch.no_grad():
         ref = enc(batch.coords, batch.feats, batch.batch_size)
         monkeypatch.setattr(layers, "SPCONV_CPU_ONLY", False)  # pretend a CUDA wheel: CPU tensors -> torch

@@ -196,6 +196,18 @@ class SparseEncoder(nn.Module):
         )
         self.empty_token = nn.Parameter(torch.randn(dim_model) * 0.02)
         self._warned_fallback = False
+        self.cpu_inference_kernels = True  # see _backend_for
+
+    def inference_fp32_modules(self, dtype: torch.dtype, device: torch.device) -> list[nn.Module]:
+        """What stays fp32 in a low-precision inference copy (:mod:`dspv2.policies.precision`).
+
+        The input layer always: it reads xyz in metres, which bf16 would round to ~8 mm at 1-2 m,
+        coarser than a voxel. The whole encoder where inference would run spconv (CUDA, or
+        ``cpu_inference_kernels`` off): spconv 2.3 has no bf16 kernels (its dtype table stops at fp16).
+        """
+        if device.type == "cpu" and self.cpu_inference_kernels:
+            return [self.stem_conv]
+        return [self] if self.cfg.backend == "spconv" and spconv_supports(device) else [self.stem_conv]
 
     # ------------------------------------------------------------------ inputs
 
@@ -240,19 +252,27 @@ class SparseEncoder(nn.Module):
                 f"voxel_coords span {shape} voxels per axis (max {_MAX_GRID}); crop the cloud first"
             )
         idx = torch.cat([coords[:, :1].long(), xyz], dim=1)
-        key, inverse, counts = torch.unique(
-            linear_key(idx, shape), sorted=True, return_inverse=True, return_counts=True
-        )
+        backend = self._backend_for(feats.device)
+        key = linear_key(idx, shape)
+        if key.numel() < 2 or bool((key[1:] > key[:-1]).all()):  # already unique and sorted (voxelize)
+            return make_sparse_input(feats, idx, shape, batch_size, backend), shift
+        key, inverse, counts = torch.unique(key, sorted=True, return_inverse=True, return_counts=True)
         uidx = idx.new_empty((key.shape[0], 4))
         uidx[inverse] = idx
         ufeats = feats.new_zeros((key.shape[0], feats.shape[1])).index_add(0, inverse, feats)
         ufeats = ufeats / counts.to(feats.dtype)[:, None]
-        return make_sparse_input(ufeats, uidx, shape, batch_size, self._backend_for(feats.device)), shift
+        return make_sparse_input(ufeats, uidx, shape, batch_size, backend), shift
 
     def _backend_for(self, device: torch.device) -> str:
         """``cfg.backend``, except that spconv falls back to the (identical) pure-torch operators on a
         device the installed spconv wheel does not serve (CPU-only wheel with CUDA tensors, or a
-        CUDA wheel with CPU tensors); the weights are the same, only the speed differs."""
+        CUDA wheel with CPU tensors); the weights are the same, only the speed differs.
+
+        Inference on a CPU (no autograd) always takes the pure-torch operators while
+        ``cpu_inference_kernels`` is True (default): their gather-GEMM form is several times faster
+        than spconv's CPU path and runs in bf16, which spconv 2.3 cannot."""
+        if device.type == "cpu" and self.cpu_inference_kernels and not torch.is_grad_enabled():
+            return "torch"
         if self.cfg.backend == "spconv" and not spconv_supports(device):
             if not self._warned_fallback:
                 warnings.warn(
@@ -269,18 +289,19 @@ class SparseEncoder(nn.Module):
     def forward(self, voxel_coords: Tensor, voxel_feats: Tensor, batch_size: int) -> VoxelTokens:
         """voxel_coords (M, 4) int [b, x, y, z], voxel_feats (M, C) -> :class:`VoxelTokens` (B, T, D)."""
         self._check_inputs(voxel_coords, voxel_feats, batch_size)
-        feats = voxel_feats.to(self.proj.weight.dtype)
+        feats = voxel_feats.to(self.stem_conv.weight.dtype)  # fp32 also in a bf16 copy (see above)
         batch_size = int(batch_size)
         stride = self.cfg.total_stride
         if voxel_coords.shape[0] == 0:
             batch = voxel_coords.new_zeros((0,), dtype=torch.long)
             cells = voxel_coords.new_zeros((0, 3), dtype=torch.long)
-            out = feats.new_zeros((0, self.dim_model))
+            out = feats.new_zeros((0, self.dim_model), dtype=self.proj.weight.dtype)
             if torch.is_grad_enabled():  # keep every parameter in the graph (zero grads) for DDP
                 out = out + 0.0 * sum(p.sum() for p in self.parameters() if p is not self.empty_token)
         else:
             x, shift = self._sparse_input(voxel_coords, feats, batch_size)
-            x = x.replace_feature(F.relu(self.stem_bn(self.stem_conv(x).features)))
+            stem = self.stem_conv(x).features.to(self.stem_bn.weight.dtype)
+            x = x.replace_feature(F.relu(self.stem_bn(stem)))
             x = sparse_sum_pool2(x)
             for stage in self.stages:
                 x = stage(x)

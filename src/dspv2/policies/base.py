@@ -4,6 +4,8 @@
 - ``predict_action_chunk(obs) -> (B, T, D)`` in robot units, quaternions normalized (w >= 0).
 - ``select_action(obs) -> (B, D)`` pops from an internal queue refilled one chunk at a time.
 - ``reset()`` clears the queue at the start of an episode.
+- ``precision="fp32" | "bf16"`` (per call, or ``policy.inference_precision`` for every call): bf16
+  runs a cached bfloat16 copy of the network (:mod:`dspv2.policies.precision`); fp32 is the reference.
 - ``save_pretrained(dir)`` / ``from_pretrained(dir)``: ``config.json`` (the full typed config),
   ``model.safetensors`` and ``normalization.json``; loading is strict.
 
@@ -40,6 +42,7 @@ from dspv2.constants import (
 from dspv2.embodiment import Embodiment, get_embodiment
 from dspv2.normalization import NormalizationStats, Normalizer, NormMode
 from dspv2.observation import ObservationSpec
+from dspv2.policies.precision import Precision, check_precision, network_precision
 
 
 @dataclass
@@ -199,6 +202,7 @@ class Policy(nn.Module, abc.ABC):
         self._state_index = torch.tensor(self.embodiment.state_indices(), dtype=torch.long)
         self._queue: deque[torch.Tensor] = deque()
         self._obs_history: deque[dict[str, Any]] = deque(maxlen=config.n_obs_steps)
+        self._inference_precision = "fp32"
 
     # ------------------------------------------------------------------ subclass hooks
     @abc.abstractmethod
@@ -227,26 +231,40 @@ class Policy(nn.Module, abc.ABC):
         batch[ACTION] = self.normalizers[ACTION].normalize(batch[ACTION].float())
         return self.compute_loss(batch)
 
+    @property
+    def inference_precision(self) -> str:
+        """Precision of ``predict_action_chunk`` / ``select_action`` calls that do not name one."""
+        return self._inference_precision
+
+    @inference_precision.setter
+    def inference_precision(self, value: Precision) -> None:
+        self._inference_precision = check_precision(value)
+
     @torch.no_grad()
-    def predict_action_chunk(self, obs: dict[str, Any]) -> torch.Tensor:
-        """(B, T, D) actions in robot units with standardized quaternions and wrapped yaw."""
+    def predict_action_chunk(self, obs: dict[str, Any], precision: Precision | None = None) -> torch.Tensor:
+        """(B, T, D) actions in robot units with standardized quaternions and wrapped yaw.
+
+        ``precision``: ``fp32`` or ``bf16`` (default: ``inference_precision``); normalization and the
+        returned actions are fp32 either way.
+        """
         self.validate_batch(obs, training=False)
         obs = dict(obs)
         obs[OBS_STATE] = self.normalizers[OBS_STATE].normalize(obs[OBS_STATE].float())
-        actions = self.generate_actions(obs)
+        with network_precision(self, precision or self.inference_precision):
+            actions = self.generate_actions(obs).float()
         expected = (obs[OBS_STATE].shape[0], self.config.chunk_size, self.embodiment.dim)
         if tuple(actions.shape) != expected:
             raise RuntimeError(f"{self.name}: generated actions {tuple(actions.shape)}, expected {expected}")
         return self.embodiment.standardize(self.normalizers[ACTION].unnormalize(actions))
 
     @torch.no_grad()
-    def select_action(self, obs: dict[str, Any]) -> torch.Tensor:
+    def select_action(self, obs: dict[str, Any], precision: Precision | None = None) -> torch.Tensor:
         """One action (B, D) per call; a new chunk is predicted when the queue runs dry."""
         self.eval()
         obs = self.observe(obs)
         if not self._queue:
             k = self.config.first_executed
-            chunk = self.predict_action_chunk(obs)[:, k : k + self.config.n_action_steps]
+            chunk = self.predict_action_chunk(obs, precision)[:, k : k + self.config.n_action_steps]
             self._queue.extend(chunk.transpose(0, 1))
         return self._queue.popleft()
 
@@ -351,9 +369,17 @@ class Policy(nn.Module, abc.ABC):
 
     @classmethod
     def from_pretrained(
-        cls, directory: str | Path, device: str | torch.device | None = None, strict: bool = True
+        cls,
+        directory: str | Path,
+        device: str | torch.device | None = None,
+        strict: bool = True,
+        precision: Precision = "fp32",
     ) -> Policy:
-        """Rebuild the policy from its folder; the concrete class comes from the config's ``type``."""
+        """Rebuild the policy from its folder; the concrete class comes from the config's ``type``.
+
+        ``precision`` becomes the policy's ``inference_precision`` (the weights load in fp32).
+        """
+        check_precision(precision)
         directory = Path(directory)
         for name in (CONFIG_NAME, WEIGHTS_NAME, NORMALIZATION_NAME):
             if not (directory / name).is_file():
@@ -374,6 +400,7 @@ class Policy(nn.Module, abc.ABC):
         if device is not None:
             policy.to(device)
         policy.eval()
+        policy.inference_precision = precision
         return policy
 
     @classmethod

@@ -19,6 +19,19 @@ The operators, with exactly the semantics of the spconv layers that :mod:`.layer
 
 Weights use spconv's KRSC layout ``(C_out, k, k, k, C_in)``, kernel axes in (x, y, z) order, so
 the two backends share one ``state_dict``.
+
+Two formulations of the same operators:
+
+- with autograd on (training): per kernel offset, gather the input rows that have a neighbour there,
+  GEMM, scatter-add into the outputs (``index_add_``); memory stays O(M·C).
+- without autograd (inference, any dtype, bf16 included): *output-stationary* gather-GEMM. Each
+  level gets a neighbour table ``(M_out, K)`` (row of the input voxel at each kernel offset, or M_in
+  for "none", which reads an appended zero row); a chunk of output rows gathers its ``K·C_in``
+  inputs and runs one GEMM against the flattened weight. No scatter, no atomics, one large GEMM per
+  chunk (what AMX / tensor cores want). Site lookups use a dense table over the level's key range
+  when that range is small (a few times the voxel count; always true for one cropped camera cloud)
+  and binary search otherwise; both give the same rows. Same sums as the autograd path up to the
+  order of floating-point additions.
 """
 
 from __future__ import annotations
@@ -87,13 +100,138 @@ def downsample_indices(
     Returns out_indices (M', 4) int64, inverse (M,) int64 (the output row of each input row) and
     the output spatial shape ceil(S / 2).
     """
+    m = _down_map(indices, spatial_shape)
+    return m.out_indices, m.inverse, m.out_shape
+
+
+# ----------------------------------------------------------------------------- site lookup
+
+# A dense key table is used while it has at most max(_DENSE_MIN, _DENSE_PER_SITE * M) entries (and
+# never more than _DENSE_MAX): its fill costs O(range), a binary search O(M log M) random reads.
+_DENSE_MIN, _DENSE_PER_SITE, _DENSE_MAX = 1 << 22, 256, 1 << 25
+_GATHER_CHUNK = 1 << 20  # elements of one gathered (rows, K * C_in) block of the gather-GEMM
+
+
+def _dense_range_ok(span: int, num_sites: int) -> bool:
+    return span <= min(_DENSE_MAX, max(_DENSE_MIN, _DENSE_PER_SITE * num_sites))
+
+
+class KeyIndex:
+    """Row of a key among sorted unique ``keys`` (``len(keys)`` where absent).
+
+    ``margin``: queries may lie up to this far outside [keys[0], keys[-1]] (the dense table covers it).
+    Rows come back as int32 from the dense table (int64 from the search); both index ``index_select``.
+    """
+
+    def __init__(self, keys: Tensor, margin: int = 0) -> None:
+        self.keys, self.n = keys, keys.numel()
+        self.table: Tensor | None = None
+        self.lo = int(keys[0]) - margin if self.n else 0
+        if self.n == 0:
+            return
+        span = int(keys[-1]) + margin - self.lo + 1
+        if _dense_range_ok(span, self.n):
+            self.table = torch.full((span,), self.n, dtype=torch.int32, device=keys.device)
+            self.table[keys - self.lo] = torch.arange(self.n, dtype=torch.int32, device=keys.device)
+
+    def rows(self, queries: Tensor) -> Tensor:
+        """Rows of ``queries`` (any shape, each within ``margin`` of the key range), ``n`` where absent."""
+        if self.n == 0:
+            return torch.zeros_like(queries)
+        if self.table is not None:
+            q = (queries - self.lo).to(torch.int32)
+            return self.table.index_select(0, q.reshape(-1)).view(queries.shape)
+        flat = queries.reshape(-1)
+        pos = torch.searchsorted(self.keys, flat).clamp_max(self.n - 1)
+        return torch.where(self.keys[pos] == flat, pos, self.n).reshape(queries.shape)
+
+    def neighbours(self, deltas: Tensor) -> Tensor:
+        """(n, len(deltas)): the row of ``keys[i] + deltas[j]`` (deltas within ``margin``)."""
+        if self.table is None or self.n == 0:
+            return self.rows(self.keys[:, None] + deltas[None, :])
+        q = (self.keys - self.lo).to(torch.int32)[:, None] + deltas.to(torch.int32)[None, :]
+        return self.table.index_select(0, q.view(-1)).view(q.shape)
+
+
+def _unique_sorted(keys: Tensor) -> Tensor:
+    """Sorted unique values of an int64 tensor: an occupancy table over the range when it is small."""
+    if keys.numel() == 0:
+        return keys
+    lo, hi = int(keys.min()), int(keys.max())
+    if _dense_range_ok(hi - lo + 1, keys.numel()):
+        occupied = torch.zeros(hi - lo + 1, dtype=torch.bool, device=keys.device)
+        occupied[keys - lo] = True
+        return occupied.nonzero().squeeze(1) + lo
+    return torch.unique(keys, sorted=True)
+
+
+@dataclass
+class DownMap:
+    """A stride-2 coordinate map: output sites, the output row of each input row, and the
+    ``children (M', 8)`` table (input row at kernel slot 4 kx + 2 ky + kz, or M for none)."""
+
+    out_indices: Tensor
+    inverse: Tensor
+    children: Tensor
+    out_shape: tuple[int, int, int]
+
+
+def _down_map(indices: Tensor, spatial_shape: tuple[int, int, int]) -> DownMap:
     i = indices.long()
     half = torch.cat([i[:, :1], torch.div(i[:, 1:], 2, rounding_mode="floor")], dim=1)
     out_shape = tuple((int(s) + 1) // 2 for s in spatial_shape)
-    key, inverse = torch.unique(linear_key(half, out_shape), sorted=True, return_inverse=True)
-    out = torch.empty((key.shape[0], 4), dtype=torch.int64, device=i.device)
+    half_key = linear_key(half, out_shape)  # type: ignore[arg-type]
+    keys = _unique_sorted(half_key)
+    inverse = KeyIndex(keys).rows(half_key).long()
+    out = torch.empty((keys.shape[0], 4), dtype=torch.int64, device=i.device)
     out[inverse] = half
-    return out, inverse, out_shape  # type: ignore[return-value]
+    parity = i[:, 1:] - 2 * half[:, 1:]
+    slot = parity[:, 0] * 4 + parity[:, 1] * 2 + parity[:, 2]
+    children = torch.full((keys.shape[0] * 8,), i.shape[0], dtype=torch.int64, device=i.device)
+    children[inverse * 8 + slot] = torch.arange(i.shape[0], device=i.device)
+    return DownMap(out, inverse, children.view(-1, 8), out_shape)  # type: ignore[arg-type]
+
+
+def down_map(x: SparseTensor) -> DownMap:
+    """The stride-2 map of ``x`` (cached on it)."""
+    cached = x.pair_cache.get("down")
+    if cached is None:
+        cached = x.pair_cache["down"] = _down_map(x.indices, x.spatial_shape)
+    return cached
+
+
+def subm_neighbors(x: SparseTensor, kernel_size: int) -> Tensor:
+    """(M, k^3) int64: the row of the site at each kernel offset (KRSC order), M where there is none."""
+    name = ("neighbors", kernel_size)
+    cached = x.pair_cache.get(name)
+    if cached is not None:
+        return cached
+    keys = linear_key(x.indices, x.spatial_shape)
+    sy, sz = int(x.spatial_shape[1]) + 2, int(x.spatial_shape[2]) + 2
+    off = kernel_offsets(kernel_size).to(keys.device)
+    deltas = (off[:, 0] * sy + off[:, 1]) * sz + off[:, 2]
+    table = KeyIndex(keys, margin=int(deltas.abs().max())).neighbours(deltas)
+    x.pair_cache[name] = table
+    return table
+
+
+def gather_gemm(features: Tensor, table: Tensor, weight: Tensor) -> Tensor:
+    """``out[o] = sum_j W_j · features[table[o, j]]`` (rows equal to M read zeros).
+
+    features (M, C_in); table (M_out, K) int64; weight (C_out, K, C_in) or its KRSC form. One GEMM
+    per chunk of output rows against the flattened weight; works in any floating dtype.
+    """
+    m, c = features.shape
+    k = table.shape[1]
+    w = weight.reshape(weight.shape[0], k * c).t()
+    padded = torch.cat([features, features.new_zeros((1, c))])
+    out = features.new_empty((table.shape[0], weight.shape[0]))
+    step = max(1, _GATHER_CHUNK // (k * c))
+    for start in range(0, table.shape[0], step):
+        rows = table[start : start + step]
+        cols = padded.index_select(0, rows.reshape(-1)).view(rows.shape[0], k * c)
+        torch.mm(cols, w, out=out[start : start + step])
+    return out
 
 
 def _check_weight(x: SparseTensor, weight: Tensor, kernel_size: int) -> None:
@@ -137,6 +275,9 @@ def subm_conv3d(x: SparseTensor, weight: Tensor, bias: Tensor | None = None) -> 
         raise ValueError(f"submanifold kernel size must be odd, got {k}")
     _check_weight(x, weight, k)
     feats = x.features
+    if not torch.is_grad_enabled():
+        out = gather_gemm(feats, subm_neighbors(x, k), weight)
+        return x.replace_feature(out if bias is None else out + bias)
     w = weight.reshape(weight.shape[0], k**3, weight.shape[-1])  # (C_out, K, C_in)
     out = feats @ w[:, k**3 // 2].t()
     for j, pair in enumerate(subm_pairs(x, k)):
@@ -152,7 +293,12 @@ def down_conv3d(x: SparseTensor, weight: Tensor, bias: Tensor | None = None) -> 
     """Kernel-2 stride-2 convolution; weight (C_out, 2, 2, 2, C_in). Output sites unique(floor(c / 2))."""
     _check_weight(x, weight, 2)
     feats, idx = x.features, x.indices
-    out_idx, inverse, out_shape = downsample_indices(idx, x.spatial_shape)
+    m = down_map(x)
+    out_idx, inverse, out_shape = m.out_indices, m.inverse, m.out_shape
+    if not torch.is_grad_enabled():
+        out = gather_gemm(feats, m.children, weight)
+        out = out if bias is None else out + bias
+        return SparseTensor(out, out_idx, out_shape, x.batch_size)
     w = weight.reshape(weight.shape[0], 8, weight.shape[-1])  # kernel index = 4 kx + 2 ky + kz
     parity = idx[:, 1:] - 2 * torch.div(idx[:, 1:], 2, rounding_mode="floor")
     kidx = parity[:, 0] * 4 + parity[:, 1] * 2 + parity[:, 2]
@@ -172,6 +318,7 @@ def sum_pool2(features: Tensor, indices: Tensor, spatial_shape: tuple[int, int, 
 
     Returns (pooled features (M', C), out_indices (M', 4) int64 sorted by key, out spatial shape).
     """
-    out_idx, inverse, out_shape = downsample_indices(indices, spatial_shape)
+    m = _down_map(indices, spatial_shape)
+    out_idx, inverse, out_shape = m.out_indices, m.inverse, m.out_shape
     pooled = features.new_zeros((out_idx.shape[0], features.shape[1])).index_add(0, inverse, features)
     return pooled, out_idx, out_shape
