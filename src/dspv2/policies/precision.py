@@ -47,9 +47,9 @@ def weights_signature(model: nn.Module) -> tuple[tuple[int, int], ...]:
 def merge_adapters(model: nn.Module) -> None:
     """Fold LoRA (peft) adapters into their base layers, in place: the forward then skips them."""
     for module in model.modules():
-        if hasattr(module, "lora_A") and callable(getattr(module, "merge", None)):
-            if not getattr(module, "merged", False):
-                module.merge()
+        is_lora = hasattr(module, "lora_A") and callable(getattr(module, "merge", None))
+        if is_lora and not getattr(module, "merged", False):
+            module.merge()
 
 
 def low_precision_copy(model: nn.Module, dtype: torch.dtype) -> nn.Module:
