@@ -269,3 +269,57 @@ def test_collate_rejects_inconsistent_samples():
         collate_voxels([(np.zeros((2, 3), int), np.zeros((3, 3)))])
     with pytest.raises(ValueError, match="at least one"):
         collate_voxels([])
+
+
+def _reference_depth_to_voxels(depth, intrinsics, T, cfg):
+    """The straightforward chain the vectorized one replaced: (N, 3) points, matmul, crop, np.unique."""
+    fx, fy, cx, cy = intrinsics
+    z = depth.astype(np.float64) / cfg.depth_scale
+    v, u = np.nonzero((z > 0) & (z <= cfg.max_depth))
+    z = z[v, u]
+    cam = np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], 1)
+    base = cam @ T[:3, :3].T + T[:3, 3]
+    base = base[np.all((base >= cfg.crop_low) & (base <= cfg.crop_high), axis=1)]
+    cells = np.floor(base / cfg.voxel_size).astype(np.int64)
+    coords, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    feats = np.stack([np.bincount(inverse, weights=base[:, j]) for j in range(3)], 1) / counts[:, None]
+    return coords, feats
+
+
+@pytest.mark.parametrize("voxel_size", [0.005, 0.01])
+def test_full_resolution_head_depth_matches_the_reference_chain(voxel_size):
+    """A 1280x720 floor-and-table depth image (the benchmark's scene): same voxels, same means."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
+    from common import synthetic_head_depth
+
+    scene = synthetic_head_depth()
+    cfg = PointCloudConfig(voxel_size=voxel_size)
+    coords, feats = process_depth_to_voxels(scene["depth"], scene["intrinsics"], scene["T_base_cam"], cfg)
+    ref_coords, ref_feats = _reference_depth_to_voxels(
+        scene["depth"], scene["intrinsics"], scene["T_base_cam"], cfg
+    )
+    assert len(coords) > 30_000
+    np.testing.assert_array_equal(coords, ref_coords)
+    np.testing.assert_allclose(feats, ref_feats, rtol=0, atol=1e-7)
+
+
+def test_voxelize_far_apart_points_takes_the_lexsort_path():
+    """Cells too spread for one packed int64 key still come out unique, sorted and averaged."""
+    pts = np.array([[-2e6, 0, 0], [2e6, 5, 1], [-2e6, 0, 0.002], [7, -3e6, 2e6], [2e6, 5, 1.004]])
+    coords, feats = voxelize(pts, 0.01)
+    cells = np.floor(pts / 0.01).astype(np.int64)
+    np.testing.assert_array_equal(coords, np.unique(cells, axis=0))
+    np.testing.assert_allclose(feats[0], pts[[0, 2]].mean(0), rtol=1e-6)
+    assert len(coords) == 3
+
+
+@pytest.mark.parametrize("scale", [1000.0, 4000.0 / 3.0, 256.0])
+def test_integer_depth_cut_at_max_depth_is_exact(scale):
+    """The integer-domain max-depth test keeps exactly the pixels whose d / scale <= max_depth."""
+    d = np.arange(3900, 4100, dtype=np.uint16).reshape(10, 20)
+    pts = depth_to_points(d, K, max_depth=3.0, depth_scale=scale)
+    assert len(pts) == int(np.sum(d.astype(np.float64) / scale <= 3.0))

@@ -31,8 +31,6 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from dspv2.geometry import transform_points
-
 # ----------------------------------------------------------------------------- validation helpers
 
 
@@ -87,6 +85,29 @@ def _as_rng(rng: np.random.Generator | int | None) -> np.random.Generator:
 # ----------------------------------------------------------------------------- depth -> points
 
 
+def _check_depth_args(
+    depth: Any, max_depth: float, depth_scale: float, stride: int, rgb: Any
+) -> tuple[np.ndarray, np.ndarray | None]:
+    depth = np.asarray(depth)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be a single (H, W) image, got shape {depth.shape}")
+    if depth.dtype == np.bool_ or not (
+        np.issubdtype(depth.dtype, np.integer) or np.issubdtype(depth.dtype, np.floating)
+    ):
+        raise ValueError(f"depth must be integer (e.g. uint16 mm) or float metres, got dtype {depth.dtype}")
+    if not isinstance(stride, (int, np.integer)) or stride < 1:
+        raise ValueError(f"stride must be a positive integer, got {stride!r}")
+    if not max_depth > 0:
+        raise ValueError(f"max_depth must be > 0 metres, got {max_depth}")
+    if not depth_scale > 0:
+        raise ValueError(f"depth_scale must be > 0, got {depth_scale}")
+    if rgb is not None:
+        rgb = np.asarray(rgb)
+        if rgb.shape[:2] != depth.shape or rgb.ndim != 3:
+            raise ValueError(f"rgb must have shape (H, W, C) = {depth.shape} + (C,), got {rgb.shape}")
+    return depth, rgb
+
+
 def depth_to_points(
     depth: np.ndarray,
     intrinsics: Any,
@@ -112,39 +133,76 @@ def depth_to_points(
         points (N, 3) float64 with X = (u - cx) Z / fx, Y = (v - cy) Z / fy, Z = depth, in row-major
         pixel order; and, if ``rgb`` is given, the (N, C) colours of those pixels.
     """
-    depth = np.asarray(depth)
-    if depth.ndim != 2:
-        raise ValueError(f"depth must be a single (H, W) image, got shape {depth.shape}")
-    if depth.dtype == np.bool_ or not (
-        np.issubdtype(depth.dtype, np.integer) or np.issubdtype(depth.dtype, np.floating)
-    ):
-        raise ValueError(f"depth must be integer (e.g. uint16 mm) or float metres, got dtype {depth.dtype}")
-    if not isinstance(stride, (int, np.integer)) or stride < 1:
-        raise ValueError(f"stride must be a positive integer, got {stride!r}")
-    if not max_depth > 0:
-        raise ValueError(f"max_depth must be > 0 metres, got {max_depth}")
-    if not depth_scale > 0:
-        raise ValueError(f"depth_scale must be > 0, got {depth_scale}")
-    if rgb is not None:
-        rgb = np.asarray(rgb)
-        if rgb.shape[:2] != depth.shape or rgb.ndim != 3:
-            raise ValueError(f"rgb must have shape (H, W, C) = {depth.shape} + (C,), got {rgb.shape}")
+    depth, rgb = _check_depth_args(depth, max_depth, depth_scale, stride, rgb)
     fx, fy, cx, cy = _as_intrinsics(intrinsics)
 
     sub = depth[::stride, ::stride]
-    z = sub.astype(np.float64)
-    if np.issubdtype(depth.dtype, np.integer):
-        z = z / depth_scale
-    with np.errstate(invalid="ignore"):
-        valid = np.isfinite(z) & (z > 0) & (z <= max_depth)
-    rows, cols = np.nonzero(valid)
-    z = z[rows, cols]
+    rows, cols, z = _valid_pixels(sub, max_depth, depth_scale)
     v = rows.astype(np.float64) * stride
     u = cols.astype(np.float64) * stride
     points = np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], axis=1)
     if rgb is None:
         return points
     return points, rgb[::stride, ::stride][rows, cols]
+
+
+def _max_depth_units(max_depth: float, depth_scale: float, dtype: np.dtype) -> int:
+    """The largest integer depth d with d / depth_scale <= max_depth (clipped to ``dtype``)."""
+    d = int(np.floor(max_depth * depth_scale))
+    while (d + 1) / depth_scale <= max_depth:
+        d += 1
+    while d > 0 and d / depth_scale > max_depth:
+        d -= 1
+    return min(d, int(np.iinfo(dtype).max))
+
+
+def _valid_pixels(depth: np.ndarray, max_depth: float, depth_scale: float) -> tuple[np.ndarray, ...]:
+    """Rows, columns (row-major order) and z in metres (float64) of the pixels with 0 < z <= max_depth.
+
+    Integer depth is tested before any conversion: d / scale <= max_depth exactly when d is at most
+    :func:`_max_depth_units`, so only the kept pixels are converted to metres.
+    """
+    if np.issubdtype(depth.dtype, np.integer):
+        valid = (depth > 0) & (depth <= _max_depth_units(max_depth, depth_scale, depth.dtype))
+        z = depth[valid].astype(np.float64) / depth_scale
+    else:
+        with np.errstate(invalid="ignore"):
+            valid = np.isfinite(depth) & (depth > 0) & (depth <= max_depth)
+        z = depth[valid].astype(np.float64)
+    rows, cols = np.nonzero(valid)
+    return rows, cols, z
+
+
+def _base_frame_columns(
+    depth: np.ndarray,
+    intrinsics: Any,
+    T_base_cam: np.ndarray,
+    max_depth: float,
+    depth_scale: float,
+    stride: int,
+) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """Base-frame x, y, z (three float64 arrays) of the valid pixels, and their rows and columns.
+
+    ``p_base = z · (R · ray(u, v)) + t`` with ``R · ray = R[:, 0] (u - cx) / fx + R[:, 1] (v - cy) / fy
+    + R[:, 2]`` split into a per-column and a per-row table, so each point costs two table look-ups
+    and three flops per axis. Equal to :func:`depth_to_points` followed by the rigid transform up to
+    the last bits of float64 rounding; no (N, 3) array is built.
+    """
+    fx, fy, cx, cy = _as_intrinsics(intrinsics)
+    T = _as_transform(T_base_cam, "T_base_cam")
+    sub = depth[::stride, ::stride]
+    rows, cols, z = _valid_pixels(sub, max_depth, depth_scale)
+    ray_u = (np.arange(sub.shape[1], dtype=np.float64) * stride - cx) / fx
+    ray_v = (np.arange(sub.shape[0], dtype=np.float64) * stride - cy) / fy
+    R, t = T[:3, :3], T[:3, 3]
+    xyz = []
+    for i in range(3):
+        along = (R[i, 0] * ray_u)[cols]
+        along += (R[i, 1] * ray_v + R[i, 2])[rows]
+        along *= z
+        along += t[i]
+        xyz.append(along)
+    return xyz, rows, cols
 
 
 def depth_to_base_points(
@@ -160,12 +218,12 @@ def depth_to_base_points(
 
     Returns (N, 3) float64 base-frame points (and the (N, C) colours if ``rgb`` is given).
     """
-    T = _as_transform(T_base_cam, "T_base_cam")
-    out = depth_to_points(depth, intrinsics, max_depth, depth_scale, stride, rgb)
+    depth, rgb = _check_depth_args(depth, max_depth, depth_scale, stride, rgb)
+    columns, rows, cols = _base_frame_columns(depth, intrinsics, T_base_cam, max_depth, depth_scale, stride)
+    points = np.stack(columns, axis=1)
     if rgb is None:
-        return transform_points(T, out)
-    points, colours = out
-    return transform_points(T, points), colours
+        return points
+    return points, rgb[::stride, ::stride][rows, cols]
 
 
 # ----------------------------------------------------------------------------- crop / voxels
@@ -177,8 +235,14 @@ def crop_mask(points: np.ndarray, low: Any, high: Any) -> np.ndarray:
     low, high = _as_vec3(low, "low"), _as_vec3(high, "high")
     if np.any(low > high):
         raise ValueError(f"crop box low {low.tolist()} must be <= high {high.tolist()} on every axis")
-    xyz = points[:, :3]
-    return np.all((xyz >= low) & (xyz <= high), axis=1)
+    return _box_mask([points[:, i] for i in range(3)], low, high)
+
+
+def _box_mask(xyz: Sequence[np.ndarray], low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    keep = (xyz[0] >= low[0]) & (xyz[0] <= high[0])
+    for i in (1, 2):
+        keep &= (xyz[i] >= low[i]) & (xyz[i] <= high[i])
+    return keep
 
 
 def crop_box(points: np.ndarray, low: Any, high: Any) -> np.ndarray:
@@ -212,27 +276,49 @@ def voxelize(points: np.ndarray, voxel_size: float = 0.005) -> tuple[np.ndarray,
     pts = points.astype(np.float64, copy=False)
     if not np.all(np.isfinite(pts)):
         raise ValueError("points contain NaN or inf; drop them before voxelize (depth_to_points does)")
-    cells = np.floor(pts[:, :3] / voxel_size)
+    return _voxelize_columns([pts[:, j] for j in range(c)], voxel_size)
+
+
+def _voxelize_columns(columns: Sequence[np.ndarray], voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`voxelize` on per-channel float64 arrays (x, y, z first; finite, at least one point).
+
+    One sort of an int64 per point that packs the cell key (lexicographic in x, y, z) above the
+    point's index; the per-cell means are then ``bincount`` sums over the points in input order,
+    the same additions in the same order as a ``np.unique``-based voxelization (identical bits).
+    """
+    n = len(columns[0])
+    cells = [np.floor(col / voxel_size) for col in columns[:3]]
     limit = np.iinfo(np.int32)
-    if cells.min() < limit.min or cells.max() > limit.max:
+    if min(v.min() for v in cells) < limit.min or max(v.max() for v in cells) > limit.max:
         raise ValueError(f"points are too far out for int32 voxel coordinates at voxel_size {voxel_size}")
-    cells = cells.astype(np.int64)
-    # one int64 key per cell whose order is the lexicographic order of (x, y, z)
-    lo = cells.min(axis=0)
-    extent = cells.max(axis=0) - lo + 1
-    if float(extent[0]) * float(extent[1]) * float(extent[2]) < 2**62:
-        shifted = cells - lo
-        key = (shifted[:, 0] * extent[1] + shifted[:, 1]) * extent[2] + shifted[:, 2]
-        _, first, inverse, counts = np.unique(key, return_index=True, return_inverse=True, return_counts=True)
-        coords = cells[first]
-    else:  # absurdly spread clouds: fall back to row-wise unique (also lexicographic)
-        coords, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.reshape(-1)
-    m = len(counts)
-    feats = np.empty((m, c), np.float64)
-    for j in range(c):  # a loop over channels, not points
-        feats[:, j] = np.bincount(inverse, weights=pts[:, j], minlength=m)
-    feats /= counts[:, None]
+    cells = [v.astype(np.int64) for v in cells]
+    lo = [int(v.min()) for v in cells]
+    extent = [int(v.max()) - low + 1 for v, low in zip(cells, lo)]
+    index_bits = max(1, (n - 1).bit_length())
+    if extent[0] * extent[1] * extent[2] < 2 ** (62 - index_bits):
+        key = ((cells[0] - lo[0]) * extent[1] + (cells[1] - lo[1])) * extent[2] + (cells[2] - lo[2])
+        packed = np.sort((key << index_bits) | np.arange(n, dtype=np.int64))
+        order = packed & ((1 << index_bits) - 1)
+        key = packed >> index_bits
+        first = np.empty(n, dtype=bool)
+        first[0] = True
+        np.not_equal(key[1:], key[:-1], out=first[1:])
+        xy, z = np.divmod(key[first], extent[2])
+        x, y = np.divmod(xy, extent[1])
+        coords = np.stack([x + lo[0], y + lo[1], z + lo[2]], axis=1)
+    else:  # absurdly spread clouds: a stable lexicographic argsort of the cells
+        order = np.lexsort((cells[2], cells[1], cells[0]))
+        stacked = np.stack([v[order] for v in cells], axis=1)
+        first = np.concatenate([[True], np.any(stacked[1:] != stacked[:-1], axis=1)])
+        coords = stacked[first]
+    starts = np.flatnonzero(first)
+    m = len(starts)
+    inverse = np.empty(n, dtype=np.int64)  # the cell of every point, in input order
+    inverse[order] = np.cumsum(first) - 1
+    feats = np.empty((m, len(columns)), np.float64)
+    for j, col in enumerate(columns):  # a loop over channels, not points
+        feats[:, j] = np.bincount(inverse, weights=col, minlength=m)
+    feats /= np.diff(starts, append=n)[:, None]
     return coords.astype(np.int32), feats.astype(np.float32)
 
 
@@ -358,11 +444,14 @@ def process_depth_to_voxels(
     :func:`voxelize`); M may be 0 (an empty crop), which the encoder handles.
     """
     cfg = cfg or PointCloudConfig()
-    points = depth_to_base_points(
+    depth, _ = _check_depth_args(depth, cfg.max_depth, cfg.depth_scale, cfg.pixel_stride, None)
+    xyz = _base_frame_columns(
         depth, intrinsics, T_base_cam, cfg.max_depth, cfg.depth_scale, cfg.pixel_stride
-    )
-    points = crop_box(points, cfg.crop_low, cfg.crop_high)
-    return voxelize(points, cfg.voxel_size)
+    )[0]
+    keep = _box_mask(xyz, np.asarray(cfg.crop_low), np.asarray(cfg.crop_high))
+    if not keep.any():
+        return np.zeros((0, 3), np.int32), np.zeros((0, 3), np.float32)
+    return _voxelize_columns([v[keep] for v in xyz], cfg.voxel_size)
 
 
 # ----------------------------------------------------------------------------- batching
