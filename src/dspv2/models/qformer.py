@@ -11,7 +11,8 @@ with an input LayerNorm + dropout on Q as BERT's embedding layer does). Differen
 - No extra learned absolute position ids on the queries: the voxel order is arbitrary, so slot ids
   carry no meaning beyond what Q_learn already gives each slot.
 - Outputs at padded slots are set to zero, so nothing downstream can pick up values that were computed
-  from padding.
+  from padding. Inference skips the slots that are padding in every sample (:func:`valid_prefix`):
+  the same outputs, for the work of the tokens there are (a scene rarely fills all 300).
 - Q_learn is initialised N(0, query_init_std²) with std 1 as the authors: the same scale as the
   sine-cosine Pos_P (RMS ≈ 0.7), so neither term drowns the other in the input LayerNorm.
 """
@@ -29,6 +30,7 @@ from dspv2.models.transformer import (
     check_padding_mask,
     check_tokens,
     init_weights,
+    valid_prefix,
 )
 
 
@@ -102,10 +104,14 @@ class QFormer(nn.Module):
                 )
             memory = memory + image_pos  # keys and values are both F_I + Pos_I (paper eq. 2)
 
-        q = self.input_dropout(self.input_norm(self.queries + voxel_pos))  # Q = Q_learn + Pos_P
+        n = valid_prefix(voxel_padding_mask, N)
+        mask = None if voxel_padding_mask is None else voxel_padding_mask[:, :n]
+        q = self.input_dropout(self.input_norm(self.queries[:, :n] + voxel_pos[:, :n]))  # Q = Q_learn + Pos_P
         for layer in self.layers:
-            q = layer(q, memory, tgt_padding_mask=voxel_padding_mask)
-        fused = self.final_norm(q) + voxel_tokens  # F_V = QFormer(Q) + F_P
-        if voxel_padding_mask is not None:
-            fused = fused.masked_fill(voxel_padding_mask[..., None], 0.0)
+            q = layer(q, memory, tgt_padding_mask=mask)
+        fused = self.final_norm(q) + voxel_tokens[:, :n]  # F_V = QFormer(Q) + F_P
+        if mask is not None:
+            fused = fused.masked_fill(mask[..., None], 0.0)
+        if n < N:
+            fused = torch.cat([fused, fused.new_zeros(B, N - n, D)], dim=1)
         return fused

@@ -6,7 +6,9 @@ observation into one D-dim vector. :class:`DETRReadout` reimplements that and is
 :class:`AllTokensReadout` is the alternative that keeps every fused token (plus its padding mask),
 so the head can attend to all of them.
 
-Both return ``(cond_tokens (B, K, D), cond_padding_mask (B, K) or None)``.
+Both return ``(cond_tokens (B, K, D), cond_padding_mask (B, K) or None)``. At inference both skip
+the slots that are padding in every sample (:func:`~dspv2.models.transformer.valid_prefix`): masked
+keys and discarded outputs, so the same result for the work of the tokens there are.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from dspv2.models.transformer import (
     check_padding_mask,
     check_tokens,
     init_weights,
+    valid_prefix,
 )
 
 ReadoutMode = Literal["detr", "all_tokens"]
@@ -65,6 +68,14 @@ def _check_inputs(tokens: Tensor, pos: Tensor, padding_mask: Tensor | None, dim_
     B, N = tokens.shape[:2]
     check_tokens("pos", pos, dim_model, batch=B, length=N)
     check_padding_mask("padding_mask", padding_mask, B, N)
+
+
+def _trim(tokens: Tensor, pos: Tensor, padding_mask: Tensor | None) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Drop the trailing slots that are padding in every sample (inference only)."""
+    n = valid_prefix(padding_mask, tokens.shape[1])
+    if n == tokens.shape[1]:
+        return tokens, pos, padding_mask
+    return tokens[:, :n], pos[:, :n], padding_mask[:, :n]  # type: ignore[index]
 
 
 class _Encoder(nn.Module):
@@ -119,6 +130,7 @@ class DETRReadout(nn.Module):
     def forward(self, tokens: Tensor, pos: Tensor, padding_mask: Tensor | None) -> tuple[Tensor, None]:
         _check_inputs(tokens, pos, padding_mask, self.dim_model)
         B = tokens.shape[0]
+        tokens, pos, padding_mask = _trim(tokens, pos, padding_mask)
         memory = self.encoder(tokens, pos, padding_mask)
         query_pos = self.query_embed.weight[None].expand(B, -1, -1)  # (B, K, D)
         tgt = torch.zeros_like(query_pos)
@@ -146,12 +158,17 @@ class AllTokensReadout(nn.Module):
         self, tokens: Tensor, pos: Tensor, padding_mask: Tensor | None
     ) -> tuple[Tensor, Tensor | None]:
         _check_inputs(tokens, pos, padding_mask, self.dim_model)
+        B, N, D = tokens.shape
+        full_mask = padding_mask
+        tokens, pos, padding_mask = _trim(tokens, pos, padding_mask)
         x = self.encoder(tokens, pos, padding_mask)
         if self.cfg.all_tokens_add_pos:
             x = x + pos
         if padding_mask is not None:
             x = x.masked_fill(padding_mask[..., None], 0.0)
-        return x, padding_mask
+        if x.shape[1] < N:
+            x = torch.cat([x, x.new_zeros(B, N - x.shape[1], D)], dim=1)
+        return x, full_mask
 
 
 def build_readout(dim_model: int, cfg: ReadoutConfig | None = None) -> DETRReadout | AllTokensReadout:

@@ -15,6 +15,11 @@ Everything here is plain PyTorch on top of ``F.scaled_dot_product_attention``. C
   sub-block is ``x = norm(x + dropout(sublayer(x)))``. ``norm_first=True`` is pre-norm
   (``x = x + dropout(sublayer(norm(x)))``), which trains more stably for deep stacks; a pre-norm
   stack needs a final LayerNorm, which the modules using these layers add themselves.
+- Without autograd (inference) the projections run from cached, pre-transposed weights, fused where
+  the inputs coincide (one GEMM for q, k, v when they are the same tensor; for q, k, or k, v when
+  those are): ``addmm`` with a (in, out) weight is up to ~1.8x faster than ``linear`` for the few
+  rows of the Dense Head's passes and the readout query on MKL. Same products, same sums: outputs
+  equal the training path's up to float rounding. The cache is rebuilt when a weight changes.
 """
 
 from __future__ import annotations
@@ -107,6 +112,20 @@ def check_padding_mask(name: str, mask: Tensor | None, batch: int, length: int) 
         )
 
 
+def valid_prefix(padding_mask: Tensor | None, length: int) -> int:
+    """Slots ``[0, n)`` hold every token of every sample; the rest is padding in all of them.
+
+    Inference drops those all-padding slots before the attention layers: as keys they were masked
+    out, and their own outputs are discarded (zeroed), so the result does not change. Padding
+    comes last in the sparse encoder's output, which makes n the number of tokens of the fullest
+    sample (at least 1, so an all-empty batch still has a row).
+    """
+    if padding_mask is None or torch.is_grad_enabled():
+        return length
+    used = (~padding_mask).any(0).nonzero()
+    return max(1, int(used.max()) + 1) if used.numel() else 1
+
+
 def init_weights(
     module: nn.Module, scheme: Literal["normal", "xavier"] = "normal", std: float = 0.02
 ) -> None:
@@ -124,6 +143,46 @@ def init_weights(
             nn.init.zeros_(m.bias)
         elif isinstance(m, nn.Embedding):
             nn.init.normal_(m.weight, std=std)
+
+
+class _WeightCache(dict):
+    """Inference copies of weights; not part of the state, not copied with the module."""
+
+    def __deepcopy__(self, memo: dict) -> _WeightCache:
+        return _WeightCache()
+
+    def __reduce__(self):
+        return (_WeightCache, ())
+
+
+def inference_weight(
+    owner: nn.Module, name: str, linears: tuple[nn.Linear, ...]
+) -> tuple[Tensor, Tensor | None]:
+    """``(W^T, b)`` of ``linears`` stacked along their outputs: W^T is (in, sum of outs), contiguous.
+
+    Cached on ``owner`` under ``name`` and rebuilt when any of the source parameters changes
+    (storage or version counter), so training between inferences never leaves it stale.
+    """
+    params = [t for lin in linears for t in (lin.weight, lin.bias) if t is not None]
+    key = tuple((t.data_ptr(), t._version, t.dtype) for t in params)
+    cache = owner.__dict__.get("_inference_weights")
+    if cache is None:
+        cache = owner.__dict__["_inference_weights"] = _WeightCache()
+    hit = cache.get(name)
+    if hit is None or hit[0] != key:
+        weight = torch.cat([lin.weight for lin in linears]).t().contiguous()
+        bias = (
+            torch.cat([lin.bias for lin in linears]) if all(lin.bias is not None for lin in linears) else None
+        )
+        hit = cache[name] = (key, weight, bias)
+    return hit[1], hit[2]
+
+
+def linear_t(x: Tensor, weight_t: Tensor, bias: Tensor | None) -> Tensor:
+    """``x @ weight_t + bias`` over the last axis, for a pre-transposed (in, out) weight."""
+    flat = x.reshape(-1, x.shape[-1])
+    y = torch.mm(flat, weight_t) if bias is None else torch.addmm(bias, flat, weight_t)
+    return y.view(*x.shape[:-1], weight_t.shape[1])
 
 
 class MultiHeadAttention(nn.Module):
@@ -146,9 +205,10 @@ class MultiHeadAttention(nn.Module):
         B, Lq, D = query.shape
         Lk = key.shape[1]
         H = self.num_heads
-        q = self.q_proj(query).view(B, Lq, H, D // H).transpose(1, 2)  # (B, H, Lq, Dh)
-        k = self.k_proj(key).view(B, Lk, H, D // H).transpose(1, 2)  # (B, H, Lk, Dh)
-        v = self.v_proj(value).view(B, Lk, H, D // H).transpose(1, 2)
+        q, k, v = self._project(query, key, value)
+        q = q.view(B, Lq, H, D // H).transpose(1, 2)  # (B, H, Lq, Dh)
+        k = k.view(B, Lk, H, D // H).transpose(1, 2)  # (B, H, Lk, Dh)
+        v = v.view(B, Lk, H, D // H).transpose(1, 2)
 
         attn_mask = None
         empty = None
@@ -160,10 +220,32 @@ class MultiHeadAttention(nn.Module):
         out = F.scaled_dot_product_attention(
             q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0
         )
-        out = self.o_proj(out.transpose(1, 2).reshape(B, Lq, D))
+        out = out.transpose(1, 2).reshape(B, Lq, D)
+        if torch.is_grad_enabled():
+            out = self.o_proj(out)
+        else:
+            out = linear_t(out, *inference_weight(self, "o", (self.o_proj,)))
         if empty is not None:
             out = out.masked_fill(empty[:, None, None], 0.0)
         return out
+
+    def _project(self, query: Tensor, key: Tensor, value: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """q, k, v projections; one GEMM for the inputs that are the same tensor (inference)."""
+        if torch.is_grad_enabled():
+            return self.q_proj(query), self.k_proj(key), self.v_proj(value)
+        if query is key and key is value:
+            return linear_t(
+                query, *inference_weight(self, "qkv", (self.q_proj, self.k_proj, self.v_proj))
+            ).chunk(3, dim=-1)
+        if query is key:
+            q, k = linear_t(query, *inference_weight(self, "qk", (self.q_proj, self.k_proj))).chunk(2, dim=-1)
+            return q, k, linear_t(value, *inference_weight(self, "v", (self.v_proj,)))
+        q = linear_t(query, *inference_weight(self, "q", (self.q_proj,)))
+        if key is value:
+            k, v = linear_t(key, *inference_weight(self, "kv", (self.k_proj, self.v_proj))).chunk(2, dim=-1)
+            return q, k, v
+        k = linear_t(key, *inference_weight(self, "k", (self.k_proj,)))
+        return q, k, linear_t(value, *inference_weight(self, "v", (self.v_proj,)))
 
 
 class FeedForward(nn.Module):
@@ -177,7 +259,10 @@ class FeedForward(nn.Module):
         self.fc2 = nn.Linear(hidden, dim)
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.fc2(self.dropout(self.act(self.fc1(x))))
+        if torch.is_grad_enabled():
+            return self.fc2(self.dropout(self.act(self.fc1(x))))
+        h = self.act(linear_t(x, *inference_weight(self, "fc1", (self.fc1,))))
+        return linear_t(h, *inference_weight(self, "fc2", (self.fc2,)))
 
 
 def _with_pos(x: Tensor, pos: Tensor | None) -> Tensor:
