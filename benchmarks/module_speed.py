@@ -148,7 +148,7 @@ def main() -> None:
         "--clock",
         choices=["wall", "process"],
         default="wall",
-        help="process = this process's CPU time: steadier on a loaded machine, meaningful with --threads 1 only",
+        help="process = this process's CPU time: steadier on a loaded machine (only with --threads 1)",
     )
     p.add_argument("--out", default=None, help="folder (or .json file) to write the result into")
     args = p.parse_args()
@@ -169,7 +169,7 @@ def main() -> None:
         "machine": info,
         "batch": 1,
         "width": D,
-        "authors_modules": "rebuilt from the reference notes in benchmarks/authors_modules.py (not their code)",
+        "authors_modules": "rebuilt from the reference notes (benchmarks/authors_modules.py), not their code",
         "bert_matches_transformers": check_against_transformers(),
         "timing": "round-robin ours/authors in one process; ratio = ours / authors (medians)",
         "clock": args.clock,
