@@ -157,23 +157,29 @@ VIEWS = ("head", "left_wrist")
 IMAGE = 28
 
 
-def _frames(num: int, seed: int) -> tuple[dict, np.ndarray, np.ndarray]:
-    """Policy batches of the synthetic episode's frames, through the live observation path."""
-    from tests_helpers import tiny_dspv2_config
-
+def _raw_frames(num: int, seed: int) -> tuple[list[dict], np.ndarray, np.ndarray]:
+    """Raw observations (the robot client's layout) of the synthetic episode, with its states and actions."""
     ep = make_synthetic_episode(num_frames=num, image_size=(IMAGE, IMAGE), seed=seed)
-    spec = tiny_dspv2_config(IMAGE, views=VIEWS).observation
-    proc = ObservationProcessor(spec)
-    batches = []
-    for t in range(num):
-        raw = {
+    raws = [
+        {
             "rgb": {c: ep.cameras[c].rgb[t] for c in VIEWS},
             "depth": {"head": ep.cameras["head"].depth[t]},
             "intrinsics": {"head": ep.cameras["head"].intrinsics},
             "T_base_cam": {"head": ep.cameras["head"].T_base_cam[t]},
             "state": ep.state[t],
         }
-        batches.append(proc(raw))
+        for t in range(num)
+    ]
+    return raws, ep.state, ep.action
+
+
+def _frames(num: int, seed: int) -> tuple[dict, np.ndarray, np.ndarray]:
+    """One policy batch of the synthetic episode's frames, through the live observation path."""
+    from tests_helpers import tiny_dspv2_config
+
+    raws, state, action = _raw_frames(num, seed)
+    proc = ObservationProcessor(tiny_dspv2_config(IMAGE, views=VIEWS).observation)
+    batches = [proc(raw) for raw in raws]
     coords = [
         torch.cat([torch.full_like(b[OBS_VOXEL_COORDS][:, :1], i), b[OBS_VOXEL_COORDS][:, 1:]], 1)
         for i, b in enumerate(batches)
@@ -184,7 +190,7 @@ def _frames(num: int, seed: int) -> tuple[dict, np.ndarray, np.ndarray]:
         OBS_VOXEL_COORDS: torch.cat(coords),
         OBS_VOXEL_FEATS: torch.cat([b[OBS_VOXEL_FEATS] for b in batches]),
     }
-    return batch, ep.state, ep.action
+    return batch, state, action
 
 
 @pytest.fixture(scope="module")
@@ -282,3 +288,25 @@ def test_bf16_works_for_a_baseline_policy():
     assert torch.isfinite(a16).all() and a16.shape == a32.shape
     norm = policy.normalizers[ACTION].normalize
     assert (norm(a16) - norm(a32)).abs().max() < 0.1
+
+
+def test_serve_and_eval_take_the_precision(trained_checkpoint, tmp_path):
+    from dspv2.evaluation import cli
+    from dspv2.evaluation.rollout import EvalConfig, evaluate
+    from dspv2.serving.server import PolicyRuntime
+
+    path, _ = trained_checkpoint
+    raw = _raw_frames(1, seed=5)[0][0]
+    fp32, bf16 = PolicyRuntime(path), PolicyRuntime(path, precision="bf16")
+    assert (fp32.metadata["precision"], bf16.metadata["precision"]) == ("fp32", "bf16")
+    a, b = fp32.infer(raw)["actions"], bf16.infer(raw)["actions"]
+    assert a.shape == b.shape == (8, 33) and not np.array_equal(a, b)
+    np.testing.assert_allclose(b, a, atol=0.05)
+    with pytest.raises(SystemExit):
+        cli.main(["--checkpoint", str(path), "--precision", "fp16"])
+    summary = evaluate(
+        EvalConfig(
+            checkpoint=str(path), episodes=1, max_steps=3, videos=0, out=str(tmp_path), precision="bf16"
+        )
+    )
+    assert summary["config"]["precision"] == "bf16" and summary["episodes"][0]["steps"] == 3

@@ -4,6 +4,7 @@ Example::
 
     dspv2 eval --checkpoint runs/quickstart --task PickAndPlace --episodes 20
     dspv2 eval --checkpoint runs/quickstart --task PickAndPlace --variant light --execution ensemble
+    dspv2 eval --checkpoint runs/quickstart --task PickAndPlace --precision bf16
 """
 
 from __future__ import annotations
@@ -26,13 +27,14 @@ def main(argv: list[str]) -> int:
     p.add_argument("--episodes", type=int)
     p.add_argument("--seed", type=int, help="first episode seed")
     p.add_argument("--execution", choices=["open_loop", "ensemble"])
+    p.add_argument("--precision", choices=["fp32", "bf16"], help="inference precision (default fp32)")
     p.add_argument("--videos", type=int)
     p.add_argument("--out", help="output folder")
     p.add_argument("--config", help="YAML with EvalConfig fields")
     p.add_argument("overrides", nargs="*", help="dotted overrides, e.g. env_kwargs.control_hz=10")
     args = p.parse_args(argv)
     overrides = [f"checkpoint={args.checkpoint}", *args.overrides]
-    for key in ("task", "variant", "episodes", "seed", "execution", "videos", "out"):
+    for key in ("task", "variant", "episodes", "seed", "execution", "precision", "videos", "out"):
         if getattr(args, key) is not None:
             overrides.append(f"{key}={getattr(args, key)}")
     try:

@@ -39,6 +39,7 @@ class EvalConfig:
         n_action_steps: override the policy's executed steps per chunk.
         videos: record this many episodes as mp4.
         out: output folder (default ``<run or checkpoint>/eval/<task>[-<variant>]``).
+        precision: ``fp32`` (reference) or ``bf16`` inference (see :mod:`dspv2.policies.precision`).
     """
 
     checkpoint: str = ""
@@ -53,6 +54,7 @@ class EvalConfig:
     videos: int = 3
     out: str | None = None
     device: Literal["auto", "cpu", "cuda"] = "auto"
+    precision: Literal["fp32", "bf16"] = "fp32"
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     progress: bool = True
 
@@ -174,7 +176,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     device = torch.device(
         "cuda" if cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available()) else "cpu"
     )
-    policy = Policy.from_pretrained(ckpt, device=device)
+    policy = Policy.from_pretrained(ckpt, device=device, precision=cfg.precision)
     if cfg.n_action_steps is not None:
         policy.config.n_action_steps = cfg.n_action_steps
         policy.config.__post_init__()

@@ -10,6 +10,7 @@ observation never takes the server down. ``GET /healthz`` answers 200 for load b
 watchdogs.
 
     dspv2 serve --checkpoint runs/pick_and_place --port 8000
+    dspv2 serve --checkpoint runs/pick_and_place --precision bf16   # CPUs with AMX, CUDA
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ log = logging.getLogger(__name__)
 class PolicyRuntime:
     """A loaded policy plus its observation processor: raw observation -> action chunk."""
 
-    def __init__(self, checkpoint: str | Path, device: str = "cpu") -> None:
+    def __init__(self, checkpoint: str | Path, device: str = "cpu", precision: str = "fp32") -> None:
         import torch
 
         from dspv2.configs import to_dict
@@ -41,7 +42,7 @@ class PolicyRuntime:
 
         self.torch = torch
         self.path = resolve_checkpoint(checkpoint)
-        self.policy = Policy.from_pretrained(self.path, device=device)
+        self.policy = Policy.from_pretrained(self.path, device=device, precision=precision)
         cfg = self.policy.config
         self.processor = ObservationProcessor(cfg.observation, device)
         self.metadata = {
@@ -55,6 +56,7 @@ class PolicyRuntime:
             "n_action_steps": cfg.n_action_steps,
             "n_obs_steps": cfg.n_obs_steps,
             "first_executed": cfg.first_executed,
+            "precision": precision,
         }
 
     def infer(self, message: dict[str, Any]) -> dict[str, Any]:
@@ -121,9 +123,10 @@ def main(argv: list[str]) -> int:
     p.add_argument("--host", default="0.0.0.0")
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--device", default="cuda" if _cuda() else "cpu")
+    p.add_argument("--precision", choices=["fp32", "bf16"], default="fp32", help="inference precision")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
-    runtime = PolicyRuntime(args.checkpoint, args.device)
+    runtime = PolicyRuntime(args.checkpoint, args.device, args.precision)
     log.info("serving %s (%s) on ws://%s:%d", runtime.metadata["policy"], runtime.path, args.host, args.port)
     with contextlib.suppress(KeyboardInterrupt):
         asyncio.run(serve(runtime, args.host, args.port))
