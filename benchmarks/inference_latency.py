@@ -1,30 +1,46 @@
-"""DSPv2 inference latency per module and end to end, and parameter counts, for the paper and small configs.
+"""DSPv2 inference latency, fp32 beside bf16: per module, per chunk, and from a 1280x720 depth image.
 
 Usage::
 
     python benchmarks/inference_latency.py [--configs small paper] [--devices cpu cuda] \
-        [--out benchmarks/results]
+        [--precisions fp32 bf16] [--threads 2] [--repeats N] [--out benchmarks/results]
 
-The paper config's DINOv2-base weights cannot be downloaded here, so its backbone is a random init of
-the same architecture (ViT-B/14): same arithmetic, same latency. Input: a synthetic 1280x720 head
-depth image (floor + table) voxelized in the base frame, 4 RGB views, batch 1.
+Per config and device (batch 1):
+
+- ``voxelize_ms``: the synthetic 1280x720 head depth (floor + table) -> base frame -> crop ->
+  voxels (:func:`dspv2.observation.cloud_voxels`, numpy on the CPU, the same for every precision);
+- per precision: each module (sparse encoder, vision, Q-former, readout, state, head), ``chunk``
+  (``predict_action_chunk`` from prepared tensors) and ``chunk_with_voxelization`` (voxelization
+  of the depth image plus the chunk: what a robot pays from a depth frame to actions; RGB arrives
+  at the model's image size, resizing full-resolution colour images is not included);
+- ``bf16_first_call_ms``: the first bf16 call, which builds the bf16 copy of the network once;
+- ``bf16_max_abs_diff``: largest |bf16 - fp32| of the network's normalized action chunk (before
+  quaternion standardization, which on a random init can flip a near-zero quaternion's sign).
+
+Chunk timings are round-robin over the precisions (fp32, bf16, fp32, ...) in one process, so load
+on a shared machine hits both alike; modules are timed per precision after warm-up. Median and min
+are reported. The paper config's DINOv2-base weights cannot be downloaded here, so its backbone is
+a random init of the same architecture (ViT-B/14): same arithmetic, same latency.
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import machine, synthetic_head_depth, time_ms, write_result  # noqa: E402
+from common import machine, sync, synthetic_head_depth, time_ms, write_result  # noqa: E402
 from dspv2.models.vision import VisionEncoderConfig  # noqa: E402
 from dspv2.observation import cloud_voxels  # noqa: E402
 from dspv2.policies.dspv2 import DSPv2Policy  # noqa: E402
 from dspv2.policies.dspv2.configuration_dspv2 import paper_config, small_config  # noqa: E402
+from dspv2.policies.precision import network_precision  # noqa: E402
 
 
 def build(name: str):
@@ -46,88 +62,173 @@ def count(module: torch.nn.Module) -> dict[str, float]:
     return {"params_M": round(total / 1e6, 3), "trainable_M": round(trainable / 1e6, 3)}
 
 
-@torch.no_grad()
-def bench(name: str, device: torch.device, repeats: int) -> dict:
-    cfg = build(name)
-    policy = DSPv2Policy(cfg).to(device).eval()
-    model = policy.model
-    scene = synthetic_head_depth()
-    spec = cfg.observation
-    args = (scene["depth"], scene["intrinsics"], scene["T_base_cam"], spec.pointcloud, None)
-    voxel_time = time_ms(lambda: cloud_voxels(*args), torch.device("cpu"), max(3, repeats // 2), warmup=1)
-    coords, feats = cloud_voxels(*args)
-    h, w = spec.image_size
+def summary(times: list[float]) -> dict[str, float]:
+    return {"median_ms": statistics.median(times), "min_ms": min(times), "n": len(times)}
+
+
+def to_batch(coords: np.ndarray, feats: np.ndarray, images: torch.Tensor, state: torch.Tensor, device):
     batch_col = np.zeros((len(coords), 1), np.int32)
-    obs = {
-        "images": torch.randint(0, 256, (1, len(spec.views), 3, h, w), dtype=torch.uint8, device=device),
-        "state": torch.rand(1, 33, device=device),
+    return {
+        "images": images,
+        "state": state,
         "voxel_coords": torch.from_numpy(np.concatenate([batch_col, coords], 1)).to(device),
         "voxel_feats": torch.from_numpy(feats).to(device),
     }
-    state = policy.policy_state(policy.normalizers["state"].normalize(obs["state"]))
-    vox = model.sparse_encoder(obs["voxel_coords"], obs["voxel_feats"], 1)
-    img, img_pos = model.vision_encoder(obs["images"])
-    fused = model.qformer(vox.tokens, vox.pos, vox.padding_mask, img, img_pos)
-    readout, _ = model.readout(fused, vox.pos, vox.padding_mask)
-    cond = torch.cat([readout, model.state_encoder(state)], 1)
-    latency = {
-        "voxelize_cpu": voxel_time,
-        "sparse_encoder": time_ms(
-            lambda: model.sparse_encoder(obs["voxel_coords"], obs["voxel_feats"], 1), device, repeats
-        ),
-        "vision_encoder": time_ms(lambda: model.vision_encoder(obs["images"]), device, repeats),
-        "qformer": time_ms(
-            lambda: model.qformer(vox.tokens, vox.pos, vox.padding_mask, img, img_pos), device, repeats
-        ),
-        "readout": time_ms(lambda: model.readout(fused, vox.pos, vox.padding_mask), device, repeats),
-        "state_encoder": time_ms(lambda: model.state_encoder(state), device, repeats),
-        "dense_head": time_ms(lambda: model.head(cond, None), device, repeats),
-        "network_end_to_end": time_ms(lambda: policy.predict_action_chunk(obs), device, repeats),
-    }
-    parts = ("sparse_encoder", "vision_encoder", "qformer", "readout", "state_encoder", "head")
-    params = {k: count(getattr(model, k)) for k in parts}
-    params["total"] = count(policy)
-    return {
+
+
+@torch.no_grad()
+def module_times(policy: DSPv2Policy, obs: dict, precision: str, device, repeats: int) -> dict:
+    """Each module of the ``precision`` network on its real inputs (the previous module's outputs)."""
+    with network_precision(policy, precision):
+        model = policy.model
+        state = policy.policy_state(policy.normalizers["state"].normalize(obs["state"]))
+
+        def sparse():
+            with torch.autocast(device_type=device.type, enabled=False):  # as DSPv2Encoder.encode
+                return model.sparse_encoder(obs["voxel_coords"], obs["voxel_feats"], 1)
+
+        vox = sparse()
+        img, img_pos = model.vision_encoder(obs["images"])
+        fused = model.qformer(vox.tokens, vox.pos, vox.padding_mask, img, img_pos)
+        readout, _ = model.readout(fused, vox.pos, vox.padding_mask)
+        cond = torch.cat([readout, model.state_encoder(state)], 1)
+        times = {
+            "sparse_encoder": time_ms(sparse, device, repeats),
+            "vision_encoder": time_ms(lambda: model.vision_encoder(obs["images"]), device, repeats),
+            "qformer": time_ms(
+                lambda: model.qformer(vox.tokens, vox.pos, vox.padding_mask, img, img_pos), device, repeats
+            ),
+            "readout": time_ms(lambda: model.readout(fused, vox.pos, vox.padding_mask), device, repeats),
+            "state_encoder": time_ms(lambda: model.state_encoder(state), device, repeats),
+            "dense_head": time_ms(lambda: model.head(cond, None), device, repeats),
+        }
+        inputs = {
+            "tokens": int((~vox.padding_mask).sum()),
+            "tokens_before_cap": int(vox.num_tokens.sum()),
+            "image_tokens": int(img.shape[1]),
+        }
+    return {"modules": times, "inputs": inputs}
+
+
+@torch.no_grad()
+def network_chunk(policy: DSPv2Policy, obs: dict, precision: str) -> torch.Tensor:
+    """The normalized chunk the network produces (before unnormalization and quaternion fixes)."""
+    o = dict(obs)
+    o["state"] = policy.normalizers["state"].normalize(o["state"].float())
+    with network_precision(policy, precision):
+        return policy.generate_actions(o).float()
+
+
+def bench(name: str, device: torch.device, precisions: list[str], repeats: int) -> dict:
+    cfg = build(name)
+    policy = DSPv2Policy(cfg).to(device).eval()
+    scene = synthetic_head_depth()
+    spec = cfg.observation
+    depth_args = (scene["depth"], scene["intrinsics"], scene["T_base_cam"], spec.pointcloud, None)
+    voxel_time = time_ms(lambda: cloud_voxels(*depth_args), torch.device("cpu"), max(5, repeats), warmup=1)
+    coords, feats = cloud_voxels(*depth_args)
+    h, w = spec.image_size
+    g = torch.Generator().manual_seed(0)
+    images = torch.randint(0, 256, (1, len(spec.views), 3, h, w), dtype=torch.uint8, generator=g).to(device)
+    state = torch.rand(1, 33, generator=g).to(device)
+    obs = to_batch(coords, feats, images, state, device)
+
+    first: dict[str, float] = {}
+    for p in precisions:  # first calls (the bf16 one builds the bf16 copy), then warm-up
+        sync(device)
+        t0 = time.perf_counter()
+        policy.predict_action_chunk(obs, precision=p)
+        sync(device)
+        first[p] = 1000 * (time.perf_counter() - t0)
+        policy.predict_action_chunk(obs, precision=p)
+
+    def from_depth(p: str) -> None:
+        c, f = cloud_voxels(*depth_args)
+        policy.predict_action_chunk(to_batch(c, f, images, state, device), precision=p)
+
+    chunk: dict[str, list[float]] = {p: [] for p in precisions}
+    full: dict[str, list[float]] = {p: [] for p in precisions}
+    for _ in range(repeats):  # round-robin over the precisions
+        for p in precisions:
+            for store, fn, arg in ((chunk, policy.predict_action_chunk, obs), (full, from_depth, None)):
+                sync(device)
+                t0 = time.perf_counter()
+                fn(arg, precision=p) if arg is not None else fn(p)
+                sync(device)
+                store[p].append(1000 * (time.perf_counter() - t0))
+
+    per_precision = {}
+    for p in precisions:
+        mods = module_times(policy, obs, p, device, repeats)
+        per_precision[p] = {
+            **mods["modules"],
+            "chunk": summary(chunk[p]),
+            "chunk_with_voxelization": summary(full[p]),
+            "first_call_ms": first[p],
+        }
+        inputs = mods["inputs"]
+    result = {
         "config": name,
         "device": str(device),
         "inputs": {
             "depth": list(scene["depth"].shape),
             "voxels": int(len(coords)),
             "voxel_size_m": spec.pointcloud.voxel_size,
-            "tokens": int((~vox.padding_mask).sum()),
-            "tokens_before_cap": int(vox.num_tokens.sum()),
-            "images": list(obs["images"].shape),
-            "image_tokens": int(img.shape[1]),
-            "head_passes": model.head.last_num_passes,
+            **inputs,
+            "images": list(images.shape),
+            "head_passes": policy.model.head.last_num_passes,
             "chunk": [cfg.chunk_size, 33],
         },
-        "latency": latency,
-        "end_to_end_with_voxelization_ms": latency["network_end_to_end"]["median_ms"]
-        + voxel_time["median_ms"],
-        "params": params,
+        "voxelize_ms": voxel_time,
+        "latency": per_precision,
+        "params": {
+            k: count(getattr(policy.model, k))
+            for k in ("sparse_encoder", "vision_encoder", "qformer", "readout", "state_encoder", "head")
+        }
+        | {"total": count(policy)},
         "note": "backbone = random init of ViT-B/14 (no weight download here)" if name == "paper" else "",
     }
+    if "fp32" in precisions and "bf16" in precisions:
+        ref, low = network_chunk(policy, obs, "fp32"), network_chunk(policy, obs, "bf16")
+        result["bf16_max_abs_diff"] = float((ref - low).abs().max())
+        result["bf16_speedup_chunk"] = chunk["fp32"] and statistics.median(chunk["fp32"]) / statistics.median(
+            chunk["bf16"]
+        )
+    for p in precisions:
+        print(
+            f"{device} {name:5s} {p}: chunk {statistics.median(chunk[p]):8.1f} ms, with voxelization "
+            f"{statistics.median(full[p]):8.1f} ms (voxelize {voxel_time['median_ms']:.1f} ms)",
+            file=sys.stderr,
+        )
+    return result
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--configs", nargs="+", default=["small", "paper"])
+    p.add_argument("--configs", nargs="+", default=["small", "paper"], choices=["small", "paper"])
     p.add_argument("--devices", nargs="+", default=["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
+    p.add_argument("--precisions", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
     p.add_argument(
-        "--repeats", type=int, default=0, help="timed runs per measurement (default: 5 paper/CPU, else 20)"
+        "--repeats", type=int, default=0, help="timed runs per measurement (default: 10 paper/CPU, else 30)"
     )
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--out", default=None, help="folder (or .json file) to write the result into")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
+    info = machine()
+    t0 = time.perf_counter()
     runs = []
     for dev in args.devices:
         for name in args.configs:
-            repeats = args.repeats or (5 if name == "paper" and dev == "cpu" else 20)
-            runs.append(bench(name, torch.device(dev), repeats))
+            repeats = args.repeats or (10 if name == "paper" and dev == "cpu" else 30)
+            runs.append(bench(name, torch.device(dev), args.precisions, repeats))
+    info["load_average_1min_end"] = machine()["load_average_1min"]
+    info["wall_s"] = round(time.perf_counter() - t0, 1)
     write_result(
-        {"benchmark": "inference_latency", "machine": machine(), "runs": runs}, "inference_latency", args.out
+        {"benchmark": "inference_latency", "machine": info, "batch": 1, "runs": runs},
+        "inference_latency",
+        args.out,
     )
 
 

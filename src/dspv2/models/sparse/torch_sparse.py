@@ -178,14 +178,14 @@ class DownMap:
 
 def _down_map(indices: Tensor, spatial_shape: tuple[int, int, int]) -> DownMap:
     i = indices.long()
-    half = torch.cat([i[:, :1], torch.div(i[:, 1:], 2, rounding_mode="floor")], dim=1)
+    half = torch.cat([i[:, :1], i[:, 1:] >> 1], dim=1)  # floor(c / 2), also for c < 0
     out_shape = tuple((int(s) + 1) // 2 for s in spatial_shape)
     half_key = linear_key(half, out_shape)  # type: ignore[arg-type]
     keys = _unique_sorted(half_key)
     inverse = KeyIndex(keys).rows(half_key).long()
     out = torch.empty((keys.shape[0], 4), dtype=torch.int64, device=i.device)
     out[inverse] = half
-    parity = i[:, 1:] - 2 * half[:, 1:]
+    parity = i[:, 1:] & 1
     slot = parity[:, 0] * 4 + parity[:, 1] * 2 + parity[:, 2]
     children = torch.full((keys.shape[0] * 8,), i.shape[0], dtype=torch.int64, device=i.device)
     children[inverse * 8 + slot] = torch.arange(i.shape[0], device=i.device)
