@@ -264,7 +264,13 @@ class Policy(nn.Module, abc.ABC):
         obs = self.observe(obs)
         if not self._queue:
             k = self.config.first_executed
-            chunk = self.predict_action_chunk(obs, precision)[:, k : k + self.config.n_action_steps]
+            # (without a precision, call as before: overrides of predict_action_chunk(obs) keep working)
+            chunk = (
+                self.predict_action_chunk(obs)
+                if precision is None
+                else self.predict_action_chunk(obs, precision)
+            )
+            chunk = chunk[:, k : k + self.config.n_action_steps]
             self._queue.extend(chunk.transpose(0, 1))
         return self._queue.popleft()
 
