@@ -81,7 +81,7 @@ def module_times(policy: DSPv2Policy, obs: dict, precision: str, device, repeats
     """Each module of the ``precision`` network on its real inputs (the previous module's outputs)."""
     with network_precision(policy, precision):
         model = policy.model
-        state = policy.policy_state(policy.normalizers["state"].normalize(obs["state"]))
+        state = policy.policy_state(policy.normalize("state", obs["state"]))
 
         def sparse():
             with torch.autocast(device_type=device.type, enabled=False):  # as DSPv2Encoder.encode
@@ -114,7 +114,7 @@ def module_times(policy: DSPv2Policy, obs: dict, precision: str, device, repeats
 def network_chunk(policy: DSPv2Policy, obs: dict, precision: str) -> torch.Tensor:
     """The normalized chunk the network produces (before unnormalization and quaternion fixes)."""
     o = dict(obs)
-    o["state"] = policy.normalizers["state"].normalize(o["state"].float())
+    o["state"] = policy.normalize("state", o["state"])
     with network_precision(policy, precision):
         return policy.generate_actions(o).float()
 

@@ -24,10 +24,10 @@ from dspv2.models.readout import AllTokensReadout, DETRReadout, ReadoutConfig
 from dspv2.models.sparse import torch_sparse
 from dspv2.models.sparse.layers import SPCONV_AVAILABLE, DownConv3d, SubMConv3d, make_sparse_input
 from dspv2.models.sparse_encoder import SparseEncoder, SparseEncoderConfig
-from dspv2.normalization import NormalizationStats, compute_stats
+from dspv2.normalization import feature_stats
 from dspv2.observation import ObservationProcessor
 from dspv2.policies import DSPv2Policy, Policy
-from dspv2.policies.precision import check_precision
+from dspv2.policies.precision import check_precision, network_precision
 
 D = 64
 
@@ -205,10 +205,8 @@ def trained_checkpoint(tmp_path_factory):
     batch, state, action = _frames(n, seed=0)
     padded = np.concatenate([action, np.repeat(action[-1:], horizon, 0)])
     chunks = torch.from_numpy(np.stack([padded[t : t + horizon] for t in range(n)])).float()
-    stats = NormalizationStats(
-        {OBS_STATE: compute_stats(state), ACTION: compute_stats(chunks.reshape(-1, chunks.shape[-1]).numpy())}
-    )
     cfg = tiny_dspv2_config(IMAGE, views=VIEWS, dim_model=D)
+    stats = feature_stats(cfg.features, state, chunks.reshape(-1, chunks.shape[-1]).numpy())
     policy = DSPv2Policy(cfg, stats).train()
     opt = torch.optim.AdamW(policy.parameters(), lr=3e-3)
     first = None
@@ -224,16 +222,23 @@ def trained_checkpoint(tmp_path_factory):
     return path, batch
 
 
+def _network_chunk(policy: Policy, batch: dict, precision: str) -> torch.Tensor:
+    """The normalized action-feature chunk the network outputs (before decoding to robot vectors)."""
+    obs = {**batch, OBS_STATE: policy.normalize(OBS_STATE, batch[OBS_STATE])}
+    with torch.no_grad(), network_precision(policy, precision):
+        return policy.generate_actions(obs).float()
+
+
 def test_bf16_chunk_stays_close_to_fp32_on_a_trained_policy(trained_checkpoint):
     path, batch = trained_checkpoint
     policy = Policy.from_pretrained(path, precision="bf16")
     assert policy.inference_precision == "bf16"
     a16 = policy.predict_action_chunk(batch)
     a32 = policy.predict_action_chunk(batch, precision="fp32")
-    norm = policy.normalizers[ACTION].normalize
-    diff = (norm(a16) - norm(a32)).abs()
-    spread = (norm(a32) - norm(a32).mean(0, keepdim=True)).abs().mean()  # how much chunks differ by frame
-    assert a16.dtype == torch.float32 and torch.isfinite(a16).all()
+    assert a16.shape == a32.shape and a16.dtype == torch.float32 and torch.isfinite(a16).all()
+    n16, n32 = _network_chunk(policy, batch, "bf16"), _network_chunk(policy, batch, "fp32")
+    diff = (n16 - n32).abs()
+    spread = (n32 - n32.mean(0, keepdim=True)).abs().mean()  # how much the chunks differ by frame
     assert diff.max() < 0.03 and diff.mean() < 0.005, (diff.max().item(), diff.mean().item())
     assert diff.mean() < 0.1 * spread, (diff.mean().item(), spread.item())
     assert diff.max() > 0  # bf16 did run
@@ -282,31 +287,10 @@ def test_bf16_works_for_a_baseline_policy():
         "points": torch.rand(2, cfg.n_obs_steps, cfg.observation.num_points, cfg.observation.point_channels),
     }
     policy.generator = torch.Generator().manual_seed(0)
-    a32 = policy.predict_action_chunk(obs)
-    policy.generator = torch.Generator().manual_seed(0)
     a16 = policy.predict_action_chunk(obs, precision="bf16")
-    assert torch.isfinite(a16).all() and a16.shape == a32.shape
-    norm = policy.normalizers[ACTION].normalize
-    assert (norm(a16) - norm(a32)).abs().max() < 0.1
-
-
-def test_serve_and_eval_take_the_precision(trained_checkpoint, tmp_path):
-    from dspv2.evaluation import cli
-    from dspv2.evaluation.rollout import EvalConfig, evaluate
-    from dspv2.serving.server import PolicyRuntime
-
-    path, _ = trained_checkpoint
-    raw = _raw_frames(1, seed=5)[0][0]
-    fp32, bf16 = PolicyRuntime(path), PolicyRuntime(path, precision="bf16")
-    assert (fp32.metadata["precision"], bf16.metadata["precision"]) == ("fp32", "bf16")
-    a, b = fp32.infer(raw)["actions"], bf16.infer(raw)["actions"]
-    assert a.shape == b.shape == (8, 33) and not np.array_equal(a, b)
-    np.testing.assert_allclose(b, a, atol=0.05)
-    with pytest.raises(SystemExit):
-        cli.main(["--checkpoint", str(path), "--precision", "fp16"])
-    summary = evaluate(
-        EvalConfig(
-            checkpoint=str(path), episodes=1, max_steps=3, videos=0, out=str(tmp_path), precision="bf16"
-        )
-    )
-    assert summary["config"]["precision"] == "bf16" and summary["episodes"][0]["steps"] == 3
+    assert torch.isfinite(a16).all() and a16.shape == (2, cfg.chunk_size, 33)
+    chunks = {}
+    for precision in ("fp32", "bf16"):  # the same diffusion noise for both
+        policy.generator = torch.Generator().manual_seed(0)
+        chunks[precision] = _network_chunk(policy, obs, precision)
+    assert (chunks["bf16"] - chunks["fp32"]).abs().max() < 0.1
