@@ -5,7 +5,10 @@
 Scenes are points sampled on the surfaces of a small room as the head camera sees it (floor,
 back wall, a table, boxes on it), inside the default crop box, voxelized at 5 mm with
 :func:`dspv2.pointcloud.voxelize`. Timings are per call, batch 1, after warm-up: ``infer`` = eval
-mode under ``torch.no_grad`` (the robot's latency), ``train_fwd`` / ``train_fwd_bwd`` = training
+mode under ``torch.no_grad`` (the robot's latency; on a CPU this runs the gather-GEMM inference
+kernels whatever the backend), ``infer_backend_kernels`` = the same with those kernels switched off
+(spconv's own CPU path for the spconv backend), ``infer_bf16`` = the bf16 inference copy
+(:mod:`dspv2.policies.precision`; input layer fp32), ``train_fwd`` / ``train_fwd_bwd`` = training
 mode forward, and forward + backward of a scalar loss. We report the median and the minimum
 over the repeats: other jobs may share the CPU, and the minimum is the least disturbed run.
 Also times :func:`dspv2.pointcloud.process_depth_to_voxels` on a synthetic 1280x720 depth image.
@@ -27,6 +30,7 @@ import torch
 from dspv2.models.sparse.layers import SPCONV_AVAILABLE
 from dspv2.models.sparse_encoder import SparseEncoder, SparseEncoderConfig
 from dspv2.pointcloud import PointCloudConfig, collate_voxels, process_depth_to_voxels, voxelize
+from dspv2.policies.precision import low_precision_copy
 
 
 def room_scene(n: int, seed: int = 0) -> np.ndarray:
@@ -82,10 +86,19 @@ def bench_encoder(backend: str, points: int, dim: int, repeats: int) -> dict:
     torch.manual_seed(0)
     enc = SparseEncoder(SparseEncoderConfig(backend=backend), dim)
 
-    def infer():
-        enc.eval()
+    def infer(model=enc):
+        model.eval()
         with torch.no_grad():
-            return enc(batch.coords, batch.feats, 1)
+            return model(batch.coords, batch.feats, 1)
+
+    def infer_backend_kernels():
+        enc.cpu_inference_kernels = False
+        try:
+            return infer()
+        finally:
+            enc.cpu_inference_kernels = True
+
+    bf16 = low_precision_copy(enc, torch.bfloat16)
 
     def train_fwd():
         enc.train()
@@ -105,6 +118,8 @@ def bench_encoder(backend: str, points: int, dim: int, repeats: int) -> dict:
         "dim_model": dim,
         "params_M": round(sum(p.numel() for p in enc.parameters()) / 1e6, 2),
         "infer": _time(infer, repeats),
+        "infer_backend_kernels": _time(infer_backend_kernels, repeats),
+        "infer_bf16": _time(lambda: infer(bf16), repeats),
         "train_fwd": _time(train_fwd, repeats),
         "train_fwd_bwd": _time(train_fwd_bwd, repeats),
     }
