@@ -1,7 +1,7 @@
 """The fast inference path: same numbers as the training path in fp32, a bounded bf16 difference.
 
 - Transformer modules (Dense Head, Q-former, readouts) and the sparse conv kernels have an
-  inference form (fused, pre-transposed projections; padding slots skipped; gather-GEMM sparse
+  inference form (fused projections; padding slots skipped; gather-GEMM sparse
   convs) that runs without autograd. It must equal the autograd form, which is the code that
   trains, on the same state dict.
 - ``precision="bf16"`` runs a cached bfloat16 copy: on a small DSPv2 trained here for a few

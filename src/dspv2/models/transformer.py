@@ -15,11 +15,10 @@ Everything here is plain PyTorch on top of ``F.scaled_dot_product_attention``. C
   sub-block is ``x = norm(x + dropout(sublayer(x)))``. ``norm_first=True`` is pre-norm
   (``x = x + dropout(sublayer(norm(x)))``), which trains more stably for deep stacks; a pre-norm
   stack needs a final LayerNorm, which the modules using these layers add themselves.
-- Without autograd (inference) the projections run from cached, pre-transposed weights, fused where
-  the inputs coincide (one GEMM for q, k, v when they are the same tensor; for q, k, or k, v when
-  those are): ``addmm`` with a (in, out) weight is up to ~1.8x faster than ``linear`` for the few
-  rows of the Dense Head's passes and the readout query on MKL. Same products, same sums: outputs
-  equal the training path's up to float rounding. The cache is rebuilt when a weight changes.
+- Without autograd (inference) the attention projections whose inputs are the same tensor run as one
+  GEMM (q, k, v in the Dense Head and the Q-former's self-attention; q, k in the readout; k, v in
+  the Q-former's cross-attention) from a cached stack of their weights, rebuilt when a weight
+  changes. Same products, same sums: outputs equal the training path's up to float rounding.
 """
 
 from __future__ import annotations
@@ -155,10 +154,10 @@ class _WeightCache(dict):
         return (_WeightCache, ())
 
 
-def inference_weight(
+def stacked_projection(
     owner: nn.Module, name: str, linears: tuple[nn.Linear, ...]
 ) -> tuple[Tensor, Tensor | None]:
-    """``(W^T, b)`` of ``linears`` stacked along their outputs: W^T is (in, sum of outs), contiguous.
+    """The weights and biases of ``linears`` stacked along their outputs, for one fused GEMM.
 
     Cached on ``owner`` under ``name`` and rebuilt when any of the source parameters changes
     (storage or version counter), so training between inferences never leaves it stale.
@@ -170,19 +169,11 @@ def inference_weight(
         cache = owner.__dict__["_inference_weights"] = _WeightCache()
     hit = cache.get(name)
     if hit is None or hit[0] != key:
-        weight = torch.cat([lin.weight for lin in linears]).t().contiguous()
-        bias = (
-            torch.cat([lin.bias for lin in linears]) if all(lin.bias is not None for lin in linears) else None
-        )
+        weight = torch.cat([lin.weight for lin in linears])
+        biases = [lin.bias for lin in linears]
+        bias = torch.cat(biases) if all(b is not None for b in biases) else None  # type: ignore[arg-type]
         hit = cache[name] = (key, weight, bias)
     return hit[1], hit[2]
-
-
-def linear_t(x: Tensor, weight_t: Tensor, bias: Tensor | None) -> Tensor:
-    """``x @ weight_t + bias`` over the last axis, for a pre-transposed (in, out) weight."""
-    flat = x.reshape(-1, x.shape[-1])
-    y = torch.mm(flat, weight_t) if bias is None else torch.addmm(bias, flat, weight_t)
-    return y.view(*x.shape[:-1], weight_t.shape[1])
 
 
 class MultiHeadAttention(nn.Module):
@@ -220,32 +211,27 @@ class MultiHeadAttention(nn.Module):
         out = F.scaled_dot_product_attention(
             q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0
         )
-        out = out.transpose(1, 2).reshape(B, Lq, D)
-        if torch.is_grad_enabled():
-            out = self.o_proj(out)
-        else:
-            out = linear_t(out, *inference_weight(self, "o", (self.o_proj,)))
+        out = self.o_proj(out.transpose(1, 2).reshape(B, Lq, D))
         if empty is not None:
             out = out.masked_fill(empty[:, None, None], 0.0)
         return out
 
     def _project(self, query: Tensor, key: Tensor, value: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """q, k, v projections; one GEMM for the inputs that are the same tensor (inference)."""
-        if torch.is_grad_enabled():
-            return self.q_proj(query), self.k_proj(key), self.v_proj(value)
-        if query is key and key is value:
-            return linear_t(
-                query, *inference_weight(self, "qkv", (self.q_proj, self.k_proj, self.v_proj))
-            ).chunk(3, dim=-1)
-        if query is key:
-            q, k = linear_t(query, *inference_weight(self, "qk", (self.q_proj, self.k_proj))).chunk(2, dim=-1)
-            return q, k, linear_t(value, *inference_weight(self, "v", (self.v_proj,)))
-        q = linear_t(query, *inference_weight(self, "q", (self.q_proj,)))
-        if key is value:
-            k, v = linear_t(key, *inference_weight(self, "kv", (self.k_proj, self.v_proj))).chunk(2, dim=-1)
-            return q, k, v
-        k = linear_t(key, *inference_weight(self, "k", (self.k_proj,)))
-        return q, k, linear_t(value, *inference_weight(self, "v", (self.v_proj,)))
+        if not torch.is_grad_enabled():
+            if query is key and key is value:
+                w, b = stacked_projection(self, "qkv", (self.q_proj, self.k_proj, self.v_proj))
+                q, k, v = F.linear(query, w, b).chunk(3, dim=-1)
+                return q, k, v
+            if query is key:
+                q, k = F.linear(query, *stacked_projection(self, "qk", (self.q_proj, self.k_proj))).chunk(
+                    2, -1
+                )
+                return q, k, self.v_proj(value)
+            if key is value:
+                k, v = F.linear(key, *stacked_projection(self, "kv", (self.k_proj, self.v_proj))).chunk(2, -1)
+                return self.q_proj(query), k, v
+        return self.q_proj(query), self.k_proj(key), self.v_proj(value)
 
 
 class FeedForward(nn.Module):
@@ -259,10 +245,7 @@ class FeedForward(nn.Module):
         self.fc2 = nn.Linear(hidden, dim)
 
     def forward(self, x: Tensor) -> Tensor:
-        if torch.is_grad_enabled():
-            return self.fc2(self.dropout(self.act(self.fc1(x))))
-        h = self.act(linear_t(x, *inference_weight(self, "fc1", (self.fc1,))))
-        return linear_t(h, *inference_weight(self, "fc2", (self.fc2,)))
+        return self.fc2(self.dropout(self.act(self.fc1(x))))
 
 
 def _with_pos(x: Tensor, pos: Tensor | None) -> Tensor:
