@@ -3,11 +3,13 @@
 Not the authors' code (it is CC BY-NC-SA, and not used here): plain PyTorch written from the
 structure the notes describe, so our modules can be timed beside theirs at equal width.
 
-- BERT, as the authors configured Hugging Face's ``BertModel`` (post-norm, GELU, LayerNorm eps
+- BERT (:class:`Bert`), as the authors configured Hugging Face's ``BertModel`` (post-norm, GELU, LayerNorm eps
   1e-12, learned absolute positions and token-type embeddings, an unused word-embedding table and
   the pooler, which ``BertModel`` computes on every call), with SDPA attention as ``BertModel`` uses
   by default. Parameter names follow ``BertModel``'s, so :func:`check_against_transformers` can load
-  a ``transformers.BertModel`` state dict into it and compare outputs.
+  a ``transformers.BertModel`` state dict into it and compare outputs. ``transformers_bert=True``
+  uses ``transformers.BertModel`` itself instead (what the authors' code instantiates; the library's
+  per-call overhead, e.g. mask preparation, included).
 - Dense Head: zeros (B, 1, D); repeat {linear upsample x2; BERT([latents, condition]); keep the
   latents} until length T; Linear(D -> action_dim). The condition is (readout, state token).
 - Q-former: BERT with ``is_decoder`` (causal self-attention over the queries) and cross-attention to
@@ -143,6 +145,30 @@ class Bert(nn.Module):
         return x, self.pooler(x)
 
 
+class TransformersBert(nn.Module):
+    """``transformers.BertModel`` itself, configured as the authors did, behind :class:`Bert`'s call."""
+
+    def __init__(self, d: int, layers: int, heads: int = 8, ffn: int | None = None, decoder: bool = False):
+        super().__init__()
+        from transformers import BertConfig, BertModel
+
+        cfg = BertConfig(
+            hidden_size=d, num_hidden_layers=layers, num_attention_heads=heads,
+            intermediate_size=ffn or 4 * d, is_decoder=decoder, add_cross_attention=decoder,
+        )  # fmt: skip
+        self.bert = BertModel(cfg)
+
+    def forward(
+        self, inputs_embeds: Tensor, encoder_hidden_states: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        out = self.bert(inputs_embeds=inputs_embeds, encoder_hidden_states=encoder_hidden_states)
+        return out.last_hidden_state, out.pooler_output
+
+
+def make_bert(d: int, layers: int, heads: int, decoder: bool, library: bool) -> nn.Module:
+    return (TransformersBert if library else Bert)(d, layers, heads, decoder=decoder)
+
+
 # ----------------------------------------------------------------------------- the three modules
 
 
@@ -150,11 +176,13 @@ class AuthorsDenseHead(nn.Module):
     """condition (B, K, D) -> actions (B, T, action_dim): shared 4-layer BERT, x2 linear upsampling."""
 
     def __init__(
-        self, d: int = 512, action_dim: int = 33, horizon: int = 16, layers: int = 4, heads: int = 8
-    ):
+        self, d: int = 512, action_dim: int = 33, horizon: int = 16, layers: int = 4, heads: int = 8,
+        transformers_bert: bool = False,
+    ):  # fmt: skip
         super().__init__()
         self.horizon = horizon
-        self.cross_attention = Bert(d, layers, heads)  # the authors' name for it; a plain encoder
+        # the authors' name for it; a plain (bidirectional) encoder
+        self.cross_attention = make_bert(d, layers, heads, decoder=False, library=transformers_bert)
         self.upsample = nn.Upsample(scale_factor=2, mode="linear")
         self.action_projection = nn.Linear(d, action_dim)
 
@@ -170,10 +198,17 @@ class AuthorsDenseHead(nn.Module):
 class AuthorsQFormer(nn.Module):
     """(F_P, Pos_P, F_I, Pos_I) -> F_V = BERT-decoder(Q_learn + Pos_P; F_I + Pos_I) + F_P."""
 
-    def __init__(self, d: int = 512, queries: int = 300, layers: int = 2, heads: int = 8):
+    def __init__(
+        self,
+        d: int = 512,
+        queries: int = 300,
+        layers: int = 2,
+        heads: int = 8,
+        transformers_bert: bool = False,
+    ):
         super().__init__()
         self.queries = nn.Parameter(torch.randn(1, queries, d))
-        self.bert = Bert(d, layers, heads, decoder=True)
+        self.bert = make_bert(d, layers, heads, decoder=True, library=transformers_bert)
 
     def forward(
         self, voxel_tokens: Tensor, voxel_pos: Tensor, image_features: Tensor, image_pos: Tensor

@@ -14,9 +14,10 @@ modules process all 300 slots either way, as their code does). The weights are r
 not depend on them.
 
 Timing is round-robin (ours, theirs, ours, ...) in one process, so load on a shared machine hits
-both alike; we report median and min per module and ``ratio`` = ours / authors' (medians). The
-authors' BERT is checked against ``transformers.BertModel`` with the same weights first
-(``bert_matches_transformers``: max |difference|).
+all alike; we report median and min per module and ``ratio_vs_authors`` = ours / authors'
+(medians). ``authors`` uses the plain-PyTorch BERT of authors_modules.py, checked against
+``transformers.BertModel`` with the same weights (``bert_matches_transformers``: max |difference|);
+``authors_transformers`` runs ``transformers.BertModel`` itself, as the authors' code does.
 """
 
 from __future__ import annotations
@@ -59,7 +60,7 @@ def voxel_inputs(valid: int, device: torch.device, dtype: torch.dtype) -> tuple[
 
 
 def build(device: torch.device, dtype: torch.dtype, valid: int) -> dict[str, tuple]:
-    """Per module: (ours, authors', inputs of ours, inputs of theirs)."""
+    """Per module: (ours, {authors' variants}, inputs of ours, inputs of theirs)."""
     g = torch.Generator().manual_seed(1)
     tokens, pos, mask = voxel_inputs(valid, device, dtype)
     image = torch.randn(1, IMAGE_TOKENS, D, generator=g).to(device, dtype)
@@ -73,19 +74,27 @@ def build(device: torch.device, dtype: torch.dtype, valid: int) -> dict[str, tup
     return {
         "dense_head": (
             prep(DenseHead(D, ACTION_DIM, HORIZON, 2, DenseHeadConfig())),
-            prep(AuthorsDenseHead(D, ACTION_DIM, HORIZON)),
+            {
+                "authors": prep(AuthorsDenseHead(D, ACTION_DIM, HORIZON)),
+                "authors_transformers": prep(
+                    AuthorsDenseHead(D, ACTION_DIM, HORIZON, transformers_bert=True)
+                ),
+            },
             (cond, None),
             (cond,),
         ),
         "qformer": (
             prep(QFormer(D, QFormerConfig(num_layers=2, num_queries=TOKENS))),
-            prep(AuthorsQFormer(D, TOKENS)),
+            {
+                "authors": prep(AuthorsQFormer(D, TOKENS)),
+                "authors_transformers": prep(AuthorsQFormer(D, TOKENS, transformers_bert=True)),
+            },
             (tokens, pos, ours_mask, image, image_pos),
             (tokens, pos, image, image_pos),
         ),
         "readout": (
             prep(DETRReadout(D, ReadoutConfig())),
-            prep(AuthorsDETRReadout(D)),
+            {"authors": prep(AuthorsDETRReadout(D))},
             (tokens, pos, ours_mask),
             (tokens, pos, mask if valid < TOKENS else None),
         ),
@@ -102,16 +111,18 @@ def bench(
 ) -> list[dict]:
     runs = []
     for name, (ours, theirs, a, b) in build(device, dtype, valid).items():
-        t: dict[str, list[float]] = {"ours": [], "authors": []}
+        contenders = {"ours": (ours, a), **{k: (m, b) for k, m in theirs.items()}}
+        t: dict[str, list[float]] = {k: [] for k in contenders}
         for r in range(warmup + repeats):
-            for who, fn, args in (("ours", ours, a), ("authors", theirs, b)):
+            for who, (fn, args) in contenders.items():
                 sync(device)
                 t0 = clock()
                 fn(*args)
                 sync(device)
                 if r >= warmup:
                     t[who].append(1000 * (clock() - t0))
-        o, th = summary(t["ours"]), summary(t["authors"])
+        times = {k: summary(v) for k, v in t.items()}
+        o = times["ours"]
         runs.append(
             {
                 "module": name,
@@ -119,19 +130,19 @@ def bench(
                 "dtype": str(dtype).replace("torch.", ""),
                 "tokens": "full" if valid == TOKENS else "scene",
                 "valid_tokens": valid,
-                "ours": o,
-                "authors": th,
-                "ratio": o["median_ms"] / th["median_ms"],
-                "ratio_min": o["min_ms"] / th["min_ms"],
+                **times,
+                **{f"ratio_vs_{k}": o["median_ms"] / v["median_ms"] for k, v in times.items() if k != "ours"},
+                "ratio_min_vs_authors": o["min_ms"] / times["authors"]["min_ms"],
                 "params_M": {
-                    "ours": round(sum(p.numel() for p in ours.parameters()) / 1e6, 3),
-                    "authors": round(sum(p.numel() for p in theirs.parameters()) / 1e6, 3),
+                    k: round(sum(p.numel() for p in m.parameters()) / 1e6, 3)
+                    for k, (m, _) in contenders.items()
                 },
             }
         )
+        ratios = "  ".join(f"{k} {v:.2f}" for k, v in runs[-1].items() if k.startswith("ratio_vs_"))
         print(
             f"{device} {name:10s} {runs[-1]['tokens']:5s} ours {o['median_ms']:7.2f} ms  authors "
-            f"{th['median_ms']:7.2f} ms  ratio {runs[-1]['ratio']:.2f} (min {runs[-1]['ratio_min']:.2f})",
+            f"{times['authors']['median_ms']:7.2f} ms  {ratios}",
             file=sys.stderr,
         )
     return runs
