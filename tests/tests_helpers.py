@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import threading
+
+import numpy as np
+
 from dspv2.models.dense_head import DenseHeadConfig
 from dspv2.models.qformer import QFormerConfig
 from dspv2.models.readout import ReadoutConfig
@@ -61,3 +67,53 @@ def tiny_dp3_policy(**kw):
     from dspv2.policies.base import make_policy
 
     return make_policy(tiny_dp3_config(**kw))
+
+
+def robot_range_stats(config=None):
+    """Normalization statistics of plausible robot vectors (chassis steps of a few cm, poses within
+    half a metre with any orientation, grippers 0..1) in ``config``'s feature layout (default: the
+    s1 embodiment, rot6d), so a random-init policy emits commands inside the embodiment's limits, as
+    a trained one does (identity statistics would give chassis steps of ~1 per control step)."""
+    from dspv2.embodiment import FeatureLayout, get_embodiment
+    from dspv2.normalization import feature_stats
+
+    features = config.features if config is not None else FeatureLayout(get_embodiment("s1"))
+    emb, rng, n = features.embodiment, np.random.default_rng(0), 256
+    vectors = np.zeros((n, emb.dim))
+    for c in emb.components:
+        s = emb.slice(c.name)
+        if c.kind == "se2_delta":
+            vectors[:, s] = rng.uniform([-0.02, -0.02, -0.05], [0.02, 0.02, 0.05], (n, 3))
+        elif c.kind == "pose":
+            vectors[:, s.start : s.start + 3] = rng.uniform([0.2, -0.3, 0.6], [0.5, 0.3, 1.0], (n, 3))
+            q = rng.normal(size=(n, 4))
+            vectors[:, s.start + 3 : s.stop] = q / np.linalg.norm(q, axis=1, keepdims=True)
+        else:
+            vectors[:, s] = rng.uniform(
+                c.low if c.low is not None else -1, c.high if c.high is not None else 1, (n, 1)
+            )
+    return feature_stats(features, vectors, vectors)
+
+
+@contextlib.contextmanager
+def serve_in_thread(runtime, **kwargs):
+    """``dspv2.serving.server.serve(runtime, "127.0.0.1", 0, **kwargs)`` in a thread; yields "host:port"."""
+    from dspv2.serving.server import serve
+
+    ready = threading.Event()
+    loop = asyncio.new_event_loop()
+
+    async def run():
+        with contextlib.suppress(asyncio.CancelledError):
+            await serve(runtime, "127.0.0.1", 0, ready, **kwargs)
+
+    task = loop.create_task(run())
+    thread = threading.Thread(target=loop.run_until_complete, args=(task,), daemon=True)
+    thread.start()
+    assert ready.wait(30), "the server did not start"
+    try:
+        yield f"127.0.0.1:{ready.port}"
+    finally:
+        loop.call_soon_threadsafe(task.cancel)
+        thread.join(10)
+        loop.close()
