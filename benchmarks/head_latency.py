@@ -107,7 +107,7 @@ def head_only(policy: Policy, obs: dict[str, torch.Tensor]):
     """A closure running only the action head from precomputed encoder outputs."""
     model, name = policy.model, policy.name
     o = dict(obs)
-    o[OBS_STATE] = policy.normalizers[OBS_STATE].normalize(o[OBS_STATE].float())
+    o[OBS_STATE] = policy.normalize(OBS_STATE, o[OBS_STATE])
     state = policy.policy_state(o[OBS_STATE])
     if name == "dspv2":
         cond, mask = model.encode(o, state)
