@@ -5,6 +5,7 @@ Example::
     dspv2 eval --checkpoint runs/quickstart --task PickAndPlace --episodes 20
     dspv2 eval --checkpoint runs/quickstart --task PickAndPlace --variant light --executor open_loop
     dspv2 eval --checkpoint runs/quickstart --task PickAndPlace --executor async --latency-ms 200
+    dspv2 eval --checkpoint runs/quickstart --task PickAndPlace --precision bf16
 
 Executors (the robot client runs the same code): ``open_loop`` executes n_action_steps of each
 chunk and waits for the next; ``ensemble`` averages every prediction of the current step;
@@ -39,6 +40,7 @@ def main(argv: list[str]) -> int:
     p.add_argument(
         "--blend-steps", dest="blend_steps", type=int, help="async: steps to blend into a new chunk"
     )
+    p.add_argument("--precision", choices=["fp32", "bf16"], help="inference precision (default fp32)")
     p.add_argument("--videos", type=int)
     p.add_argument("--out", help="output folder")
     p.add_argument("--config", help="YAML with EvalConfig fields")
@@ -49,7 +51,7 @@ def main(argv: list[str]) -> int:
     args = p.parse_args(argv)
     overrides = [f"checkpoint={args.checkpoint}", *args.overrides]
     keys = ("task", "variant", "episodes", "seed", "execution", "latency_ms", "request_at", "blend_steps")
-    for key in (*keys, "videos", "out"):
+    for key in (*keys, "precision", "videos", "out"):
         if getattr(args, key) is not None:
             overrides.append(f"{key}={getattr(args, key)}")
     try:

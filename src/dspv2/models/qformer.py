@@ -11,7 +11,8 @@ with an input LayerNorm + dropout on Q as BERT's embedding layer does). Differen
 - No extra learned absolute position ids on the queries: the voxel order is arbitrary, so slot ids
   carry no meaning beyond what Q_learn already gives each slot.
 - Outputs at padded slots are set to zero, so nothing downstream can pick up values that were computed
-  from padding.
+  from padding. Inference skips the slots that are padding in every sample (:func:`valid_prefix`):
+  the same outputs, for the work of the tokens there are (a scene rarely fills all 300).
 - Q_learn is initialised N(0, query_init_std²) with std 1 as the authors: the same scale as the
   sine-cosine Pos_P (RMS ≈ 0.7), so neither term drowns the other in the input LayerNorm.
 """
@@ -32,6 +33,7 @@ from dspv2.models.transformer import (
     check_padding_mask,
     check_tokens,
     init_weights,
+    valid_prefix,
 )
 
 
@@ -105,12 +107,16 @@ class QFormer(nn.Module):
                 )
             memory = memory + image_pos  # keys and values are both F_I + Pos_I (paper eq. 2)
 
-        q = self.input_dropout(self.input_norm(self.queries + voxel_pos))  # Q = Q_learn + Pos_P
+        n = valid_prefix(voxel_padding_mask, N)
+        mask = None if voxel_padding_mask is None else voxel_padding_mask[:, :n]
+        q = self.input_dropout(self.input_norm(self.queries[:, :n] + voxel_pos[:, :n]))  # Q = Q_learn + Pos_P
         for layer in self.layers:
-            q = layer(q, memory, tgt_padding_mask=voxel_padding_mask)
-        fused = self.final_norm(q) + voxel_tokens  # F_V = QFormer(Q) + F_P
-        if voxel_padding_mask is not None:
-            fused = fused.masked_fill(voxel_padding_mask[..., None], 0.0)
+            q = layer(q, memory, tgt_padding_mask=mask)
+        fused = self.final_norm(q) + voxel_tokens[:, :n]  # F_V = QFormer(Q) + F_P
+        if mask is not None:
+            fused = fused.masked_fill(mask[..., None], 0.0)
+        if n < N:
+            fused = torch.cat([fused, fused.new_zeros(B, N - n, D)], dim=1)
         return fused
 
 
@@ -119,7 +125,8 @@ def capture_cross_attention(qformer: QFormer) -> Iterator[list[Tensor]]:
     """Record the Q-former's cross-attention weights while the context is open (viewer, analysis).
 
     Yields a list that receives, for every forward pass and layer, the weights (B, heads, N voxel
-    queries, M image tokens), each row summing to 1. They are recomputed in a forward hook from the
+    queries, M image tokens), each row summing to 1 (zero for the trailing slots that are padding in
+    every sample, which inference skips). They are recomputed in a forward hook from the
     inputs each cross-attention layer received, so the default forward pass (fused
     scaled-dot-product attention) is the same computation at the same speed with or without it.
     """
@@ -135,7 +142,9 @@ def capture_cross_attention(qformer: QFormer) -> Iterator[list[Tensor]]:
         logits = (q @ k.transpose(-1, -2)) / math.sqrt(D // heads)
         if mask is not None:
             logits = logits.masked_fill(mask[:, None, None, :], float("-inf"))
-        weights.append(logits.softmax(-1).detach())
+        w = logits.softmax(-1).detach()
+        skipped = qformer.cfg.num_queries - Lq  # trailing all-padding slots that inference skips
+        weights.append(torch.cat([w, w.new_zeros(B, heads, skipped, w.shape[-1])], 2) if skipped > 0 else w)
 
     handles = [layer.cross_attn.register_forward_hook(hook) for layer in qformer.layers]
     try:
