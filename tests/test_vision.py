@@ -212,3 +212,24 @@ def test_config_round_trip_and_paper_defaults():
         112,
         112,
     )
+
+
+def test_conv_patch_encoder_gives_the_vit_token_layout():
+    from dspv2.models.vision import VisionEncoder, VisionEncoderConfig
+
+    cfg = VisionEncoderConfig(
+        backbone="conv", pretrained=None, finetune="full", num_views=2, image_size=(28, 42), patch_size=14
+    )
+    enc = VisionEncoder(16, cfg)
+    imgs = torch.rand(3, 2, 3, 28, 42)
+    feats, pos = enc(imgs)
+    assert feats.shape == (3, 2 * 2 * 3, 16) and pos.shape == (1, 12, 16)
+    # one token per 14 px cell: changing the top-left cell of view 0 changes token 0 most
+    other = imgs.clone()
+    other[:, 0, :, :14, :14] = 1.0 - other[:, 0, :, :14, :14]
+    delta = (enc(other)[0] - feats).abs().sum(-1)[0]
+    assert int(delta.argmax()) == 0 and float(delta[6:].abs().max()) == 0.0  # view 1 untouched
+    feats.square().mean().backward()
+    assert all(p.grad is not None for p in enc.backbone.parameters())
+    with pytest.raises(ValueError, match="trains from scratch"):
+        VisionEncoderConfig(backbone="conv")

@@ -26,6 +26,7 @@ import torch
 from torch import Tensor, nn
 from transformers import Dinov2Config, Dinov2Model
 
+BackboneKind = Literal["dinov2", "conv"]
 FinetuneMode = Literal["lora", "full", "frozen"]
 FINETUNE_MODES: tuple[str, ...] = ("lora", "full", "frozen")
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -34,8 +35,16 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 @dataclass
 class VisionEncoderConfig:
-    """2D encoder settings. The backbone-size fields are used only when ``pretrained`` is None."""
+    """2D encoder settings. The backbone-size fields are used only when ``pretrained`` is None.
 
+    ``backbone="conv"`` replaces DINOv2 by a small convolutional patch encoder (:class:`ConvPatchEncoder`)
+    with the same output layout, one token per ``patch_size`` cell: without pretrained weights a ViT
+    trained from scratch on a few thousand frames learns slowly, while convolutions bring locality
+    for free. ``conv_channels`` are its stage widths (each stage halves the resolution).
+    """
+
+    backbone: BackboneKind = "dinov2"
+    conv_channels: tuple[int, ...] = (32, 64, 128)
     pretrained: str | None = "facebook/dinov2-base"
     finetune: FinetuneMode = "lora"
     num_views: int = 4
@@ -59,6 +68,14 @@ class VisionEncoderConfig:
     def __post_init__(self) -> None:
         if self.pretrained is not None and not str(self.pretrained).strip():
             raise ValueError("pretrained must be a hub id, a local folder, or None (random init)")
+        if self.backbone not in ("dinov2", "conv"):
+            raise ValueError(f"backbone must be 'dinov2' or 'conv', got {self.backbone!r}")
+        self.conv_channels = tuple(int(c) for c in self.conv_channels)
+        if self.backbone == "conv":
+            if not self.conv_channels or min(self.conv_channels) < 1:
+                raise ValueError(f"conv_channels must be positive widths, got {self.conv_channels}")
+            if self.pretrained is not None or self.finetune == "lora":
+                raise ValueError("backbone='conv' trains from scratch: set pretrained=null and finetune=full")
         if self.finetune not in FINETUNE_MODES:
             raise ValueError(f"finetune must be one of {list(FINETUNE_MODES)}, got {self.finetune!r}")
         if self.num_views < 1:
@@ -113,6 +130,37 @@ def build_backbone(cfg: VisionEncoderConfig, backbone_config: Dinov2Config | Non
     return Dinov2Model(config)
 
 
+class ConvPatchEncoder(nn.Module):
+    """images (N, 3, H, W) -> (N, L, C) patch tokens, L = (H / p) * (W / p), like a ViT's last layer.
+
+    Stages of [3x3 stride-2 conv, GroupNorm, GELU, 3x3 conv, GroupNorm, GELU] halve the resolution
+    each; an adaptive average pool then gives one token per ``patch`` cell. It has no prefix tokens.
+    """
+
+    def __init__(self, channels: tuple[int, ...], image_size: tuple[int, int], patch: int) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        c_in = 3
+        for c in channels:
+            groups = 8 if c % 8 == 0 else 1
+            layers += [
+                nn.Conv2d(c_in, c, 3, stride=2, padding=1, bias=False),
+                nn.GroupNorm(groups, c),
+                nn.GELU(),
+                nn.Conv2d(c, c, 3, padding=1, bias=False),
+                nn.GroupNorm(groups, c),
+                nn.GELU(),
+            ]
+            c_in = c
+        self.net = nn.Sequential(*layers)
+        self.grid = (image_size[0] // patch, image_size[1] // patch)
+        self.hidden_size = c_in
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = nn.functional.adaptive_avg_pool2d(self.net(x), self.grid)
+        return y.flatten(2).transpose(1, 2)
+
+
 def default_lora_targets(backbone_config: Dinov2Config) -> tuple[str, ...]:
     mlp = ("gate_proj", "up_proj", "down_proj") if backbone_config.use_swiglu_ffn else ("fc1", "fc2")
     return ("q_proj", "k_proj", "v_proj", "o_proj", *mlp)
@@ -131,23 +179,29 @@ class VisionEncoder(nn.Module):
         cfg = cfg or VisionEncoderConfig()
         self.cfg = cfg
         self.dim_model = dim_model
-        self.backbone = build_backbone(cfg, backbone_config)
-        bcfg = self.backbone.config
-        self.patch_size = int(bcfg.patch_size)
-        check_patch_divisibility(cfg.image_size, self.patch_size)
         H, W = cfg.image_size
+        if cfg.backbone == "conv":
+            self.backbone = ConvPatchEncoder(cfg.conv_channels, cfg.image_size, cfg.patch_size)
+            self.patch_size, self.num_prefix_tokens = cfg.patch_size, 0
+            hidden = self.backbone.hidden_size
+        else:
+            self.backbone = build_backbone(cfg, backbone_config)
+            bcfg = self.backbone.config
+            self.patch_size = int(bcfg.patch_size)
+            # CLS (+ registers) come before the patches
+            self.num_prefix_tokens = 1 + int(getattr(bcfg, "num_register_tokens", 0) or 0)
+            hidden = int(bcfg.hidden_size)
+        check_patch_divisibility(cfg.image_size, self.patch_size)
         self.num_patches = (H // self.patch_size) * (W // self.patch_size)  # L per view
-        self.num_prefix_tokens = 1 + int(getattr(bcfg, "num_register_tokens", 0) or 0)  # CLS (+ registers)
 
-        # The mask token is used only by DINOv2's masked-image pretraining; it never gets a gradient.
-        if self.backbone.embeddings.mask_token is not None:
+        if cfg.backbone == "dinov2" and self.backbone.embeddings.mask_token is not None:
+            # used only by DINOv2's masked-image pretraining; it never gets a gradient
             self.backbone.embeddings.mask_token.requires_grad_(False)
         if cfg.finetune == "frozen":
             self.backbone.requires_grad_(False)
         elif cfg.finetune == "lora":
             self._add_lora(cfg)
 
-        hidden = int(bcfg.hidden_size)
         self.proj = nn.Identity() if hidden == dim_model else nn.Linear(hidden, dim_model)
         self.pos = nn.Parameter(
             torch.randn(1, cfg.num_views * self.num_patches, dim_model) * cfg.pos_init_std
@@ -193,7 +247,10 @@ class VisionEncoder(nn.Module):
         x = (x - self.mean) / self.std
 
         with torch.set_grad_enabled(torch.is_grad_enabled() and self.cfg.finetune != "frozen"):
-            hidden = self.backbone(pixel_values=x).last_hidden_state  # (B·V, prefix + L, hidden)
+            if self.cfg.backbone == "conv":
+                hidden = self.backbone(x)  # (B·V, L, hidden)
+            else:
+                hidden = self.backbone(pixel_values=x).last_hidden_state  # (B·V, prefix + L, hidden)
         if hidden.shape[1] != self.num_prefix_tokens + self.num_patches:
             raise RuntimeError(
                 f"backbone returned {hidden.shape[1]} tokens, expected {self.num_prefix_tokens} prefix + "

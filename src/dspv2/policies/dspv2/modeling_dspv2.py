@@ -127,7 +127,8 @@ class DSPv2Policy(Policy):
         if restore and config.vision_backbone is not None:
             backbone = Dinov2Config(**config.vision_backbone)
         self.model = self.model_class(config, len(names), feats.dim, names, backbone)
-        config.vision_backbone = self.model.vision_encoder.backbone.config.to_dict()
+        if config.vision.backbone == "dinov2":
+            config.vision_backbone = self.model.vision_encoder.backbone.config.to_dict()
 
     @classmethod
     def build_for_loading(cls, config: DSPv2Config, stats: NormalizationStats) -> DSPv2Policy:
