@@ -7,6 +7,7 @@ command is added by one line in :data:`COMMANDS` and imports only what it needs.
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -27,13 +28,17 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 def _usage() -> str:
     width = max(len(c) for c in COMMANDS)
-    lines = ["usage: dspv2 <command> [options]   (dspv2 <command> --help for details)", "", "commands:"]
-    lines += [f"  {name.ljust(width)}  {help_}" for name, (_, help_) in COMMANDS.items()]
+    lines = ["usage: dspv2 [--debug] <command> [options]   (dspv2 <command> --help for details)", ""]
+    lines += ["commands:"] + [f"  {name.ljust(width)}  {help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += ["", "Errors in configs, files and folders are reported as one line; --debug (or DSPV2_DEBUG=1)"]
+    lines += ["shows the traceback instead."]
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv or os.environ.get("DSPV2_DEBUG", "") not in ("", "0")
+    argv = [a for a in argv if a != "--debug"]
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_usage())
         return 0
@@ -46,8 +51,21 @@ def main(argv: list[str] | None = None) -> int:
     if name not in COMMANDS:
         print(f"dspv2: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
-    module = importlib.import_module(COMMANDS[name][0])
-    return int(module.main(rest) or 0)
+    try:
+        module = importlib.import_module(COMMANDS[name][0])
+        return int(module.main(rest) or 0)
+    except KeyboardInterrupt:
+        print(f"dspv2 {name}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as err:
+        from dspv2.configs import ConfigError
+        from dspv2.errors import user_message
+
+        message = None if debug else user_message(err)
+        if message is None:
+            raise
+        print(f"dspv2 {name}: error: {message}", file=sys.stderr)
+        return 2 if isinstance(err, ConfigError) else 1
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""The episode format (DESIGN §3): one HDF5 file per demonstration, the contract between the
+"""The episode format: one HDF5 file per demonstration, the contract between the
 simulator's collector, the importers and preprocessing.
 
 Layout (full description with units and frames in ``docs/episode_format.md``)::
@@ -25,7 +25,6 @@ import contextlib
 import math
 import os
 import re
-import uuid
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,6 +35,8 @@ import numpy as np
 from tqdm import tqdm
 
 from dspv2.embodiment import Embodiment, get_embodiment
+from dspv2.errors import UserError
+from dspv2.safe_io import check_disk_full, discard, ensure_free_space, temp_path, writing_h5
 
 FORMAT_NAME = "dspv2-episode"
 FORMAT_VERSION = 1
@@ -52,7 +53,7 @@ _EPISODE_NAME_RE = re.compile(r"^episode_(\d+)\.hdf5$")
 MetadataValue = str | int | float | bool
 
 
-class EpisodeError(ValueError):
+class EpisodeError(UserError, ValueError):
     """An episode (file or in-memory) breaks the format. ``path`` and ``field`` say where."""
 
     def __init__(self, message: str, path: str | os.PathLike | None = None, field: str | None = None):
@@ -360,9 +361,11 @@ def _copy_frames(
 ) -> None:
     """Stream ``src`` into ``dst`` in ~64 MB blocks, checking what a lazy source actually returns."""
     n = dst.shape[0]
-    step = _frame_block(int(np.prod(frame_shape)) * dst.dtype.itemsize)
+    frame_bytes = int(np.prod(frame_shape)) * dst.dtype.itemsize
+    step = _frame_block(frame_bytes)
     for start in range(0, n, step):
         stop = min(n, start + step)
+        ensure_free_space(dst.file.filename, (stop - start) * frame_bytes)  # HDF5 cannot survive ENOSPC
         block = np.asarray(src[start:stop])
         if block.shape != (stop - start, *frame_shape) or block.dtype != dst.dtype:
             raise EpisodeError(
@@ -376,6 +379,7 @@ def _copy_frames(
 
 
 def _write_contents(f: h5py.File, ep: Episode, comp: dict[str, Any], progress: bool, desc: str) -> None:
+    ensure_free_space(f.filename, 0)
     f.attrs["format"] = FORMAT_NAME
     f.attrs["version"] = FORMAT_VERSION
     f.attrs["embodiment"] = ep.embodiment
@@ -433,8 +437,10 @@ def write_episode(
     is a same-filesystem rename) and is removed if anything fails, so no partial file is ever
     left. Without ``overwrite`` the final step is a hard link, which fails atomically if ``path``
     appeared meanwhile (e.g. a parallel collector picked the same name): an existing file is never
-    replaced. Images are chunked one frame per chunk so that random frame access decompresses one
-    frame. gzip (default, level 1) is readable by any HDF5 tool; lzf is ~4x faster but h5py-only.
+    replaced. A full disk raises :class:`~dspv2.safe_io.DiskFullError` naming ``path`` (and leaves
+    no temporary behind). Images are chunked one frame per chunk so that random frame access
+    decompresses one frame. gzip (default, level 1) is readable by any HDF5 tool; lzf is ~4x
+    faster but h5py-only.
     """
     path = Path(path)
     if path.suffix != EPISODE_SUFFIX:
@@ -444,19 +450,24 @@ def write_episode(
     episode.validate(embodiment)
     comp = _compression_kwargs(compression, compression_level)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.{uuid.uuid4().hex[:12]}.tmp"
+    tmp = temp_path(path)
     try:
-        with h5py.File(tmp, "w") as f:
+        with writing_h5(tmp, path) as f:
             _write_contents(f, episode, comp, progress, desc=path.name)
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
+        try:
+            with open(tmp, "rb") as fh:
+                os.fsync(fh.fileno())
+        except OSError as err:
+            check_disk_full(path, err)
+            raise
         if overwrite:
             os.replace(tmp, path)
         else:
             _link_no_clobber(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    except BaseException:
+        discard(tmp)
+        raise
+    tmp.unlink(missing_ok=True)  # after the hard link, the temporary name is a second link
     return path
 
 
@@ -742,6 +753,27 @@ def read_episode(
     """Read and validate a whole episode (``cameras`` = subset to load, default all)."""
     with EpisodeReader(path, embodiment=embodiment) as reader:
         return reader.to_episode(cameras=cameras, load_images=load_images)
+
+
+def verify_episode(path: str | os.PathLike) -> None:
+    """Open, validate and read back *every* byte of an episode; raise EpisodeError naming the part.
+
+    Opening checks the schema and the small arrays only; damage inside image data shows up only
+    when that frame is read. This reads all frames (in ~64 MB blocks), so it costs about as much
+    as decompressing the file once: use it before reusing a file that a crash or a bad disk may
+    have damaged.
+    """
+    with EpisodeReader(path) as reader:
+        for name in reader.camera_names:
+            for key in ("rgb", "depth"):
+                if key == "depth" and not reader.has_depth(name):
+                    continue
+                dset = reader._camera(name)[key]
+                step = _frame_block(int(np.prod(dset.shape[1:])) * dset.dtype.itemsize)
+                for start in range(0, dset.shape[0], step):
+                    reader._frames(name, key, slice(start, start + step))
+        for key in reader.extra_names:
+            reader.extra(key)
 
 
 # ---------------------------------------------------------------------------------- folders

@@ -21,11 +21,11 @@ Cache layout::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import os
 import sys
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -39,6 +39,15 @@ from dspv2.data.episode import EpisodeError, EpisodeReader, list_episodes
 from dspv2.normalization import NormalizationStats, compute_stats
 from dspv2.observation import ObservationSpec, cloud_voxels, resize_images, sample_points
 from dspv2.pointcloud import PointCloudConfig
+from dspv2.safe_io import (
+    DiskFullError,
+    discard,
+    ensure_free_space,
+    remove_stale_temporaries,
+    temp_path,
+    writing_h5,
+)
+from dspv2.workers import parallel_map
 
 CACHE_FORMAT = "dspv2-cache"
 CACHE_VERSION = 1
@@ -49,9 +58,11 @@ class PreprocessConfig:
     """Settings of a training cache.
 
     Args:
-        episodes: folder of episode files (DESIGN §3).
+        episodes: folder of episode files (``docs/episode_format.md``).
         out: cache folder.
-        views: RGB views to keep, in policy order (None = the episodes' embodiment order).
+        views: RGB views to keep, in policy order (None = the cameras of the first episode, in the
+            embodiment's order). Every episode must have every view: one that lacks a camera is
+            reported as failed, never cached without it.
         image_size: (H, W) the images are resized to (the policy's input size).
         pointcloud: depth -> base-frame cloud -> crop -> voxel settings (None = no point cloud).
         depth_camera: which camera's depth becomes the cloud.
@@ -125,25 +136,33 @@ def process_episode(source: Path, cfg: PreprocessConfig, config_hash: str) -> di
     status = None if cfg.overwrite else _up_to_date(target, source, config_hash)
     if status is True:
         with h5py.File(target, "r") as f:
-            return {"name": source.stem, "status": "cached", **json.loads(f.attrs["index"])}
+            index = json.loads(f.attrs["index"])
+        if not cfg.views or index.get("views") == list(cfg.views):
+            return {"name": source.stem, "status": "cached", **index}
+        # cached with other views (an older dspv2 dropped missing cameras): derived data, rebuild it
     comp = None if cfg.compression == "none" else cfg.compression
     rng = np.random.default_rng(int(hashlib.sha256(source.stem.encode()).hexdigest()[:8], 16))
     with EpisodeReader(source) as ep:
         if cfg.only_successful and not ep.success:
             return {"name": source.stem, "status": "skipped", "reason": "not successful"}
-        order = [c.name for c in ep.embodiment.cameras] if ep.embodiment is not None else []
-        views = cfg.views or [v for v in order if v in ep.camera_names] or ep.camera_names
+        views = cfg.views or default_views(ep)
         missing = [v for v in views if v not in ep.camera_names]
         if missing:
-            raise EpisodeError(f"lacks cameras {missing} (has {ep.camera_names})", source, "/cameras")
+            raise EpisodeError(
+                f"lacks camera(s) {missing} that the cache holds for every episode (views {views}; "
+                f"this file has {ep.camera_names}); drop the file or set views= to the cameras all have",
+                source,
+                f"/cameras/{missing[0]}",
+            )
         n = ep.num_frames
-        tmp = target.parent / f".{target.name}.{uuid.uuid4().hex[:8]}.tmp"
+        tmp = temp_path(target)
         target.parent.mkdir(parents=True, exist_ok=True)
         try:
-            with h5py.File(tmp, "w") as f:
+            with writing_h5(tmp, target) as f:
                 for key in ("state", "action", "chassis_world"):
                     f.create_dataset(key, data=getattr(ep, key))
                 h, w = cfg.image_size
+                ensure_free_space(target, n * len(views) * 3 * h * w)  # HDF5 cannot survive ENOSPC
                 for v in views:
                     d = f.create_dataset(
                         f"images/{v}", (n, 3, h, w), np.uint8, chunks=(1, 3, h, w), compression=comp
@@ -181,6 +200,7 @@ def process_episode(source: Path, cfg: PreprocessConfig, config_hash: str) -> di
                     chans = 6 if cfg.voxel_colors else 3
                     coords = np.concatenate(coords_all) if coords_all else np.zeros((0, 3), np.int32)
                     feats = np.concatenate(feats_all) if feats_all else np.zeros((0, chans), np.float32)
+                    ensure_free_space(target, coords.nbytes + feats.nbytes + sum(p.nbytes for p in points))
                     chunk = (max(1, min(len(coords), 65536)), 3)
                     f.create_dataset("voxels/coords", data=coords, chunks=chunk, compression=comp)
                     f.create_dataset(
@@ -208,10 +228,34 @@ def process_episode(source: Path, cfg: PreprocessConfig, config_hash: str) -> di
                 f.attrs["source_fingerprint"] = _fingerprint(source)
                 f.attrs["index"] = json.dumps(index)
             os.replace(tmp, target)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
+        except BaseException:
+            discard(tmp)
+            raise
     return {"name": source.stem, "status": "written", **index}
+
+
+def default_views(ep: EpisodeReader) -> list[str]:
+    """The cameras of an episode in the embodiment's order (what a cache holds when views=None)."""
+    order = [c.name for c in ep.embodiment.cameras] if ep.embodiment is not None else []
+    return [v for v in order if v in ep.camera_names] + [v for v in ep.camera_names if v not in order]
+
+
+def _cache_views(cfg: PreprocessConfig, sources: list[Path], meta_path: Path) -> list[str]:
+    """The views every episode of the cache must have: configured, kept from the existing cache,
+    or those of the first readable episode."""
+    if cfg.views:
+        return list(cfg.views)
+    if meta_path.is_file() and not cfg.overwrite:
+        old = json.loads(meta_path.read_text())
+        if old.get("views"):
+            return list(old["views"])
+    for source in sources:
+        try:
+            with EpisodeReader(source) as ep:
+                return default_views(ep)
+        except (EpisodeError, OSError):
+            continue  # reported when its turn comes
+    return []
 
 
 def _init_pool_worker() -> None:
@@ -224,6 +268,8 @@ def _worker(args: tuple[Path, PreprocessConfig, str]) -> dict[str, Any]:
     source, cfg, config_hash = args
     try:
         return process_episode(source, cfg, config_hash)
+    except DiskFullError:
+        raise  # stops the whole run: every further episode would fail the same way
     except (EpisodeError, FileNotFoundError, OSError, ValueError, KeyError) as err:
         return {"name": source.stem, "status": "error", "error": f"{type(err).__name__}: {err}"}
 
@@ -244,7 +290,10 @@ def preprocess(cfg: PreprocessConfig) -> dict[str, Any]:
                 f"{config_hash}); use a new --out folder or --overwrite"
             )
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [(s, cfg, config_hash) for s in sources]
+    remove_stale_temporaries(out / "episodes")  # left by a killed run
+    views = _cache_views(cfg, sources, meta_path)
+    job_cfg = dataclasses.replace(cfg, views=views or None)  # same hash: views=None resolves to these
+    jobs = [(s, job_cfg, config_hash) for s in sources]
     results: list[dict[str, Any]] = []
     bar = tqdm(total=len(jobs), desc="preprocess", unit="ep", disable=not cfg.progress)
     if cfg.workers == 1:
@@ -252,19 +301,9 @@ def preprocess(cfg: PreprocessConfig) -> dict[str, Any]:
             results.append(_worker(job))
             bar.update(1)
     else:
-        import multiprocessing as mp
-
-        pool = mp.get_context("spawn").Pool(cfg.workers, initializer=_init_pool_worker)
-        try:
-            for res in pool.imap_unordered(_worker, jobs):
-                results.append(res)
-                bar.update(1)
-            pool.close()  # clean exit of the workers (terminate() leaks their semaphores)
-        except BaseException:
-            pool.terminate()
-            raise
-        finally:
-            pool.join()
+        for _, res in parallel_map(_worker, jobs, cfg.workers, _init_pool_worker, what="episode"):
+            results.append(res)
+            bar.update(1)
     bar.close()
     results.sort(key=lambda r: r["name"])
     episodes = {
@@ -278,6 +317,7 @@ def preprocess(cfg: PreprocessConfig) -> dict[str, Any]:
         "version": CACHE_VERSION,
         "config_hash": config_hash,
         "config": to_dict(cfg),
+        "views": views,
         "episodes": episodes,
         "errors": errors,
         "counts": {

@@ -4,8 +4,11 @@
         [--image-size 96] [--seed-start 0] [--noise 0.5] [--keep-failures]
 
 Each episode is seeded by its index (``seed = seed_start + i``) and written to
-``<out>/episode_<seed>.hdf5`` (DESIGN §3; see :mod:`dspv2.data.episode`), so parallel collectors
-with disjoint seed ranges never collide and a run can be resumed (existing files are skipped).
+``<out>/episode_<seed>.hdf5`` (see :mod:`dspv2.data.episode`), so parallel collectors with
+disjoint seed ranges never collide and a run can be resumed: an existing file is reused only if it
+was recorded with the same settings (task, variant, image size, expert settings) and reads back
+completely. A worker that dies stops the run with an error (the finished files stay valid), a full
+disk stops it at the first episode that does not fit, and workers die with the command.
 Frame ``t`` holds the observation before action ``t`` and action ``t``; the observation after the
 last action is not stored. Head depth is stored as uint16 millimetres (0 = invalid). Per-step stage
 flags go to ``extras/stage_<name>`` (the flags as of frame ``t``).
@@ -21,7 +24,16 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from dspv2.data.episode import CameraData, Episode, episode_filename, write_episode
+from dspv2.data.episode import (
+    CameraData,
+    Episode,
+    EpisodeError,
+    episode_filename,
+    verify_episode,
+    write_episode,
+)
+from dspv2.safe_io import remove_stale_temporaries
+from dspv2.workers import parallel_map
 
 
 def depth_to_mm(depth: np.ndarray) -> np.ndarray:
@@ -103,36 +115,65 @@ def _init_worker(base: dict[str, Any]) -> None:
 
 
 def _record_seed(seed: int) -> dict[str, Any]:
-    """Record one seed with this process's environment; returns its outcome."""
+    """Record one seed with this process's environment; returns its outcome.
+
+    An existing file is reused only after every byte of it has been read back (a file damaged in
+    the middle opens fine and fails only where the damage is); a damaged one is reported, never
+    replaced or deleted.
+    """
     job = _WORKER
     path = Path(job["out"]) / episode_filename(seed)
     if path.exists() and not job["overwrite"]:
+        try:
+            verify_episode(path)
+        except EpisodeError as err:
+            return {"seed": seed, "status": "damaged", "error": str(err)}
         return {"seed": seed, "status": "skipped"}
     episode = record_episode(job["env"], seed, job["expert_kwargs"])
     if not episode.success and not job["keep_failures"]:
         return {"seed": seed, "status": "unsuccessful"}
+    episode.metadata["collect_settings"] = json.dumps(recorded_settings(job), sort_keys=True)
     write_episode(path, episode, overwrite=job["overwrite"])
     return {"seed": seed, "status": "written" if episode.success else "written_unsuccessful"}
 
 
-def _check_existing(path: Path, task: str, variant: str | None, image_size: int) -> None:
+# settings of a collection that do not change what an episode file holds
+_NOT_RECORDED = frozenset({"out", "overwrite", "keep_failures"})
+
+
+def recorded_settings(base: dict[str, Any]) -> dict[str, Any]:
+    """Everything that decides an episode's content (stored with it, compared when reusing it)."""
+    return {k: v for k, v in base.items() if k not in _NOT_RECORDED and k != "env"}
+
+
+def _check_existing(path: Path, base: dict[str, Any]) -> None:
+    """Refuse to reuse ``path`` unless it was recorded with exactly these settings."""
     import h5py
 
+    want = recorded_settings(base)
     try:
         with h5py.File(path, "r") as f:
-            got = (
-                f.attrs.get("task"),
-                f.attrs.get("variant") or "",
-                int(f["metadata"].attrs.get("image_size", -1)),
-            )
-    except (OSError, KeyError) as err:
+            meta = f["metadata"].attrs
+            stored = meta.get("collect_settings")
+            if stored is not None:
+                got = json.loads(stored)
+            else:  # written before the settings were stored: the attributes that existed then
+                got = {
+                    "task": f.attrs.get("task"),
+                    "variant": f.attrs.get("variant") or None,
+                    "image_size": int(meta.get("image_size", -1)),
+                    "expert_kwargs": json.loads(meta.get("expert_kwargs", "{}")),
+                }
+                want = {k: want.get(k) for k in got}
+    except (OSError, KeyError, ValueError) as err:
         raise ValueError(
             f"{path} exists but cannot be read ({err}); move it away or pass overwrite"
         ) from None
-    want = (task, variant or "", image_size)
-    if got[0] != want[0] or got[1] != want[1] or (got[2] != -1 and got[2] != want[2]):
+    if got != want:
+        keys = sorted(k for k in set(got) | set(want) if got.get(k) != want.get(k))
+        diff = ", ".join(f"{k}: {got.get(k)!r} there, {want.get(k)!r} now" for k in keys)
         raise ValueError(
-            f"{path} holds (task, variant, image size) = {got}, not {want}; use another output folder "
+            f"{path} was recorded with other settings ({diff}); use another output folder "
             "(existing episodes are never replaced silently)"
         )
 
@@ -166,12 +207,8 @@ def collect(
         raise ValueError("episodes and workers must be >= 1")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(out)  # left by a killed run; a live parallel collector's are kept
     seeds = [seed_start + i for i in range(episodes)]
-    if not overwrite:  # existing files are reused: they must be what this call would have written
-        for seed in seeds:
-            path = out / episode_filename(seed)
-            if path.exists():
-                _check_existing(path, task, variant, image_size)
     base = {
         "task": task,
         "variant": variant,
@@ -181,6 +218,11 @@ def collect(
         "keep_failures": keep_failures,
         "overwrite": overwrite,
     }
+    if not overwrite:  # existing files are reused: they must be what this call would have written
+        for seed in seeds:
+            path = out / episode_filename(seed)
+            if path.exists():
+                _check_existing(path, base)
     workers = min(workers, episodes)
     outcomes: list[dict[str, Any]] = []
     label = f"collect {task}" + (f" ({workers} workers)" if workers > 1 else "")
@@ -194,24 +236,21 @@ def collect(
         finally:
             _WORKER.pop("env").close()
     else:
-        import multiprocessing as mp
-
-        pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(base,))
-        try:
-            for outcome in pool.imap_unordered(_record_seed, seeds):
-                outcomes.append(outcome)
-                bar.update(1)
-            pool.close()  # let the workers exit cleanly (terminate() leaks their semaphores)
-        except BaseException:
-            pool.terminate()
-            raise
-        finally:
-            pool.join()
+        for _, outcome in parallel_map(_record_seed, seeds, workers, _init_worker, (base,), "episode"):
+            outcomes.append(outcome)
+            bar.update(1)
     bar.close()
     counts = {
         k: sum(o["status"] == k for o in outcomes)
         for k in ("written", "written_unsuccessful", "skipped", "unsuccessful")
     }
+    damaged = sorted((o["seed"], o["error"]) for o in outcomes if o["status"] == "damaged")
+    if damaged:
+        raise EpisodeError(
+            f"{len(damaged)} existing episode file(s) in {out} are damaged and were left as they are "
+            f"(the other seeds were recorded): {'; '.join(err for _, err in damaged)}. Move them away "
+            "and run again to record those seeds anew"
+        )
     return {"task": task, "variant": variant, "out": str(out), **counts}
 
 
@@ -245,6 +284,8 @@ def main(argv: list[str] | None = None) -> int:
             overwrite=args.overwrite,
             workers=args.workers,
         )
+    except EpisodeError:
+        raise  # damaged files found: one line from the command line's error handler, exit 1
     except ValueError as err:
         parser.error(str(err))
     print(json.dumps(summary))

@@ -13,8 +13,10 @@ from typing import Any
 
 from tqdm import tqdm
 
+from dspv2.errors import UserError
 
-class SourceFormatError(ValueError):
+
+class SourceFormatError(UserError, ValueError):
     """A source recording is corrupt, truncated or not in the expected layout. The message names
     the file and the field (HDF5 path) at fault."""
 
