@@ -11,6 +11,8 @@ import torch  # noqa: E402
 
 torch.set_num_threads(2)
 
+pytest_plugins = ["fault_table"]  # @pytest.mark.fault tests -> the table in docs/reliability.md
+
 
 @pytest.fixture(autouse=True)
 def _seed():

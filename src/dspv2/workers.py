@@ -62,6 +62,12 @@ def _start_watchdog(parent_pid: int, period_s: float = 1.0) -> None:
 
 def _init_worker(parent_pid: int, initializer: Callable[..., Any] | None, initargs: tuple[Any, ...]) -> None:
     die_with_parent(parent_pid)
+    from tqdm import tqdm
+
+    # tqdm's default lock is a multiprocessing semaphore: a worker killed while holding its
+    # registration makes the resource tracker warn of a "leaked semaphore". Bars in a worker
+    # only need a thread lock.
+    tqdm.set_lock(threading.RLock())
     if initializer is not None:
         initializer(*initargs)
 
@@ -88,8 +94,9 @@ def parallel_map(
         initializer=_init_worker,
         initargs=(os.getpid(), initializer, initargs),
     )
+    futures: dict[Future, T] = {}
     try:
-        futures: dict[Future, T] = {pool.submit(fn, item): item for item in items}
+        futures = {pool.submit(fn, item): item for item in items}
         pending = set(futures)
         while pending:
             done, pending = wait(pending, return_when=FIRST_COMPLETED)
@@ -110,6 +117,7 @@ def parallel_map(
                 ) from None
     except BaseException:  # a job's error (a full disk among them), Ctrl-C, or the caller stopped
         pool.shutdown(wait=True, cancel_futures=True)
+        del pool, futures  # free the queues' semaphores now, not at exit (a "leaked semaphore" warning)
         raise
     else:
         pool.shutdown(wait=True)

@@ -194,12 +194,16 @@ class ChunkDataset(torch.utils.data.Dataset):
 
     def _check_compatible(self) -> None:
         cfg = self.cache.config
-        views = self.cache.meta["episodes"][self.episodes[0]]["views"] if self.episodes else []
-        missing = [v for v in self.spec.views if v not in views]
-        if missing:
-            raise ConfigError(
-                f"{self.cache.root}: cache lacks views {missing} that the policy uses (has {views})"
-            )
+        for name in self.episodes:  # every episode: a cache may hold episodes cached differently
+            views = self.cache.meta["episodes"][name]["views"]
+            missing = [v for v in self.spec.views if v not in views]
+            if missing:
+                where = self.cache.root / "episodes" / f"{name}.h5"
+                raise ConfigError(
+                    f"{where}: cache lacks view(s) {missing} that the policy uses (this episode has "
+                    f"{views}); preprocess again (with views= naming cameras every episode has) or "
+                    f"set policy.observation.views"
+                )
         if self.spec.use_voxels or self.spec.num_points:
             if cfg.get("pointcloud") is None:
                 raise ConfigError(f"{self.cache.root}: cache has no point cloud, the policy needs one")

@@ -295,16 +295,15 @@ def preprocess(cfg: PreprocessConfig) -> dict[str, Any]:
     job_cfg = dataclasses.replace(cfg, views=views or None)  # same hash: views=None resolves to these
     jobs = [(s, job_cfg, config_hash) for s in sources]
     results: list[dict[str, Any]] = []
-    bar = tqdm(total=len(jobs), desc="preprocess", unit="ep", disable=not cfg.progress)
-    if cfg.workers == 1:
-        for job in jobs:
-            results.append(_worker(job))
-            bar.update(1)
-    else:
-        for _, res in parallel_map(_worker, jobs, cfg.workers, _init_pool_worker, what="episode"):
-            results.append(res)
-            bar.update(1)
-    bar.close()
+    with tqdm(total=len(jobs), desc="preprocess", unit="ep", disable=not cfg.progress) as bar:
+        if cfg.workers == 1:
+            for job in jobs:
+                results.append(_worker(job))
+                bar.update(1)
+        else:
+            for _, res in parallel_map(_worker, jobs, cfg.workers, _init_pool_worker, what="episode"):
+                results.append(res)
+                bar.update(1)
     results.sort(key=lambda r: r["name"])
     episodes = {
         r["name"]: {k: v for k, v in r.items() if k not in ("name", "status")}

@@ -226,20 +226,19 @@ def collect(
     workers = min(workers, episodes)
     outcomes: list[dict[str, Any]] = []
     label = f"collect {task}" + (f" ({workers} workers)" if workers > 1 else "")
-    bar = tqdm(total=episodes, desc=label, disable=not progress)
-    if workers == 1:
-        _init_worker(base)
-        try:
-            for seed in seeds:
-                outcomes.append(_record_seed(seed))
+    with tqdm(total=episodes, desc=label, disable=not progress) as bar:  # closed on errors too
+        if workers == 1:
+            _init_worker(base)
+            try:
+                for seed in seeds:
+                    outcomes.append(_record_seed(seed))
+                    bar.update(1)
+            finally:
+                _WORKER.pop("env").close()
+        else:
+            for _, outcome in parallel_map(_record_seed, seeds, workers, _init_worker, (base,), "episode"):
+                outcomes.append(outcome)
                 bar.update(1)
-        finally:
-            _WORKER.pop("env").close()
-    else:
-        for _, outcome in parallel_map(_record_seed, seeds, workers, _init_worker, (base,), "episode"):
-            outcomes.append(outcome)
-            bar.update(1)
-    bar.close()
     counts = {
         k: sum(o["status"] == k for o in outcomes)
         for k in ("written", "written_unsuccessful", "skipped", "unsuccessful")

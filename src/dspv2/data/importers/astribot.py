@@ -260,17 +260,36 @@ class _Raw:
     def error(self, key: str | None, message: str) -> SourceFormatError:
         return SourceFormatError(self.path, None if key is None else "/" + key.lstrip("/"), message)
 
+    def lookup(self, key: str) -> Any:
+        """The object at ``key``, or None if it is *absent*. Damage on the way (a group whose member
+        list or object header cannot be read) raises instead: a damaged file is not a file that
+        lacks the field, and must not be imported as one."""
+        node: Any = self.f
+        parts = [p for p in key.split("/") if p]
+        for i, part in enumerate(parts):
+            here = "/".join(parts[: i + 1])
+            where = "/".join(parts[:i]) or None
+            try:
+                names = set(node.keys())
+            except (OSError, RuntimeError, KeyError, ValueError, TypeError) as err:
+                raise self.error(where, f"cannot be read (corrupt or truncated file): {err}") from None
+            if any(not isinstance(n, str) for n in names):  # h5py hands back undecodable names as bytes
+                raise self.error(where, "has unreadable member names (corrupt file)")
+            if part not in names:
+                return None
+            try:
+                node = node[part]
+            except (OSError, RuntimeError, KeyError, ValueError, TypeError) as err:
+                raise self.error(here, f"cannot be read (corrupt or truncated file): {err}") from None
+            if i < len(parts) - 1 and not isinstance(node, h5py.Group):
+                return None
+        return node
+
     def has(self, key: str) -> bool:
-        try:
-            return key in self.f
-        except (OSError, RuntimeError):
-            return False
+        return self.lookup(key) is not None
 
     def dataset(self, key: str) -> h5py.Dataset:
-        try:
-            obj = self.f.get(key)
-        except (OSError, RuntimeError, KeyError) as err:
-            raise self.error(key, f"cannot be read (corrupt or truncated file): {err}") from None
+        obj = self.lookup(key)
         if obj is None:
             raise self.error(key, "is missing")
         if not isinstance(obj, h5py.Dataset):
@@ -874,6 +893,8 @@ def import_astribot(
     cfg = config or AstribotImportConfig()
     src, out_dir = Path(src), Path(out_dir)
     files = find_recordings(src)
+    if not files:
+        raise FileNotFoundError(f"no recordings (*{', *'.join(RAW_SUFFIXES)}) in {src}")
     src_dir = src.parent if src.is_file() else src
     if out_dir.exists() and out_dir.resolve() == src_dir.resolve():
         raise ValueError(f"--out {out_dir} is the source folder; choose a separate output folder")
