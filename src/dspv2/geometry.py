@@ -11,20 +11,30 @@ Every function accepts numpy arrays or torch tensors and returns the same kind.
 from __future__ import annotations
 
 import math
+import sys
 from typing import Any
 
 import numpy as np
 
-try:  # torch is a hard dependency of the policy side but not of, e.g., the robot-side client
-    import torch
-except ImportError:  # pragma: no cover
-    torch = None  # type: ignore[assignment]
+
+class _LazyTorch:
+    """torch, imported on first use: numpy callers (the robot-side client, the episode format, the
+    command line's --help) never pay for importing it, and torch need not be installed for them."""
+
+    def __getattr__(self, name: str) -> Any:
+        import torch as module
+
+        return getattr(module, name)
+
+
+torch: Any = _LazyTorch()
 
 Array = Any  # np.ndarray | torch.Tensor
 
 
 def _is_torch(x: Array) -> bool:
-    return torch is not None and isinstance(x, torch.Tensor)
+    module = sys.modules.get("torch")  # a tensor cannot exist before torch is imported
+    return module is not None and isinstance(x, module.Tensor)
 
 
 def _stack(parts: list[Array], axis: int = -1) -> Array:

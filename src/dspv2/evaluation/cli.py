@@ -2,21 +2,24 @@
 
 Example::
 
-    dspv2 eval --checkpoint runs/quickstart --task PickAndPlace --episodes 20
-    dspv2 eval --checkpoint runs/quickstart --task PickAndPlace --variant light --execution ensemble
+    dspv2 eval --checkpoint runs/quickstart/run --task PickAndPlace --episodes 20
+    dspv2 eval --checkpoint runs/quickstart/run --task PickAndPlace --variant light --execution ensemble
+
+``--checkpoint`` takes a run folder (its last checkpoint), a ``checkpoints/<step>`` folder or a
+``pretrained`` folder. Results go to ``<run>/eval/<task>[-<variant>]`` unless ``--out`` says
+otherwise; a folder holds the results of one checkpoint and one set of settings.
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
+from pathlib import Path
 
-from dspv2.configs import ConfigError, load_config
+from dspv2.configs import load_config
+from dspv2.threads import add_threads_argument, configure_threads
 
 
 def main(argv: list[str]) -> int:
-    from dspv2.evaluation.rollout import EvalConfig, evaluate
-
     p = argparse.ArgumentParser(
         prog="dspv2 eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -29,20 +32,18 @@ def main(argv: list[str]) -> int:
     p.add_argument("--videos", type=int)
     p.add_argument("--out", help="output folder")
     p.add_argument("--config", help="YAML with EvalConfig fields")
+    add_threads_argument(p)
     p.add_argument("overrides", nargs="*", help="dotted overrides, e.g. env_kwargs.control_hz=10")
-    args = p.parse_args(argv)
+    args = p.parse_args(argv)  # before the heavy imports: --help stays instant
+    from dspv2.evaluation.rollout import EvalConfig, evaluate
+
     overrides = [f"checkpoint={args.checkpoint}", *args.overrides]
     for key in ("task", "variant", "episodes", "seed", "execution", "videos", "out"):
         if getattr(args, key) is not None:
             overrides.append(f"{key}={getattr(args, key)}")
-    try:
-        cfg = load_config(EvalConfig, args.config, overrides)
-        summary = evaluate(cfg)
-    except (ConfigError, FileNotFoundError) as err:
-        print(f"dspv2 eval: {err}", file=sys.stderr)
-        return 2
-    from pathlib import Path
-
+    cfg = load_config(EvalConfig, args.config, overrides)
+    configure_threads(args.threads, cfg.device)
+    summary = evaluate(cfg)
     print((Path(summary["out"]) / "eval.md").read_text())
     print(f"results: {summary['out']}")
     return 0

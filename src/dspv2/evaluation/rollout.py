@@ -5,12 +5,20 @@ Execution follows the authors by default: predict a chunk, execute it open loop 
 and averages the overlapping predictions for the current step with ACT's exponential weights.
 
 A campaign writes ``eval.json`` (per-episode records + summary, rewritten after every episode so
-that an interrupted run resumes), ``eval.md`` (the table), ``success.png`` and a few mp4 videos.
+that an interrupted run resumes), ``eval.md`` (the table), ``success.png`` and a few mp4 videos
+(every camera tiled at a readable size, with the step, the stage flags and, at the end, the
+outcome and failure reason burned in).
+
+Results belong to one checkpoint: ``eval.json`` records the checkpoint's resolved path and the
+sha256 of its files. Running again into the same folder resumes only the same checkpoint (named by
+any path) with the same settings; another checkpoint or other settings are refused, never mixed in
+or written over.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -21,7 +29,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from dspv2.configs import to_dict
+from dspv2.configs import ConfigError, to_dict
 from dspv2.evaluation.report import bar_chart, markdown_table, stage_rates, write_json
 from dspv2.observation import ObservationProcessor
 from dspv2.policies.base import Policy
@@ -68,15 +76,18 @@ _NOT_RESULTS = frozenset({"episodes", "videos", "progress", "out", "checkpoint"}
 
 
 def resolve_checkpoint(path: str | Path) -> Path:
-    """Accept a pretrained folder, a checkpoint step folder, or a run folder."""
+    """Accept a pretrained folder, a checkpoint step folder, or a run folder; the real path."""
     p = Path(path)
     if (p / "config.json").is_file() and (p / "model.safetensors").is_file():
-        return p
+        return p.resolve()
     if (p / "pretrained" / "config.json").is_file():
-        return p / "pretrained"
+        return (p / "pretrained").resolve()
     if (p / "checkpoints" / "last" / "pretrained").is_dir():
         return (p / "checkpoints" / "last" / "pretrained").resolve()
-    raise FileNotFoundError(f"{p}: not a pretrained folder, checkpoint folder or run folder")
+    hint = ""
+    if (p / "run" / "checkpoints").is_dir():
+        hint = f" (a quickstart folder? its run is {p / 'run'})"
+    raise FileNotFoundError(f"{p}: not a pretrained folder, checkpoint folder or run folder{hint}")
 
 
 def default_output_dir(ckpt: Path) -> Path:
@@ -106,11 +117,24 @@ class TemporalEnsembler:
         return (preds * (w / w.sum())[:, None]).sum(0)
 
 
-def tile_cameras(obs: dict[str, Any]) -> np.ndarray:
-    """The RGB views side by side (same height), for videos."""
-    views = [np.asarray(v) for v in obs["rgb"].values()]
-    h = min(v.shape[0] for v in views)
-    return np.concatenate([v[:h] for v in views], axis=1)
+VIDEO_VIEW_PX = 256  # each camera is upscaled to at least this height in videos, so text is legible
+
+
+def video_frame(rgb: dict[str, np.ndarray], lines: list[str]) -> np.ndarray:
+    """The cameras tiled in a grid, upscaled to a readable size, with ``lines`` burned in."""
+    from dspv2.sim.render import annotate, tile_frame
+
+    views = {k: np.asarray(v) for k, v in rgb.items()}
+    h = min(v.shape[0] for v in views.values())
+    views = {k: v[:h, : v.shape[1]] for k, v in views.items()}
+    scale = max(1, math.ceil(VIDEO_VIEW_PX / max(h, 1)))
+    frame = annotate(tile_frame(views), lines, scale)
+    pad_h, pad_w = (-frame.shape[0]) % 16, (-frame.shape[1]) % 16  # H.264 macro blocks
+    return np.pad(frame, ((0, pad_h), (0, pad_w), (0, 0))) if pad_h or pad_w else frame
+
+
+def _flags(stages: dict[str, bool]) -> str:
+    return "  ".join(f"{k}: {'yes' if v else 'no'}" for k, v in stages.items())
 
 
 @torch.no_grad()
@@ -128,11 +152,13 @@ def run_episode(
     torch.manual_seed(seed)  # sampling policies (diffusion) draw the same noise whatever the run order
     horizon = policy.config.chunk_size - policy.config.first_executed  # chunk rows from now on
     ensembler = TemporalEnsembler(cfg.ensemble_decay, horizon) if cfg.execution == "ensemble" else None
-    frames = [tile_cameras(obs)] if record else []
+    frames: list[tuple[dict[str, np.ndarray], dict[str, bool]]] = []  # (cameras, stage flags) per step
     infer_ms: list[float] = []
     steps, t0 = 0, time.perf_counter()
     limit = cfg.max_steps or getattr(env.spec, "max_episode_steps", None) or 10_000
     stages = dict(info.get("stages", {}))
+    if record:
+        frames.append(({k: np.array(v) for k, v in obs["rgb"].items()}, dict(stages)))
     while steps < limit:
         batch = processor(obs)
         tic = time.perf_counter()
@@ -150,13 +176,16 @@ def run_episode(
         steps += 1
         stages = dict(info.get("stages", stages))
         if record:
-            frames.append(tile_cameras(obs))
+            frames.append(({k: np.array(v) for k, v in obs["rgb"].items()}, dict(stages)))
         if terminated or truncated:
             break
+    success = bool(info.get("success", all(stages.values()) if stages else False))
+    failure = "" if success else str(info.get("failure") or ("time limit" if steps >= limit else ""))
     record_ = {
         "seed": seed,
         "stages": {k: bool(v) for k, v in stages.items()},
-        "success": bool(info.get("success", all(stages.values()) if stages else False)),
+        "success": success,
+        "failure": failure,
         "steps": steps,
         "wall_s": time.perf_counter() - t0,
         "inference_ms_mean": float(np.mean(infer_ms)) if infer_ms else None,
@@ -169,12 +198,28 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     import gymnasium as gym
 
     import dspv2.sim  # noqa: F401  (registers dspv2/<Task>-v0)
+    from dspv2.sim.tasks import get_task
+    from dspv2.training.checkpoint import CheckpointError, pretrained_fingerprint
 
+    try:
+        task_cls = get_task(cfg.task)
+    except ValueError as err:
+        raise ConfigError(f"task: {err}") from None
+    if cfg.variant is not None and cfg.variant not in task_cls.variants:
+        raise ConfigError(
+            f"variant: {cfg.task} has no variant {cfg.variant!r}; variants: {list(task_cls.variants)}"
+        )
     ckpt = resolve_checkpoint(cfg.checkpoint)
+    fingerprint = pretrained_fingerprint(ckpt)  # verifies the files against the checkpoint's manifest
     device = torch.device(
         "cuda" if cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available()) else "cpu"
     )
-    policy = Policy.from_pretrained(ckpt, device=device)
+    try:
+        policy = Policy.from_pretrained(ckpt, device=device)
+    except (ConfigError, FileNotFoundError):
+        raise
+    except Exception as err:  # safetensors/torch raise many types for a damaged file
+        raise CheckpointError(f"{ckpt}: cannot be loaded ({type(err).__name__}: {err})") from err
     if cfg.n_action_steps is not None:
         policy.config.n_action_steps = cfg.n_action_steps
         policy.config.__post_init__()
@@ -184,7 +229,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     h, w = spec.render_size or spec.image_size  # the resolution the training frames had
     if h != w:
-        raise ValueError(f"the simulator renders square images; the policy needs {h}x{w}")
+        raise ConfigError(f"the simulator renders square images; the policy needs {h}x{w}")
     env_kwargs = {"image_size": int(h), **cfg.env_kwargs}
     if cfg.variant:
         env_kwargs["variant"] = cfg.variant
@@ -192,13 +237,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     processor = ObservationProcessor(spec, device)
 
     result_path = out / "eval.json"
-    done: dict[int, dict[str, Any]] = {}
-    if result_path.is_file():  # resume only a campaign of the same checkpoint and settings
-        old = json.loads(result_path.read_text())
-        same = {k: v for k, v in to_dict(cfg).items() if k not in _NOT_RESULTS}
-        before = {k: v for k, v in old.get("config", {}).items() if k not in _NOT_RESULTS}
-        if old.get("checkpoint") == str(ckpt) and same == before:
-            done = {r["seed"]: r for r in old.get("episodes", [])}
+    done = _resumable_results(result_path, cfg, ckpt, fingerprint)
     seeds = [cfg.seed + i for i in range(cfg.episodes)]
     bar = tqdm(seeds, desc=f"eval {name}", unit="ep", disable=not cfg.progress)
     for i, seed in enumerate(bar):
@@ -206,14 +245,13 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
             record, frames = run_episode(env, policy, processor, seed, cfg, record=i < cfg.videos)
             done[seed] = record
             if frames:
-                _write_video(
-                    frames, out / "videos" / f"episode_{seed}.mp4", fps=env.metadata.get("render_fps", 10)
-                )
-            summary = _summary(cfg, ckpt, [done[s] for s in seeds if s in done], name)
+                video = out / "videos" / f"episode_{seed}.mp4"
+                write_episode_video(frames, record, video, fps=env.metadata.get("render_fps", 10))
+            summary = _summary(cfg, ckpt, fingerprint, [done[s] for s in seeds if s in done], name)
             write_json(summary, result_path)
         bar.set_postfix(success=f"{np.mean([done[s]['success'] for s in seeds if s in done]):.2f}")
     env.close()
-    summary = _summary(cfg, ckpt, [done[s] for s in seeds], name)
+    summary = _summary(cfg, ckpt, fingerprint, [done[s] for s in seeds], name)
     write_json(summary, result_path)
     rates = stage_rates([r["stages"] for r in summary["episodes"]])
     title = f"{policy.name} on {name} ({ckpt})"
@@ -223,10 +261,43 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     return summary
 
 
-def _summary(cfg: EvalConfig, ckpt: Path, episodes: list[dict[str, Any]], name: str) -> dict[str, Any]:
+def _resumable_results(
+    result_path: Path, cfg: EvalConfig, ckpt: Path, fingerprint: str
+) -> dict[int, dict[str, Any]]:
+    """Finished episodes of an earlier campaign in the same folder, keyed by seed; refuses to mix
+    results of another checkpoint (by content, whatever path named it) or of other settings."""
+    if not result_path.is_file():
+        return {}
+    try:
+        old = json.loads(result_path.read_text())
+    except json.JSONDecodeError as err:
+        raise ConfigError(
+            f"{result_path}: unreadable ({err}); move it away or choose another --out"
+        ) from None
+    old_fp = old.get("checkpoint_sha256")
+    same_checkpoint = old_fp == fingerprint if old_fp else old.get("checkpoint") == str(ckpt)
+    if not same_checkpoint:
+        raise ConfigError(
+            f"{result_path} holds results of another checkpoint ({old.get('checkpoint')}, sha256 "
+            f"{str(old_fp)[:12]}; now {ckpt}, sha256 {fingerprint[:12]}); choose another --out "
+            "(results of two checkpoints are never mixed or overwritten)"
+        )
+    now = {k: v for k, v in to_dict(cfg).items() if k not in _NOT_RESULTS}
+    before = {k: v for k, v in old.get("config", {}).items() if k not in _NOT_RESULTS}
+    changed = sorted(k for k in set(now) | set(before) if now.get(k) != before.get(k))
+    if changed:
+        diff = ", ".join(f"{k}: {before.get(k)!r} there, {now.get(k)!r} now" for k in changed)
+        raise ConfigError(f"{result_path} was made with other settings ({diff}); choose another --out")
+    return {r["seed"]: r for r in old.get("episodes", [])}
+
+
+def _summary(
+    cfg: EvalConfig, ckpt: Path, fingerprint: str, episodes: list[dict[str, Any]], name: str
+) -> dict[str, Any]:
     rates = stage_rates([r["stages"] for r in episodes])
     return {
         "checkpoint": str(ckpt),
+        "checkpoint_sha256": fingerprint,
         "task": cfg.task,
         "variant": cfg.variant,
         "name": name,
@@ -237,10 +308,23 @@ def _summary(cfg: EvalConfig, ckpt: Path, episodes: list[dict[str, Any]], name: 
     }
 
 
-def _write_video(frames: list[np.ndarray], path: Path, fps: float) -> None:
+def write_episode_video(
+    frames: list[tuple[dict[str, np.ndarray], dict[str, bool]]],
+    record: dict[str, Any],
+    path: Path,
+    fps: float,
+) -> Path:
+    """mp4 of a rollout: per step the tiled cameras with seed, step and stage flags burned in; the
+    last frame, held for a second, adds the outcome (SUCCESS, or FAILED and the reason)."""
     import imageio.v2 as imageio
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    with imageio.get_writer(path, fps=fps, codec="libx264", quality=7, macro_block_size=1) as w:
-        for f in frames:
-            w.append_data(f)
+    outcome = "SUCCESS" if record["success"] else f"FAILED: {record.get('failure') or 'stages not reached'}"
+    with imageio.get_writer(path, fps=fps, codec="libx264", quality=7, macro_block_size=16) as w:
+        for t, (rgb, flags) in enumerate(frames):
+            lines = [f"seed {record['seed']}  step {t}/{record['steps']}", _flags(flags)]
+            last = t == len(frames) - 1
+            frame = video_frame(rgb, [*lines, outcome] if last else lines)
+            for _ in range(max(1, round(fps)) if last else 1):
+                w.append_data(frame)
+    return path

@@ -20,11 +20,15 @@ separately because the Q-former uses F_I + Pos_I as its keys and values.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import torch
 from torch import Tensor, nn
-from transformers import Dinov2Config, Dinov2Model
+
+from dspv2.configs import ConfigError
+
+if TYPE_CHECKING:  # transformers takes seconds to import: only when a backbone is built
+    from transformers import Dinov2Config, Dinov2Model
 
 FinetuneMode = Literal["lora", "full", "frozen"]
 FINETUNE_MODES: tuple[str, ...] = ("lora", "full", "frozen")
@@ -97,11 +101,12 @@ def build_backbone(cfg: VisionEncoderConfig, backbone_config: Dinov2Config | Non
     ``backbone_config`` builds exactly that architecture with random weights instead (no download);
     used when restoring a policy checkpoint whose state dict already holds the backbone weights.
     """
+    from transformers import Dinov2Config, Dinov2Model
+
     if backbone_config is not None:
         return Dinov2Model(backbone_config)
     if cfg.pretrained is not None:
-        # transformers 5 defaults to the checkpoint's dtype; we keep the backbone in fp32.
-        return Dinov2Model.from_pretrained(cfg.pretrained, dtype=torch.float32)
+        return load_pretrained_backbone(str(cfg.pretrained))
     config = Dinov2Config(
         hidden_size=cfg.hidden_size,
         num_hidden_layers=cfg.num_layers,
@@ -111,6 +116,26 @@ def build_backbone(cfg: VisionEncoderConfig, backbone_config: Dinov2Config | Non
         image_size=max(cfg.image_size),
     )
     return Dinov2Model(config)
+
+
+def load_pretrained_backbone(name: str) -> Dinov2Model:
+    """``Dinov2Model.from_pretrained(name)`` in fp32; a hub id that cannot be fetched (offline, no
+    cached copy) is one ConfigError saying how to point ``vision.pretrained`` at a local copy."""
+    from pathlib import Path
+
+    from transformers import Dinov2Model
+
+    try:
+        # transformers 5 defaults to the checkpoint's dtype; we keep the backbone in fp32.
+        return Dinov2Model.from_pretrained(name, dtype=torch.float32)
+    except OSError as err:
+        if Path(name).exists():
+            raise ConfigError(f"vision.pretrained: {name} is not a DINOv2 model folder ({err})") from err
+        raise ConfigError(
+            f"vision.pretrained: cannot load {name!r} from the Hugging Face hub (offline, or not in the "
+            f"local cache). Download it on a connected machine (`hf download {name} --local-dir DIR`) "
+            f"and set vision.pretrained=DIR, or vision.pretrained=null for a random backbone"
+        ) from err
 
 
 def default_lora_targets(backbone_config: Dinov2Config) -> tuple[str, ...]:

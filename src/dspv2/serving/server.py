@@ -1,4 +1,4 @@
-"""``dspv2 serve``: serve a checkpoint over websocket + msgpack (DESIGN §6).
+"""``dspv2 serve``: serve a checkpoint over websocket + msgpack.
 
 On connect the server sends the policy's metadata (method, embodiment layout, cameras, image size,
 chunk size, control hints). Each message from the client is one raw observation (the simulator's
@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from dspv2.serving.protocol import pack, unpack
+from dspv2.threads import add_threads_argument, configure_threads
 
 log = logging.getLogger(__name__)
 
@@ -82,6 +83,19 @@ class PolicyRuntime:
         }
 
 
+def _closed_quietly(handler: Any) -> Any:
+    """A client that goes away (network drop, killed process) is one log line, not a traceback."""
+    from websockets.exceptions import ConnectionClosed
+
+    async def run(websocket: Any) -> None:
+        try:
+            await handler(websocket)
+        except ConnectionClosed as err:
+            log.info("client %s disconnected (%s)", getattr(websocket, "remote_address", "?"), err)
+
+    return run
+
+
 def _health(connection: Any, request: Any) -> Any:
     if request.path == "/healthz":
         return connection.respond(http.HTTPStatus.OK, "ok\n")
@@ -108,7 +122,9 @@ async def serve(runtime: PolicyRuntime, host: str = "0.0.0.0", port: int = 8000,
                 reply = {"error": f"{type(err).__name__}: {err}"}
             await websocket.send(pack(reply))
 
-    async with ws_serve(handler, host, port, process_request=_health, max_size=2**27) as server:
+    async with ws_serve(
+        _closed_quietly(handler), host, port, process_request=_health, max_size=2**27
+    ) as server:
         if ready is not None:
             ready.port = server.sockets[0].getsockname()[1]
             ready.set()
@@ -120,8 +136,11 @@ def main(argv: list[str]) -> int:
     p.add_argument("--checkpoint", required=True, help="pretrained folder, checkpoint folder or run folder")
     p.add_argument("--host", default="0.0.0.0")
     p.add_argument("--port", type=int, default=8000)
-    p.add_argument("--device", default="cuda" if _cuda() else "cpu")
+    p.add_argument("--device", default=None, help="cuda or cpu (default: cuda if available)")
+    add_threads_argument(p)
     args = p.parse_args(argv)
+    args.device = args.device or ("cuda" if _cuda() else "cpu")  # after parsing: --help needs no torch
+    configure_threads(args.threads, args.device)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     runtime = PolicyRuntime(args.checkpoint, args.device)
     log.info("serving %s (%s) on ws://%s:%d", runtime.metadata["policy"], runtime.path, args.host, args.port)

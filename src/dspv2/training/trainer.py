@@ -10,10 +10,12 @@ reproduces the uninterrupted loss trajectory (on CPU; cuDNN/atomics may differ o
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
 import os
+import shutil
 import time
 from collections.abc import Iterator
 from contextlib import nullcontext
@@ -33,7 +35,15 @@ from dspv2.constants import NORMALIZATION_NAME
 from dspv2.data.dataset import build_datasets, collate_samples
 from dspv2.normalization import NormalizationStats
 from dspv2.policies.base import make_policy
-from dspv2.training.checkpoint import last_checkpoint, load_training_state, rng_state, save_checkpoint
+from dspv2.training.checkpoint import (
+    CheckpointError,
+    last_checkpoint,
+    load_training_state,
+    newest_intact,
+    rng_state,
+    save_checkpoint,
+    set_aside,
+)
 from dspv2.training.config import TrainConfig
 from dspv2.training.ema import EMA
 
@@ -151,13 +161,17 @@ def prepare_run_dir(cfg: TrainConfig, resume: bool) -> Path:
 
 def load_resume_config(run_dir: str | Path, overrides: list[str]) -> TrainConfig:
     """The saved config of a run; only logging knobs and ``stop_at_step`` may change (changing
-    ``steps`` would change the learning-rate schedule, so the resumed run would not be exact)."""
+    ``steps`` would change the learning-rate schedule, so the resumed run would not be exact).
+
+    ``stop_at_step`` belongs to one invocation: a plain resume continues to ``steps`` (runs saved
+    by older versions kept it in their config.yaml; it is dropped here unless given again).
+    """
     run_dir = Path(run_dir)
     cfg_file = run_dir / "config.yaml"
     if not cfg_file.is_file():
         raise FileNotFoundError(f"--resume {run_dir}: no config.yaml (not a run folder)")
     where = [f"output_dir={run_dir.parent}", f"run_name={run_dir.name}"]  # the folder may have moved
-    cfg = load_config(TrainConfig, cfg_file, [*where, *overrides])
+    cfg = load_config(TrainConfig, cfg_file, [*where, "stop_at_step=null", *overrides])
     check_same_run(run_dir, cfg)
     return cfg
 
@@ -201,17 +215,16 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
     run_dir = prepare_run_dir(cfg, resume)
     if resume:
         check_same_run(run_dir, cfg)
-    if d.is_main:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        save_config(cfg, run_dir / "config.yaml")
     _seed_everything(cfg.seed + d.rank)
 
     train_ds, val_ds, stats = build_datasets(cfg.dataset, cfg.policy, seed=cfg.seed)
     split = {"train_episodes": train_ds.episodes, "val_episodes": val_ds.episodes if val_ds else []}
-    ckpt = last_checkpoint(run_dir) if resume else None
+    if d.is_main:  # only now: a missing or unusable cache leaves no run folder behind
+        run_dir.mkdir(parents=True, exist_ok=True)
+        _remove_stale_checkpoint_temporaries(run_dir)
+        save_config(dataclasses.replace(cfg, stop_at_step=None), run_dir / "config.yaml")
+    ckpt = _resume_checkpoint(run_dir, d) if resume else None
     if resume:
-        if ckpt is None:
-            raise FileNotFoundError(f"--resume {run_dir}: no complete checkpoint found")
         saved = json.loads((ckpt / "training_state" / "state.json").read_text())
         for key, names in split.items():
             if key in saved and saved[key] != names:
@@ -264,7 +277,12 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
     if d.is_main:
         from torch.utils.tensorboard import SummaryWriter
 
-        writer = SummaryWriter(str(run_dir / "logs"))
+        if ckpt is not None:  # what was logged after the checkpoint is redone: drop it, once
+            _truncate_history(run_dir / "train_history.jsonl", step)
+        else:
+            _set_aside_previous_logs(run_dir)
+        # purge_step hides events the interrupted attempt logged after the checkpoint
+        writer = SummaryWriter(str(run_dir / "logs"), purge_step=step + 1 if ckpt is not None else None)
 
     probe = EpochShardSampler(len(train_ds), cfg.batch_size, d, cfg.seed, 0)
     per_epoch = probe.batches_per_epoch()
@@ -312,6 +330,8 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
 
     policy.train()
     end = min(cfg.steps, cfg.stop_at_step or cfg.steps)
+    if step >= end and d.is_main:
+        log.info("%s is already at step %d (of %d): nothing to train", run_dir, step, cfg.steps)
     while step < end:
         batch = _to_device(next(data_iter), device)
         if augment is not None:
@@ -342,7 +362,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
                 "lr": scheduler.get_last_lr()[0],
                 "samples_per_s": samples_since / dt,
             }
-            row.update({f"train/{k}": float(v) for k, v in metrics.items()})
+            row.update({f"train/{k}": float(v) for k, v in metrics.items() if k != "loss"})
             if grad_norm is not None:
                 row["grad_norm"] = grad_norm
             record(row)
@@ -381,6 +401,65 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
     if writer is not None:
         writer.close()
     return run_dir
+
+
+def _resume_checkpoint(run_dir: Path, d: DistInfo) -> Path:
+    """The newest intact checkpoint; newer damaged ones are set aside (renamed), saying so."""
+    ckpt, damaged = newest_intact(run_dir) if d.is_main else (None, [])
+    if d.enabled:  # every rank must resume from the same one: rank 0 decides
+        choice = [str(ckpt) if ckpt else None, [(str(p), why) for p, why in damaged]]
+        dist.broadcast_object_list(choice, src=0)
+        ckpt = Path(choice[0]) if choice[0] else None
+        damaged = [(Path(p), why) for p, why in choice[1]]
+    for bad, why in damaged:
+        if d.is_main:
+            aside = set_aside(bad) if bad.exists() else bad
+            log.warning("checkpoint %s is damaged (%s); set aside as %s", bad, why, aside.name)
+    if ckpt is None:
+        reasons = "; ".join(f"{p.name}: {why}" for p, why in damaged) or "none was written"
+        raise CheckpointError(f"--resume {run_dir}: no intact checkpoint ({reasons})")
+    if damaged and d.is_main:
+        log.warning("resuming from %s, the newest intact checkpoint", ckpt.name)
+    return ckpt
+
+
+def _remove_stale_checkpoint_temporaries(run_dir: Path) -> None:
+    """Temporary checkpoint folders of a killed run (only one trainer writes a run folder)."""
+    for tmp in (run_dir / "checkpoints").glob(".tmp-*"):
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _truncate_history(path: Path, step: int) -> None:
+    """Keep the history rows up to the checkpoint's step; the resumed run logs the rest again."""
+    if not path.is_file():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:  # a line cut short by the kill
+            continue
+        if int(row.get("step", 0)) <= step:
+            keep.append(line)
+    tmp = path.with_suffix(".jsonl.tmp")
+    tmp.write_text("".join(f"{line}\n" for line in keep))
+    tmp.replace(path)
+
+
+def _set_aside_previous_logs(run_dir: Path) -> None:
+    """A fresh run in the folder of an attempt that wrote no checkpoint starts its own history:
+    the attempt's history and tensorboard events move to ``abandoned/<n>/`` (kept, not mixed in)."""
+    old = [p for p in (run_dir / "train_history.jsonl", run_dir / "logs") if p.exists()]
+    if not old:
+        return
+    n = 1
+    while (run_dir / "abandoned" / str(n)).exists():
+        n += 1
+    target = run_dir / "abandoned" / str(n)
+    target.mkdir(parents=True)
+    for p in old:
+        p.rename(target / p.name)
+    log.info("moved the logs of an earlier attempt without checkpoints to %s", target)
 
 
 def _gather_rng(d: DistInfo) -> list[dict[str, Any]]:

@@ -113,5 +113,27 @@ def apply() -> bool:
         if in_spconv and getattr(module, "get_current_stream", None) is original:
             module.get_current_stream = get_current_stream
     ops.SpconvOps = _SpconvOpsCompat(base)
+    _silence_fx_tracing_notice()
     setattr(ops, _MARK, True)
     return True
+
+
+def _silence_fx_tracing_notice() -> None:
+    """spconv's ``SparseConvTensor`` is an fx-proxyable class: constructing one asks
+    ``torch.fx.is_fx_tracing()``, which in torch 2.13 logs a deprecation notice ("is_fx_tracing will
+    return true for both fx.symbolic_trace and torch.export ...") on first use, i.e. at every start of
+    training, evaluation or serving. The notice is for authors of tracing code, not for users; it is
+    printed once per process (``lru_cache``), so it is spent here with its logger muted."""
+    try:
+        from torch.fx import _symbolic_trace
+    except ImportError:  # pragma: no cover
+        return
+    notice = getattr(_symbolic_trace, "is_fx_tracing_warning", None)
+    logger = getattr(_symbolic_trace, "log", None)
+    if notice is None or logger is None:
+        return
+    disabled, logger.disabled = logger.disabled, True
+    try:
+        notice()
+    finally:
+        logger.disabled = disabled

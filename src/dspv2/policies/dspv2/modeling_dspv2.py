@@ -17,11 +17,10 @@ condition-slot positions in the head; plain transformer layers (no unused BERT e
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor, nn
-from transformers import Dinov2Config
 
 from dspv2.constants import ACTION, ACTION_IS_PAD, OBS_IMAGES, OBS_STATE, OBS_VOXEL_COORDS, OBS_VOXEL_FEATS
 from dspv2.models.dense_head import DenseHead
@@ -33,6 +32,9 @@ from dspv2.models.vision import VisionEncoder
 from dspv2.normalization import NormalizationStats
 from dspv2.policies.base import Policy
 from dspv2.policies.dspv2.configuration_dspv2 import DSPv2Config
+
+if TYPE_CHECKING:  # transformers takes seconds to import: only when a model is built
+    from transformers import Dinov2Config
 
 
 class DSPv2Encoder(nn.Module):
@@ -127,6 +129,8 @@ class DSPv2Policy(Policy):
         config = self.config  # the policy's own copy
         backbone = None
         if restore and config.vision_backbone is not None:
+            from transformers import Dinov2Config
+
             backbone = Dinov2Config(**config.vision_backbone)
         self.model = self.model_class(config, len(emb.state_indices()), emb.dim, names, backbone)
         config.vision_backbone = self.model.vision_encoder.backbone.config.to_dict()

@@ -17,17 +17,19 @@ would add a second new component to the ablation. The encoder is DSPv2's own
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor
-from transformers import Dinov2Config
 
 from dspv2.constants import ACTION, ACTION_IS_PAD, OBS_STATE
 from dspv2.models.diffusion import DiffusionHead
 from dspv2.normalization import NormalizationStats
 from dspv2.policies.dspv2.modeling_dspv2 import DSPv2Encoder, DSPv2Policy
 from dspv2.policies.dspv2_diffusion.configuration_dspv2_diffusion import DSPv2DiffusionConfig
+
+if TYPE_CHECKING:  # transformers takes seconds to import: only when a model is built
+    from transformers import Dinov2Config
 
 
 class DSPv2DiffusionModel(DSPv2Encoder):
