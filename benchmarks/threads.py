@@ -82,6 +82,10 @@ def main() -> None:
             for _ in range(args.infer):
                 infer()
             infer_ms[n].append(1000 * (time.perf_counter() - t) / args.infer)
+            print(
+                f"threads {n}: step {train_s[n][-1]:.2f} s, inference {infer_ms[n][-1]:.0f} ms",
+                file=sys.stderr,
+            )
     runs = [
         {
             "threads": n,

@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import json
+import re
 import types
 import typing
 from collections.abc import Mapping, Sequence
@@ -66,6 +67,10 @@ class ChoiceRegistry:
         if name not in cls._choices:
             raise ConfigError(f"unknown {cls.__name__} type {name!r}; registered: {sorted(cls._choices)}")
         return cls._choices[name]
+
+
+# numbers as people type them, e.g. 1e-3, 5E4, -2.5e+1 (YAML 1.1 only reads 1.0e-3 as a float)
+_NUMBER_RE = re.compile(r"^[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?$")
 
 
 def _is_registry_base(tp: Any) -> bool:
@@ -130,6 +135,8 @@ def _convert(value: Any, tp: Any, where: str) -> Any:
                 return tp.from_config_str(value)
             except (KeyError, ValueError) as err:
                 raise ConfigError(f"{where}: {err}") from None
+        if isinstance(value, str) and _is_registry_base(tp):  # `policy: dspv2` = `policy: {type: dspv2}`
+            return from_dict(tp, {"type": value}, where)
         return from_dict(tp, value, where)
     if isinstance(tp, type) and issubclass(tp, enum.Enum):
         try:
@@ -147,6 +154,8 @@ def _convert(value: Any, tp: Any, where: str) -> Any:
             raise ConfigError(f"{where}: expected an integer, got {value!r}")
         return value
     if tp is float:
+        if isinstance(value, str) and _NUMBER_RE.match(value.strip()):
+            return float(value)  # YAML 1.1 reads 1e-3 (no dot) as a string
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
         return float(value)
@@ -166,6 +175,15 @@ def _convert(value: Any, tp: Any, where: str) -> Any:
 def from_dict(cls: type[T], data: Mapping[str, Any] | None, where: str | None = None) -> T:
     """Build dataclass ``cls`` from nested plain data; unknown keys and wrong types are errors."""
     where = where or cls.__name__
+    if data is not None and not isinstance(data, Mapping):
+        raise ConfigError(
+            f"{where}: expected a mapping of {cls.__name__} fields, got {data!r}"
+            + (
+                f" (known fields: {sorted(f.name for f in dataclasses.fields(cls) if f.init)})"
+                if dataclasses.is_dataclass(cls)
+                else ""
+            )
+        )
     data = dict(data or {})
     if _is_registry_base(cls) or (
         isinstance(cls, type) and issubclass(cls, ChoiceRegistry) and "type" in data
@@ -173,7 +191,10 @@ def from_dict(cls: type[T], data: Mapping[str, Any] | None, where: str | None = 
         type_value = data.pop("type", None) or getattr(cls, "type_name", "")
         if not type_value:
             raise ConfigError(f"{where}: missing 'type' (one of {sorted(cls.choices())})")
-        sub = cls.choice(type_value)
+        try:
+            sub = cls.choice(type_value)
+        except ConfigError as err:
+            raise ConfigError(f"{where}.type: {err}") from None
         if not issubclass(sub, cls):
             raise ConfigError(f"{where}: type {type_value!r} is not a {cls.__name__}")
         cls = sub

@@ -1,4 +1,4 @@
-"""Batch keys shared by datasets, policies, the simulator and the server (DESIGN §4).
+"""Batch keys shared by datasets, policies, the simulator and the server.
 
 Observation batches are flat dicts of tensors. A policy declares which keys it consumes.
 """
@@ -11,7 +11,7 @@ OBS_POINTS = "points"  # (B, N, C) float32 sampled point cloud (xyz [+ rgb]) for
 ACTION = "action"  # (B, T, D) target chunk, robot units
 ACTION_IS_PAD = "action_is_pad"  # (B, T) bool, True where the chunk runs past the episode end
 
-# file names inside a pretrained folder (DESIGN §5)
+# file names inside a pretrained folder (see dspv2.training.checkpoint)
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
 NORMALIZATION_NAME = "normalization.json"

@@ -1,4 +1,4 @@
-"""Embodiments: the robot's action/state vector layout and its cameras, as data (DESIGN §2).
+"""Embodiments: the robot's action/state vector layout and its cameras, as data.
 
 An :class:`Embodiment` is an ordered list of :class:`Component` s and a list of
 :class:`CameraSpec` s. The action and the state share one vector layout:

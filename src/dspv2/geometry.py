@@ -1,6 +1,6 @@
 """SE(2) / SE(3) helpers and quaternions (order x, y, z, w) for numpy arrays and torch tensors.
 
-Conventions (DESIGN §2):
+Conventions:
 - quaternions are ``(..., 4)`` in **x, y, z, w** order (scipy's ``from_quat`` order);
 - poses are ``(..., 7)`` = xyz in metres + quaternion, or ``(..., 4, 4)`` homogeneous matrices;
 - planar poses / chassis deltas are ``(..., 3)`` = x, y, yaw with yaw wrapped to (-pi, pi].

@@ -5,11 +5,16 @@
 3. train the small CPU configuration of DSPv2,
 4. evaluate the checkpoint in the simulator and print the success table.
 
-Every stage is resumable: re-running the command skips finished episodes, reuses the cache,
-continues training from the last checkpoint and evaluation from the last finished episode.
+Everything goes to ``out`` (default ``runs/quickstart``): ``episodes/`` (demonstrations),
+``cache/`` (training cache), ``run/`` (the training run: checkpoints, logs, history), ``eval/``
+(results, videos) and ``quickstart.json`` (timings, held-out loss, success rates). Every stage is
+resumable: re-running the command skips finished episodes, reuses the cache, continues training
+from the last checkpoint and evaluation from the last finished episode; the timings of stages
+that had nothing left to do are kept from the run that did them.
 
     dspv2 quickstart                         # defaults: runs/quickstart
     dspv2 quickstart out=/tmp/qs steps=200 eval_episodes=5
+    dspv2 eval --checkpoint runs/quickstart/run --episodes 20     # evaluate the trained policy more
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from pathlib import Path
 from dspv2.configs import ConfigError, load_config, to_dict
 from dspv2.data.dataset import DatasetConfig
 from dspv2.policies.dspv2.configuration_dspv2 import DSPv2Config, small_config
+from dspv2.threads import add_threads_argument
 from dspv2.training.config import TrainConfig
 
 
@@ -50,8 +56,8 @@ class QuickstartConfig:
         steps / batch_size: training length.
         eval_episodes: evaluation rollouts (seeds 100000+, disjoint from the demonstrations).
         eval_max_steps: cut evaluation episodes short (default: the task's time limit).
-        torch_threads: intra-op threads for training and evaluation (None = torch's default, one
-            per core; on a machine shared with other jobs 1 is much faster for these small models).
+        torch_threads: intra-op threads for training and evaluation (None = dspv2's default: 1 on
+            CPU, which cannot collapse on a busy machine; ``--threads N`` sets it too).
     """
 
     out: str = "runs/quickstart"
@@ -78,9 +84,10 @@ def run(cfg: QuickstartConfig) -> dict:
     """Run (or resume) every stage; returns timings, frame count and the evaluation summary."""
     import torch
 
+    from dspv2.threads import configure_threads
+
     previous_threads = torch.get_num_threads()
-    if cfg.torch_threads:
-        torch.set_num_threads(cfg.torch_threads)
+    configure_threads(cfg.torch_threads, "auto")
     try:
         return _run(cfg)
     finally:
@@ -91,18 +98,22 @@ def _run(cfg: QuickstartConfig) -> dict:
     from dspv2.data.preprocess import PreprocessConfig, preprocess
     from dspv2.evaluation.rollout import EvalConfig, evaluate
     from dspv2.sim.collect import collect
-    from dspv2.training.checkpoint import last_checkpoint
+    from dspv2.training.checkpoint import checkpoint_step, last_checkpoint
     from dspv2.training.trainer import check_same_run, train
 
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
+    worked: dict[str, bool] = {}  # stages that had work left (the others' timings are kept)
     obs = cfg.policy.observation
 
     t = time.perf_counter()
     print(f"[1/4] collecting {cfg.episodes} {cfg.task} demonstrations -> {out / 'episodes'}")
-    collect(cfg.task, cfg.episodes, out / "episodes", image_size=int(obs.image_size[0]), workers=cfg.workers)
+    got = collect(
+        cfg.task, cfg.episodes, out / "episodes", image_size=int(obs.image_size[0]), workers=cfg.workers
+    )
     timings["collect_s"] = time.perf_counter() - t
+    worked["collect_s"] = got["skipped"] < cfg.episodes
 
     t = time.perf_counter()
     print(f"[2/4] preprocessing -> {out / 'cache'}")
@@ -117,6 +128,7 @@ def _run(cfg: QuickstartConfig) -> dict:
         )
     )
     timings["preprocess_s"] = time.perf_counter() - t
+    worked["preprocess_s"] = meta["counts"]["written"] > 0
     frames = sum(e["frames"] for e in meta["episodes"].values())
 
     t = time.perf_counter()
@@ -137,17 +149,17 @@ def _run(cfg: QuickstartConfig) -> dict:
     ckpt = last_checkpoint(run_dir)
     if ckpt is not None:
         check_same_run(run_dir, train_cfg)  # never report a run trained with other settings
-    done = (
-        ckpt is not None
-        and json.loads((ckpt / "training_state" / "state.json").read_text())["step"] >= cfg.steps
-    )
+    done = ckpt is not None and checkpoint_step(ckpt) >= cfg.steps
     if not done:
         print(f"[3/4] training DSPv2 (small) for {cfg.steps} steps on {frames} frames -> {run_dir}")
         train(train_cfg, resume=ckpt is not None)
     timings["train_s"] = time.perf_counter() - t
+    worked["train_s"] = not done
+    val = _last_val_loss(run_dir)
 
     t = time.perf_counter()
-    print(f"[4/4] evaluating on {cfg.eval_episodes} unseen {cfg.task} scenes")
+    print(f"[4/4] evaluating on {cfg.eval_episodes} unseen {cfg.task} scenes -> {out / 'eval'}")
+    evaluated_before = _episodes_evaluated(out / "eval" / "eval.json")
     summary = evaluate(
         EvalConfig(
             checkpoint=str(run_dir),
@@ -159,12 +171,48 @@ def _run(cfg: QuickstartConfig) -> dict:
         )
     )
     timings["eval_s"] = time.perf_counter() - t
-    report = {"timings_s": timings, "frames": frames, "eval": {k: summary[k] for k in ("stages", "success")}}
+    worked["eval_s"] = len(summary["episodes"]) > evaluated_before
+    previous = _previous_timings(out / "quickstart.json")
+    reused = [k for k in timings if not worked[k] and k in previous]
+    timings.update({k: previous[k] for k in reused})  # a skipped stage keeps its real timing
+    report = {
+        "timings_s": timings,
+        "timings_reused": reused,
+        "frames": frames,
+        "val_loss": val,
+        "eval": {k: summary[k] for k in ("stages", "success")},
+    }
     (out / "quickstart.json").write_text(json.dumps({"config": to_dict(cfg), **report}, indent=2))
     print((Path(summary["out"]) / "eval.md").read_text())
-    print("timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()))
-    print(f"videos and results: {summary['out']}")
+    note = f" ({', '.join(reused)} from the run that did them)" if reused else ""
+    print("timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()) + note)
+    if val is not None:
+        print(f"held-out loss (action MSE in normalized units) at step {val['step']}: {val['val_loss']:.4f}")
+    print(f"everything is in {out}: episodes/, cache/, run/ (checkpoints, logs), eval/ (results, videos)")
     return report
+
+
+def _last_val_loss(run_dir: Path) -> dict | None:
+    """The last validation row of the run's history: {"step", "val_loss"}."""
+    path = run_dir / "train_history.jsonl"
+    if not path.is_file():
+        return None
+    rows = [json.loads(line) for line in path.read_text().splitlines() if '"val_loss"' in line]
+    return {"step": rows[-1]["step"], "val_loss": rows[-1]["val_loss"]} if rows else None
+
+
+def _episodes_evaluated(path: Path) -> int:
+    try:
+        return len(json.loads(path.read_text()).get("episodes", []))
+    except (OSError, ValueError):
+        return 0
+
+
+def _previous_timings(path: Path) -> dict[str, float]:
+    try:
+        return dict(json.loads(path.read_text()).get("timings_s", {}))
+    except (OSError, ValueError):
+        return {}
 
 
 def main(argv: list[str]) -> int:
@@ -172,10 +220,14 @@ def main(argv: list[str]) -> int:
         prog="dspv2 quickstart", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--config", help="YAML with QuickstartConfig fields")
+    add_threads_argument(p)
     p.add_argument("overrides", nargs="*", help="dotted overrides, e.g. out=/tmp/qs steps=200")
     args = p.parse_args(argv)
+    overrides = list(args.overrides)
+    if args.threads is not None:
+        overrides.append(f"torch_threads={args.threads}")
     try:
-        cfg = load_config(QuickstartConfig, args.config, args.overrides)
+        cfg = load_config(QuickstartConfig, args.config, overrides)
     except ConfigError as err:
         print(f"dspv2 quickstart: {err}", file=sys.stderr)
         return 2

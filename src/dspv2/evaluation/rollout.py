@@ -128,7 +128,7 @@ def video_frame(rgb: dict[str, np.ndarray], lines: list[str]) -> np.ndarray:
     h = min(v.shape[0] for v in views.values())
     views = {k: v[:h, : v.shape[1]] for k, v in views.items()}
     scale = max(1, math.ceil(VIDEO_VIEW_PX / max(h, 1)))
-    frame = annotate(tile_frame(views), lines, scale)
+    frame = annotate(tile_frame(views), lines, scale, font_size=max(14, h * scale // 14))
     pad_h, pad_w = (-frame.shape[0]) % 16, (-frame.shape[1]) % 16  # H.264 macro blocks
     return np.pad(frame, ((0, pad_h), (0, pad_w), (0, 0))) if pad_h or pad_w else frame
 

@@ -1,4 +1,4 @@
-"""The policy API every method implements (DESIGN §4), modelled on LeRobot's ``PreTrainedPolicy``.
+"""The policy API every method implements, modelled on LeRobot's ``PreTrainedPolicy``.
 
 - ``forward(batch) -> (loss, metrics)`` for training; ``batch`` is in robot units.
 - ``predict_action_chunk(obs) -> (B, T, D)`` in robot units, quaternions normalized (w >= 0).

@@ -1,6 +1,6 @@
 """Whole-body controller: the 33-d embodiment action -> joint targets -> actuator commands.
 
-The simulated robot is commanded exactly like the real one (DESIGN §2, §7): per control step
+The simulated robot is commanded exactly like the real one (docs/simulator.md): per control step
 (default 10 Hz) one action vector ``chassis Δ(x, y, yaw) | torso pose | left tool pose | left
 gripper | right tool pose | right gripper | head pose``, poses relative to the base. Frames (all
 x forward / y left / z up unless said otherwise; details in ``docs/simulator.md``):

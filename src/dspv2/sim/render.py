@@ -40,21 +40,30 @@ def tile_frame(rgb: dict[str, np.ndarray], order: Sequence[str] | None = None) -
     return out
 
 
-def annotate(frame: np.ndarray, lines: Sequence[str], scale: int = 1) -> np.ndarray:
-    """Overlay text lines at the top-left (Pillow's default bitmap font; no-op without Pillow)."""
+def annotate(
+    frame: np.ndarray, lines: Sequence[str], scale: int = 1, font_size: int | None = None
+) -> np.ndarray:
+    """Overlay text lines at the top-left (Pillow's default font, at ``font_size`` pixels if given;
+    no-op without Pillow)."""
     try:
-        from PIL import Image, ImageDraw
+        from PIL import Image, ImageDraw, ImageFont
     except ImportError:  # pragma: no cover - Pillow comes with matplotlib
         return frame
     img = Image.fromarray(frame)
     if scale > 1:
         img = img.resize((img.width * scale, img.height * scale), Image.NEAREST)
     draw = ImageDraw.Draw(img)
+    font = None
+    if font_size is not None:
+        try:
+            font = ImageFont.load_default(size=font_size)
+        except TypeError:  # pragma: no cover - Pillow < 10.1: the fixed bitmap font
+            font = None
     y = 2
     for line in lines:
-        box = draw.textbbox((3, y), line)
+        box = draw.textbbox((3, y), line, font=font)
         draw.rectangle((box[0] - 2, box[1] - 1, box[2] + 2, box[3] + 1), fill=(0, 0, 0))
-        draw.text((3, y), line, fill=(255, 255, 255))
+        draw.text((3, y), line, fill=(255, 255, 255), font=font)
         y = box[3] + 3
     return np.asarray(img)
 

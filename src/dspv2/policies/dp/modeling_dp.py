@@ -86,7 +86,7 @@ class DPModel(nn.Module):
 
 
 class DPPolicy(Policy):
-    """Diffusion Policy behind the common policy API (DESIGN §4).
+    """Diffusion Policy behind the common policy API (:mod:`dspv2.policies.base`).
 
     ``generator``: set a ``torch.Generator`` to make sampling reproducible independently of the
     global seed (None = the global torch RNG).

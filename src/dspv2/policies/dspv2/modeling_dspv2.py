@@ -109,7 +109,7 @@ class DSPv2Model(DSPv2Encoder):
 
 
 class DSPv2Policy(Policy):
-    """DSPv2 behind the common policy API (DESIGN §4)."""
+    """DSPv2 behind the common policy API (:mod:`dspv2.policies.base`)."""
 
     name = "dspv2"
     config_class = DSPv2Config
