@@ -98,7 +98,7 @@ def main() -> None:
     ]
     result = {
         "benchmark": "threads",
-        "config": "dspv2 small (configs/train/small_cpu.yaml sizes), batch %d" % args.batch_size,
+        "config": f"dspv2 small (configs/train/small_cpu.yaml sizes), batch {args.batch_size}",
         "machine": machine(),
         "load_average_before": load_before,
         "load_average_after": os.getloadavg(),

@@ -1,4 +1,4 @@
-"""Policies behind one API (:mod:`dspv2.policies.base`). Importing this package registers the built-in methods."""
+"""Policies behind one API (:mod:`dspv2.policies.base`); importing this registers the built-in methods."""
 
 from dspv2.policies.base import OptimizerPreset, Policy, PolicyConfig, get_policy_class, make_policy
 from dspv2.policies.dp import DPConfig, DPPolicy
