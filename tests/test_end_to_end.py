@@ -12,7 +12,14 @@ from dspv2.quickstart import QuickstartConfig, run
 pytestmark = pytest.mark.usefixtures("single_thread")
 
 
-def test_quickstart_two_episodes_few_steps(tmp_path):
+@pytest.mark.fault(
+    area="first-run",
+    item=19,
+    fault="a finished quickstart is run again",
+    expected="nothing is redone; quickstart.json keeps the real timings of the run that did the work; "
+    "the held-out loss the README quotes is printed",
+)
+def test_quickstart_two_episodes_few_steps(tmp_path, capsys, fault_observed):
     from tests_helpers import tiny_dspv2_config
 
     cfg = QuickstartConfig(
@@ -36,9 +43,16 @@ def test_quickstart_two_episodes_few_steps(tmp_path):
     assert set(report["eval"]["stages"]) == {"pick", "place"}
     saved = json.loads((qs / "quickstart.json").read_text())
     assert saved["config"]["steps"] == 3
+    assert "held-out loss" in capsys.readouterr().out and saved["val_loss"]["step"] == 3
     # running it again finds every stage done: nothing is collected, rebuilt or retrained
     mtimes = {p: p.stat().st_mtime_ns for p in qs.rglob("*.hdf5")} | {
         p: p.stat().st_mtime_ns for p in qs.rglob("*.h5")
     }
     run(cfg)
     assert {p: p.stat().st_mtime_ns for p in mtimes} == mtimes
+    again = json.loads((qs / "quickstart.json").read_text())
+    assert again["timings_s"] == saved["timings_s"], "the skip timings replaced the real ones"
+    assert set(again["timings_reused"]) == {"collect_s", "preprocess_s", "train_s", "eval_s"}
+    kept = ", ".join(f"{k} {v:.0f}" for k, v in saved["timings_s"].items())
+    loss = saved["val_loss"]["val_loss"]
+    fault_observed(f"second run redid nothing; timings kept ({kept}); held-out loss {loss:.4f} printed")

@@ -106,6 +106,15 @@ def test_ensemble_with_observation_history_runs_past_one_chunk(tmp_path):
     )  # fmt: skip
     summary = evaluate(cfg)
     assert summary["episodes"][0]["steps"] == 20
-    # changing a setting that changes outcomes starts the campaign afresh instead of mixing results
-    again = evaluate(EvalConfig(**{**cfg.__dict__, "n_action_steps": 2, "execution": "open_loop"}))
+    # a setting that changes outcomes is refused in the same folder (results are never mixed or
+    # overwritten); another folder starts afresh
+    from dspv2.configs import ConfigError
+
+    with pytest.raises(ConfigError, match="other settings"):
+        evaluate(EvalConfig(**{**cfg.__dict__, "n_action_steps": 2, "execution": "open_loop"}))
+    again = evaluate(
+        EvalConfig(
+            **{**cfg.__dict__, "n_action_steps": 2, "execution": "open_loop", "out": str(tmp_path / "o")}
+        )
+    )
     assert again["config"]["execution"] == "open_loop" and len(again["episodes"]) == 1
