@@ -36,6 +36,7 @@ from dspv2.configs import load_config, to_dict
 from dspv2.data.episode import FORMAT_NAME, CameraData, Episode, EpisodeError, write_episode
 from dspv2.data.importers.common import ImportReport, SourceFormatError, run_batch
 from dspv2.embodiment import Embodiment, get_embodiment
+from dspv2.safe_io import remove_stale_temporaries
 
 SOURCE_NAME = "astribot-hdf5"
 
@@ -905,6 +906,7 @@ def import_astribot(
             raise ValueError(f"{seen[dst].name} and {p.name} would both be written to {dst.name}")
         seen[dst] = p
     out_dir.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(out_dir)  # left by a killed import
     return run_batch(
         _import_job, jobs, cfg, overwrite=overwrite, workers=workers, progress=progress, desc="astribot"
     )

@@ -3,10 +3,8 @@ report at the end) and its report."""
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -14,6 +12,8 @@ from typing import Any
 from tqdm import tqdm
 
 from dspv2.errors import UserError
+from dspv2.safe_io import DiskFullError
+from dspv2.workers import parallel_map
 
 
 class SourceFormatError(UserError, ValueError):
@@ -51,11 +51,17 @@ class ImportReport:
 ConvertFn = Callable[[Path, Path, Any, bool], Path]
 
 
+def _run_job(job: tuple[ConvertFn, Path, Path, Any, bool]) -> tuple[str, str]:
+    return _run_one(*job)
+
+
 def _run_one(convert: ConvertFn, src: Path, dst: Path, config: Any, overwrite: bool) -> tuple[str, str]:
     try:
         convert(src, dst, config, overwrite)
     except FileExistsError:  # appeared after the up-front check (another process): never replaced
         return "skipped", ""
+    except DiskFullError:
+        raise  # stops the batch: every further recording would fail the same way
     except Exception as err:  # one bad recording must not stop the batch
         message = str(err)
         return "failed", message if Path(src).name in message else f"{Path(src).name}: {message}"
@@ -74,8 +80,10 @@ def run_batch(
     """Run ``convert(src, dst, config, overwrite)`` over ``jobs`` = [(src, dst)].
 
     Existing outputs are skipped unless ``overwrite`` (so re-running is idempotent and resumes an
-    interrupted batch); a failing source is recorded and the rest continue. ``convert`` must be a
-    module-level function when ``workers > 1`` (it is sent to worker processes).
+    interrupted batch); a failing source is recorded and the rest continue, except for a full disk,
+    which stops the batch at once (:class:`~dspv2.safe_io.DiskFullError`), and a worker process
+    that dies (:class:`~dspv2.workers.WorkerDied`); the outputs finished before are complete and
+    a rerun skips them. ``convert`` must be a module-level function when ``workers > 1``.
     """
     report = ImportReport()
     todo = []
@@ -102,17 +110,9 @@ def run_batch(
             for src, dst in todo:
                 record(src, *_run_one(convert, src, dst, config, overwrite))
         else:
-            ctx = multiprocessing.get_context("spawn")  # safe with h5py/torch state in the parent
-            with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx) as pool:
-                futures = {
-                    pool.submit(_run_one, convert, src, dst, config, overwrite): src for src, dst in todo
-                }
-                for fut in as_completed(futures):
-                    src = futures[fut]
-                    try:
-                        record(src, *fut.result())
-                    except Exception as err:  # a worker died (e.g. out of memory)
-                        record(src, "failed", f"{src.name}: worker failed: {err!r}")
+            jobs_ = [(convert, src, dst, config, overwrite) for src, dst in todo]
+            for job, outcome in parallel_map(_run_job, jobs_, workers, what="recording"):
+                record(job[1], *outcome)
     for lst in (report.converted, report.skipped):
         lst.sort()
     report.failed.sort()
