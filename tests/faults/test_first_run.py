@@ -37,10 +37,9 @@ def _help(*argv: str) -> str:
 def test_thread_default_and_option(fault_observed):
     import torch
 
-    from dspv2.threads import CPU_DEFAULT_THREADS, configure_threads
-
     for command in ("train", "eval", "serve", "quickstart"):
         assert "--threads" in _help(command), command
+    from dspv2.threads import CPU_DEFAULT_THREADS, configure_threads
     previous = torch.get_num_threads()
     try:
         torch.set_num_threads(2)

@@ -132,10 +132,13 @@ def test_resume_falls_back_from_a_damaged_checkpoint(cache, tmp_path, damaged, c
     "checkpoint intact and resumable",
 )
 def test_disk_full_during_a_checkpoint(cache, tmp_path, fault_observed):
-    from dspv2.safe_io import SPACE_RESERVE
+    try:
+        from dspv2.safe_io import SPACE_RESERVE
+    except ImportError:  # a dspv2 from before the fix: no reserve
+        SPACE_RESERVE = 8 << 20
 
     disk = tmp_path / "disk"
-    cfg = _cfg(cache, disk, policy=ToyFaultConfig(hidden=2048))
+    cfg = _cfg(cache, disk, policy=ToyFaultConfig(hidden=8192))  # checkpoints larger than the reserve
     params = sum(p.numel() for p in ToyFaultPolicy(cfg.policy).parameters())
     ckpt_kib = 4 * params * 4 // 1024  # two copies of the weights + two Adam moments, float32
     save_config(cfg, tmp_path / "train.yaml")

@@ -33,6 +33,7 @@ from tqdm.auto import tqdm
 from dspv2.configs import ConfigError, load_config, save_config, to_dict
 from dspv2.constants import NORMALIZATION_NAME
 from dspv2.data.dataset import build_datasets, collate_samples
+from dspv2.errors import UserError
 from dspv2.normalization import NormalizationStats
 from dspv2.policies.base import make_policy
 from dspv2.training.checkpoint import (
@@ -48,6 +49,10 @@ from dspv2.training.config import TrainConfig
 from dspv2.training.ema import EMA
 
 log = logging.getLogger(__name__)
+
+
+class RunMismatchError(UserError, RuntimeError):
+    """The run cannot continue as asked (other data, other process count, no CUDA): fix the call."""
 
 
 @dataclass
@@ -127,7 +132,7 @@ def _to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
 def _resolve_device(cfg: TrainConfig, d: DistInfo) -> torch.device:
     if cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available()):
         if not torch.cuda.is_available():
-            raise RuntimeError("device=cuda requested but CUDA is not available")
+            raise RunMismatchError("device=cuda requested but CUDA is not available")
         torch.cuda.set_device(d.local_rank)
         return torch.device("cuda", d.local_rank)
     return torch.device("cpu")
@@ -228,7 +233,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
         saved = json.loads((ckpt / "training_state" / "state.json").read_text())
         for key, names in split.items():
             if key in saved and saved[key] != names:
-                raise RuntimeError(
+                raise RunMismatchError(
                     f"{ckpt}: the cache's {key.split('_')[0]} episodes changed since this run started "
                     f"({len(saved[key])} then, {len(names)} now); resuming would train on other data"
                 )
@@ -265,7 +270,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
     if ckpt is not None:
         info = load_training_state(ckpt, policy, optimizer, scheduler, ema, d.rank)
         if info.get("world_size", 1) != d.world_size:
-            raise RuntimeError(
+            raise RunMismatchError(
                 f"{ckpt} was written by {info['world_size']} processes; resuming with {d.world_size} "
                 "would change the data order and batch size"
             )
