@@ -16,7 +16,7 @@ a hostile message) and checks what a careful user needs to happen. Mark it and s
 The test's assertions decide pass/fail as usual; ``fault_observed`` only words the row. Running
 the suite normally writes nothing. Writing the table::
 
-    python -m pytest -q tests/faults --fault-table docs/reliability.md
+    python -m pytest -q -m fault tests --fault-table docs/reliability.md
 
 replaces the part of that file between the ``fault-table`` markers with one table per area, built
 from the tests that ran (a failing test shows as FAILED with its error; a skipped one with the
