@@ -135,16 +135,16 @@ def test_port_in_use(tmp_path, fault_observed):
 # ------------------------------------------------------------------------------------ item 21
 
 
-COMMANDS = ["quickstart", "collect", "import", "preprocess", "train", "eval", "compare", "serve", "render"]
-TORCH_FREE_HELP = ["import", "train", "eval", "compare", "serve"]
+COMMANDS = list(__import__("dspv2.cli", fromlist=["COMMANDS"]).COMMANDS)
+TORCH_FREE_HELP = ["import", "export", "train", "eval", "compare", "report", "serve"]
 
 
 @pytest.mark.fault(
     area="first-run",
     item=21,
     fault="`dspv2 --help` and `dspv2 <command> --help` for every command",
-    expected="no command imports transformers for its help; `dspv2`, import, train, eval, compare and "
-    "serve not even torch",
+    expected="no command imports transformers for its help; `dspv2`, import, export, train, eval, "
+    "compare, report and serve not even torch",
 )
 def test_help_imports_nothing_heavy(fault_observed):
     code = (

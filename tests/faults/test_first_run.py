@@ -40,6 +40,7 @@ def test_thread_default_and_option(fault_observed):
     for command in ("train", "eval", "serve", "quickstart"):
         assert "--threads" in _help(command), command
     from dspv2.threads import CPU_DEFAULT_THREADS, configure_threads
+
     previous = torch.get_num_threads()
     try:
         torch.set_num_threads(2)
