@@ -27,7 +27,9 @@ from __future__ import annotations
 
 import datetime
 import platform
+import re
 import subprocess
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -124,8 +126,13 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo):
     return report
 
 
+_TMP = re.compile(re.escape(tempfile.gettempdir()) + r"/pytest-of-[^/]+/pytest-\d+/[^/\s'\"]+")
+
+
 def _cell(text: str) -> str:
-    return " ".join(str(text).split()).replace("|", "\\|")
+    """One table cell: one line, pipes escaped, the test's temporary folder shown as <tmp>."""
+    text = _TMP.sub("<tmp>", " ".join(str(text).split()))
+    return (text if len(text) <= 360 else text[:359] + "…").replace("|", "\\|")
 
 
 def render_table(rows: list[Row]) -> str:

@@ -39,7 +39,7 @@ def test_config_errors_name_the_key(override, key, fault_observed):
     with pytest.raises(ConfigError) as err:
         load_config(_train_config(), None, [override])
     assert str(err.value).startswith(key), str(err.value)
-    fault_observed(f"ConfigError: `{str(err.value)[:140]}`")
+    fault_observed(f"ConfigError: `{str(err.value)}`")
 
 
 @pytest.mark.fault(
@@ -75,7 +75,7 @@ def test_read_only_output(tmp_path, fault_observed):
     cmd = cli("collect", "--task", "PickAndPlace", "--episodes", "1", "--image-size", "16")
     proc = on_small_disk(ro, 1024, [*cmd, "--out", str(ro / "episodes")], readonly=True)
     line = assert_one_line_error(proc, "Read-only file system", str(ro))
-    fault_observed(f"exit {proc.returncode}: `{line[:150]}`")
+    fault_observed(f"exit {proc.returncode}: `{line}`")
 
 
 @pytest.mark.fault(
@@ -91,7 +91,7 @@ def test_missing_cache(tmp_path, fault_observed):
     assert not (tmp_path / "runs").exists()
     debug = run([*cmd, f"output_dir={tmp_path / 'runs'}", "--debug"])
     assert "Traceback" in debug.stderr  # --debug shows where
-    fault_observed(f"exit {proc.returncode}: `{line[:150]}`; --debug prints the traceback")
+    fault_observed(f"exit {proc.returncode}: `{line}`; --debug prints the traceback")
 
 
 @pytest.mark.fault(
@@ -109,7 +109,7 @@ def test_bad_eval_task_and_variant(tmp_path, fault_observed):
     line = assert_one_line_error(bad_task, "Juggle", "PickAndPlace")
     bad_variant = run([*base, "--task", "PickAndPlace", "--variant", "nope"])
     line2 = assert_one_line_error(bad_variant, "nope", "light")
-    fault_observed(f"`{line[:90]}`; `{line2[:90]}`")
+    fault_observed(f"`{line}`; `{line2}`")
 
 
 @pytest.mark.fault(
@@ -129,7 +129,7 @@ def test_port_in_use(tmp_path, fault_observed):
         cmd = cli("serve", "--checkpoint", str(tmp_path / "ckpt"), "--host", "127.0.0.1", "--port", str(port))
         proc = run([*cmd, "--device", "cpu"], timeout=120)
     line = assert_one_line_error(proc, "address already in use")
-    fault_observed(f"exit {proc.returncode}: `{line[:150]}`")
+    fault_observed(f"exit {proc.returncode}: `{line}`")
 
 
 # ------------------------------------------------------------------------------------ item 21
@@ -189,12 +189,13 @@ def test_no_fx_notice_at_start(fault_observed):
         "env = make_env('PickAndPlace', image_size=28)\n"
         "obs, _ = env.reset(seed=0)\n"
         "p.select_action(ObservationProcessor(p.config.observation, 'cpu')(obs))\n"
+        "env.close()\n"
         "print('ok')\n"
     )
     proc = run([sys.executable, "-c", code], timeout=300)
     assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-2000:]
     assert "is_fx_tracing" not in proc.stderr, proc.stderr[-1000:]
-    fault_observed("stderr clean" if not proc.stderr.strip() else f"stderr: {proc.stderr.strip()[:120]}")
+    fault_observed("stderr clean" if not proc.stderr.strip() else f"stderr: {proc.stderr.strip()}")
 
 
 @pytest.mark.fault(
@@ -241,7 +242,7 @@ def test_client_disconnect_logs_no_traceback(tmp_path, caplog, fault_observed):
     assert not tracebacks, [r.getMessage() for r in tracebacks]
     lines = [r.getMessage() for r in caplog.records if "disconnected" in r.getMessage()]
     assert lines, [r.getMessage() for r in caplog.records]
-    fault_observed(f"log: `{lines[0][:120]}`; no traceback; the next client was served")
+    fault_observed(f"log: `{lines[0]}`; no traceback; the next client was served")
 
 
 # ------------------------------------------------------------------------------------ item 22

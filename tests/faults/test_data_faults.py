@@ -75,7 +75,7 @@ def test_preprocess_reports_an_episode_missing_a_camera(tmp_path, fault_observed
     assert "episode_000002.hdf5" in error and "left_wrist" in error
     for name, entry in meta["episodes"].items():
         assert "left_wrist" in entry["views"], name
-    fault_observed(f"episode_000002 failed: {error[:160]}", "none (2/2 good episodes cached)")
+    fault_observed(f"episode_000002 failed: {error}", "none (2/2 good episodes cached)")
 
 
 @pytest.mark.fault(
@@ -100,7 +100,7 @@ def test_dataset_checks_every_episodes_views(tmp_path, fault_observed):
         build_datasets(cfg, ToyConfig(), seed=0)
     message = str(err.value)
     assert "episode_000002.h5" in message and "left_wrist" in message
-    fault_observed(f"ConfigError before training: {message[:160]}")
+    fault_observed(f"ConfigError before training: {message}")
 
 
 # ------------------------------------------------------------------------------------- item 7
@@ -148,9 +148,9 @@ def test_preprocess_worker_killed(tmp_path, fault_observed):
     assert f"{len(done)} up to date" in rerun.stdout
     assert not list((out / "episodes").glob(".*.tmp"))  # the rerun removed the dead workers' temporaries
     fault_observed(
-        f"exit {proc.returncode} {waited:.1f} s after the kill: `{line[:140]}`; the rerun removed "
-        f"{left} dead temporaries, reused the {len(done)} finished files and built the rest",
-        f"none ({len(done)} finished files valid and reused)",
+        f"exit {proc.returncode} {waited:.1f} s after the kill: `{line}`; the rerun removed "
+        f"{left} dead temporaries, reused the {len(done)} finished file(s) and built the rest",
+        f"none ({len(done)} finished file(s) valid and reused)",
     )
 
 
@@ -183,8 +183,8 @@ def test_collect_worker_killed(tmp_path, fault_observed):
     for path in written:
         read_episode(path)  # every frame decompressed
     fault_observed(
-        f"exit {proc.returncode} {waited:.1f} s after the kill: `{line[:140]}`",
-        f"none ({len(written)} written episodes read back completely)",
+        f"exit {proc.returncode} {waited:.1f} s after the kill: `{line}`",
+        f"none ({len(written)} written episode(s) read back completely)",
     )
 
 
@@ -205,7 +205,7 @@ def test_collect_disk_full(tmp_path, fault_observed):
     line = assert_one_line_error(proc, "disk full", "episode_000001.hdf5")
     files = listing(proc)
     assert list(files) == ["episode_000000.hdf5"], files
-    fault_observed(f"exit {proc.returncode}: `{line[:160]}`", "none (episode_000000 complete, no temporary)")
+    fault_observed(f"exit {proc.returncode}: `{line}`", "none (episode_000000 complete, no temporary)")
 
 
 @pytest.mark.fault(
@@ -219,12 +219,14 @@ def test_preprocess_disk_full(tmp_path, fault_observed):
     disk = tmp_path / "disk"
     cmd = cli("preprocess", "--episodes", str(tmp_path / "episodes"), "--out", str(disk), "--workers", "1")
     cmd += ["image_size=[64,64]", "pointcloud.voxel_size=0.01", "compression=none", "progress=false"]
-    proc = on_small_disk(disk, 8 * 1024 + 1200, cmd)
+    proc = on_small_disk(disk, 8 * 1024 + 4000, cmd)  # the 8 MiB reserve + room for one cache file
     line = assert_one_line_error(proc, "disk full", ".h5")
     files = listing(proc)
     assert not [f for f in files if f.endswith(".tmp")], files
     assert "meta.json" not in files  # a half-built cache is not announced as a cache
-    fault_observed(f"exit {proc.returncode}: `{line[:160]}`", f"none ({len(files)} complete cache files)")
+    done = [f for f in files if f.endswith(".h5")]
+    assert done == ["episodes/episode_000000.h5"], files
+    fault_observed(f"exit {proc.returncode}: `{line}`", "none (episode_000000.h5 complete, no temporary)")
 
 
 # ------------------------------------------------------------------------------------- item 8
@@ -263,7 +265,7 @@ def test_collect_does_not_reuse_a_damaged_episode(tmp_path, fault_observed):
         _collect(out)
     assert "episode_000000.hdf5" in str(err.value) and "damaged" in str(err.value)
     assert path.read_bytes() == damaged  # never replaced or deleted
-    fault_observed(f"EpisodeError: {str(err.value)[:200]}", "none (the damaged file is left for inspection)")
+    fault_observed(f"EpisodeError: {str(err.value)}", "none (the damaged file is left for inspection)")
 
 
 @pytest.mark.fault(
@@ -280,7 +282,7 @@ def test_collect_refuses_episodes_of_other_settings(tmp_path, fault_observed):
     assert not (out / "episode_000001.hdf5").exists()
     summary = _collect(out, noise=0.2)
     assert summary["skipped"] == 1
-    fault_observed(f"ValueError: {str(err.value)[:200]}")
+    fault_observed(f"ValueError: {str(err.value)}")
 
 
 # ------------------------------------------------------------------------------------- item 9
@@ -310,7 +312,7 @@ def test_astribot_corrupt_group_is_not_reported_missing(tmp_path, fault_observed
     assert "missing_cameras=skip" not in message and "is missing" not in message
     assert "corrupt" in message or "cannot be read" in message
     assert not (tmp_path / "out.hdf5").exists()
-    fault_observed(f"SourceFormatError: {message[:200]}")
+    fault_observed(f"SourceFormatError: {message}")
 
 
 # ------------------------------------------------------------------------------------ item 10
@@ -386,4 +388,4 @@ def test_import_of_an_empty_folder_is_an_error(tmp_path, fault_observed):
     proc = run(cli("import", "astribot", "--src", str(tmp_path / "raw"), "--out", str(tmp_path / "out")))
     line = assert_one_line_error(proc, str(tmp_path / "raw"))
     assert main(["astribot", "--src", str(tmp_path / "raw"), "--out", str(tmp_path / "o2")]) != 0
-    fault_observed(f"exit {proc.returncode}: `{line[:160]}`")
+    fault_observed(f"exit {proc.returncode}: `{line}`")

@@ -107,7 +107,7 @@ def test_offline_dinov2_says_what_to_do(tmp_path, fault_observed):
     line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("CONFIGERROR")), "")
     assert "vision.pretrained" in line and "facebook/dinov2-base" in line, (proc.stdout, proc.stderr[-2000:])
     assert "Hugging Face" in README and "vision.pretrained" in README
-    fault_observed(f"`{line.removeprefix('CONFIGERROR ')[:170]}`")
+    fault_observed(f"`{line.removeprefix('CONFIGERROR ')}`")
 
 
 # ------------------------------------------------------------------------------------ item 23

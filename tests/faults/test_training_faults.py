@@ -121,7 +121,7 @@ def test_resume_falls_back_from_a_damaged_checkpoint(cache, tmp_path, damaged, c
     assert last_checkpoint(run).name == "000006"
     losses = [r["loss"] for r in _history(run) if "loss" in r]
     assert losses == [r["loss"] for r in _history(full) if "loss" in r]  # resumed exactly from step 3
-    fault_observed(f"warning `{warning[:150]}`; resumed from 000003, losses identical to an unbroken run")
+    fault_observed(f"warning `{warning}`; resumed from 000003, losses identical to an unbroken run")
 
 
 @pytest.mark.fault(
@@ -153,7 +153,7 @@ def test_disk_full_during_a_checkpoint(cache, tmp_path, fault_observed):
     files = listing(proc)
     assert not [f for f in files if ".tmp" in f], files
     assert any(f.startswith("run/checkpoints/000003/") for f in files), files
-    fault_observed(f"exit {proc.returncode}: `{line[:170]}`", "none (checkpoint 000003 complete)")
+    fault_observed(f"exit {proc.returncode}: `{line}`", "none (checkpoint 000003 complete)")
 
 
 # ------------------------------------------------------------------------------------ item 14
@@ -195,7 +195,7 @@ def test_eval_results_belong_to_one_checkpoint(tmp_path, fault_observed):
     assert again["episodes"][0]["wall_s"] == first["episodes"][0]["wall_s"]  # not re-run
     with pytest.raises(ConfigError, match="other settings"):
         evaluate(_eval_cfg(tmp_path / "ckpt0", out, n_action_steps=2))
-    fault_observed(f"ConfigError: `{str(err.value)[:150]}`; same checkpoint by another path resumed")
+    fault_observed(f"ConfigError: `{str(err.value)}`; same checkpoint by another path resumed")
 
 
 # ------------------------------------------------------------------------------------ item 15

@@ -200,7 +200,7 @@ class ChunkDataset(torch.utils.data.Dataset):
             if missing:
                 where = self.cache.root / "episodes" / f"{name}.h5"
                 raise ConfigError(
-                    f"{where}: cache lacks view(s) {missing} that the policy uses (this episode has "
+                    f"{where}: cache lacks views {missing} that the policy uses (this episode has "
                     f"{views}); preprocess again (with views= naming cameras every episode has) or "
                     f"set policy.observation.views"
                 )

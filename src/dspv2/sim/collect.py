@@ -178,7 +178,7 @@ def _check_existing(path: Path, base: dict[str, Any]) -> None:
         ) from None
     if got != want:
         keys = sorted(k for k in set(got) | set(want) if got.get(k) != want.get(k))
-        diff = ", ".join(f"{k}: {got.get(k)!r} there, {want.get(k)!r} now" for k in keys)
+        diff = ", ".join(f"{k.replace('_', ' ')}: {got.get(k)!r} there, {want.get(k)!r} now" for k in keys)
         raise ValueError(
             f"{path} was recorded with other settings ({diff}); use another output folder "
             "(existing episodes are never replaced silently)"
