@@ -215,11 +215,11 @@ def test_collect_disk_full(tmp_path, fault_observed):
     expected="stops at the first cache file that does not fit, one line naming it; no segfault or temporary",
 )
 def test_preprocess_disk_full(tmp_path, fault_observed):
-    _episodes(tmp_path / "episodes", 4, frames=60, size=(64, 64))
+    _episodes(tmp_path / "episodes", 4, frames=30, size=(64, 64))  # cache files of ~3.9 MB
     disk = tmp_path / "disk"
     cmd = cli("preprocess", "--episodes", str(tmp_path / "episodes"), "--out", str(disk), "--workers", "1")
     cmd += ["image_size=[64,64]", "pointcloud.voxel_size=0.01", "compression=none", "progress=false"]
-    proc = on_small_disk(disk, 8 * 1024 + 4000, cmd)  # the 8 MiB reserve + room for one cache file
+    proc = on_small_disk(disk, 8 * 1024 + 6000, cmd)  # the 8 MiB reserve + room for one cache file
     line = assert_one_line_error(proc, "disk full", ".h5")
     files = listing(proc)
     assert not [f for f in files if f.endswith(".tmp")], files
