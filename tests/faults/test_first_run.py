@@ -141,8 +141,11 @@ def test_eval_video_is_readable(tmp_path, fault_observed):
     assert len(frames) == record["steps"] + fps, len(frames)  # every step, the last one held 1 s
     box = frames[-1][:60, :120].astype(int).sum(-1)  # the text box at the top left
     assert (box < 120).mean() > 0.5 and (box > 600).any()  # dark box, bright letters
-    first, last = frames[0][:60, :200].astype(int), frames[-1][:60, :200].astype(int)
-    assert np.abs(first - last).mean() > 5  # the text changed (step count, outcome line)
+
+    def text_rows(frame: np.ndarray) -> int:  # rows of the top-left text box (mostly dark)
+        return int(((frame[:160, 4:60].astype(int).sum(-1) < 120).mean(1) > 0.5).sum())
+
+    assert text_rows(frames[-1]) > text_rows(frames[0]) + 10  # the outcome line was added
     fault_observed(
         f"{w}x{h} video, {len(frames)} frames; overlay: step, stage flags, "
         f"'FAILED: {record['failure']}' on the held last frame"
