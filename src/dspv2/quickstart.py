@@ -96,6 +96,7 @@ def run(cfg: QuickstartConfig) -> dict:
 
 def _run(cfg: QuickstartConfig) -> dict:
     from dspv2.data.preprocess import PreprocessConfig, preprocess
+    from dspv2.evaluation.diagnose import DiagnoseConfig, diagnose, format_report
     from dspv2.evaluation.rollout import EvalConfig, evaluate
     from dspv2.sim.collect import collect
     from dspv2.training.checkpoint import checkpoint_step, last_checkpoint
@@ -108,7 +109,7 @@ def _run(cfg: QuickstartConfig) -> dict:
     obs = cfg.policy.observation
 
     t = time.perf_counter()
-    print(f"[1/4] collecting {cfg.episodes} {cfg.task} demonstrations -> {out / 'episodes'}")
+    print(f"[1/5] collecting {cfg.episodes} {cfg.task} demonstrations -> {out / 'episodes'}")
     got = collect(
         cfg.task, cfg.episodes, out / "episodes", image_size=int(obs.image_size[0]), workers=cfg.workers
     )
@@ -116,7 +117,7 @@ def _run(cfg: QuickstartConfig) -> dict:
     worked["collect_s"] = got["skipped"] < cfg.episodes
 
     t = time.perf_counter()
-    print(f"[2/4] preprocessing -> {out / 'cache'}")
+    print(f"[2/5] preprocessing -> {out / 'cache'}")
     meta = preprocess(
         PreprocessConfig(
             episodes=str(out / "episodes"),
@@ -151,14 +152,23 @@ def _run(cfg: QuickstartConfig) -> dict:
         check_same_run(run_dir, train_cfg)  # never report a run trained with other settings
     done = ckpt is not None and checkpoint_step(ckpt) >= cfg.steps
     if not done:
-        print(f"[3/4] training DSPv2 (small) for {cfg.steps} steps on {frames} frames -> {run_dir}")
+        print(f"[3/5] training DSPv2 (small) for {cfg.steps} steps on {frames} frames -> {run_dir}")
         train(train_cfg, resume=ckpt is not None)
     timings["train_s"] = time.perf_counter() - t
     worked["train_s"] = not done
     val = _last_val_loss(run_dir)
 
     t = time.perf_counter()
-    print(f"[4/4] evaluating on {cfg.eval_episodes} unseen {cfg.task} scenes -> {out / 'eval'}")
+    print("[4/5] open-loop check on the held-out demonstrations (dspv2 diagnose)")
+    diag = diagnose(
+        DiagnoseConfig(checkpoint=str(run_dir), episodes=str(out / "episodes"), out=str(out / "diagnose"))
+    )
+    print(format_report(diag))
+    timings["diagnose_s"] = time.perf_counter() - t
+    worked["diagnose_s"] = True  # computed afresh every time
+
+    t = time.perf_counter()
+    print(f"[5/5] evaluating on {cfg.eval_episodes} unseen {cfg.task} scenes -> {out / 'eval'}")
     evaluated_before = _episodes_evaluated(out / "eval" / "eval.json")
     summary = evaluate(
         EvalConfig(
@@ -180,6 +190,7 @@ def _run(cfg: QuickstartConfig) -> dict:
         "timings_reused": reused,
         "frames": frames,
         "val_loss": val,
+        "open_loop": {"normalized_mse": diag["normalized_mse"], "flagged": diag["flagged"]},
         "eval": {k: summary[k] for k in ("stages", "success")},
     }
     (out / "quickstart.json").write_text(json.dumps({"config": to_dict(cfg), **report}, indent=2))

@@ -5,6 +5,7 @@ Example::
     dspv2 eval --checkpoint runs/quickstart/run --task PickAndPlace --episodes 20
     dspv2 eval --checkpoint runs/quickstart/run --task PickAndPlace --variant light --executor open_loop
     dspv2 eval --checkpoint runs/quickstart/run --task PickAndPlace --executor async --latency-ms 200
+    dspv2 eval --checkpoint runs/quickstart/run --task PickAndPlace --precision bf16
 
 ``--checkpoint`` takes a run folder (its last checkpoint), a ``checkpoints/<step>`` folder or a
 ``pretrained`` folder. Results go to ``<run>/eval/<task>[-<variant>]`` unless ``--out`` says
@@ -42,6 +43,7 @@ def main(argv: list[str]) -> int:
     p.add_argument(
         "--blend-steps", dest="blend_steps", type=int, help="async: steps to blend into a new chunk"
     )
+    p.add_argument("--precision", choices=["fp32", "bf16"], help="inference precision (default fp32)")
     p.add_argument("--videos", type=int)
     p.add_argument("--out", help="output folder")
     p.add_argument("--config", help="YAML with EvalConfig fields")
@@ -55,7 +57,7 @@ def main(argv: list[str]) -> int:
 
     overrides = [f"checkpoint={args.checkpoint}", *args.overrides]
     keys = ("task", "variant", "episodes", "seed", "execution", "latency_ms", "request_at", "blend_steps")
-    for key in (*keys, "videos", "out"):
+    for key in (*keys, "precision", "videos", "out"):
         if getattr(args, key) is not None:
             overrides.append(f"{key}={getattr(args, key)}")
     cfg = load_config(EvalConfig, args.config, overrides)

@@ -15,6 +15,10 @@ Everything here is plain PyTorch on top of ``F.scaled_dot_product_attention``. C
   sub-block is ``x = norm(x + dropout(sublayer(x)))``. ``norm_first=True`` is pre-norm
   (``x = x + dropout(sublayer(norm(x)))``), which trains more stably for deep stacks; a pre-norm
   stack needs a final LayerNorm, which the modules using these layers add themselves.
+- Without autograd (inference) the attention projections whose inputs are the same tensor run as one
+  GEMM (q, k, v in the Dense Head and the Q-former's self-attention; q, k in the readout; k, v in
+  the Q-former's cross-attention) from a cached stack of their weights, rebuilt when a weight
+  changes. Same products, same sums: outputs equal the training path's up to float rounding.
 """
 
 from __future__ import annotations
@@ -107,6 +111,20 @@ def check_padding_mask(name: str, mask: Tensor | None, batch: int, length: int) 
         )
 
 
+def valid_prefix(padding_mask: Tensor | None, length: int) -> int:
+    """Slots ``[0, n)`` hold every token of every sample; the rest is padding in all of them.
+
+    Inference drops those all-padding slots before the attention layers: as keys they were masked
+    out, and their own outputs are discarded (zeroed), so the result does not change. Padding
+    comes last in the sparse encoder's output, which makes n the number of tokens of the fullest
+    sample (at least 1, so an all-empty batch still has a row).
+    """
+    if padding_mask is None or torch.is_grad_enabled():
+        return length
+    used = (~padding_mask).any(0).nonzero()
+    return max(1, int(used.max()) + 1) if used.numel() else 1
+
+
 def init_weights(
     module: nn.Module, scheme: Literal["normal", "xavier"] = "normal", std: float = 0.02
 ) -> None:
@@ -124,6 +142,38 @@ def init_weights(
             nn.init.zeros_(m.bias)
         elif isinstance(m, nn.Embedding):
             nn.init.normal_(m.weight, std=std)
+
+
+class _WeightCache(dict):
+    """Inference copies of weights; not part of the state, not copied with the module."""
+
+    def __deepcopy__(self, memo: dict) -> _WeightCache:
+        return _WeightCache()
+
+    def __reduce__(self):
+        return (_WeightCache, ())
+
+
+def stacked_projection(
+    owner: nn.Module, name: str, linears: tuple[nn.Linear, ...]
+) -> tuple[Tensor, Tensor | None]:
+    """The weights and biases of ``linears`` stacked along their outputs, for one fused GEMM.
+
+    Cached on ``owner`` under ``name`` and rebuilt when any of the source parameters changes
+    (storage or version counter), so training between inferences never leaves it stale.
+    """
+    params = [t for lin in linears for t in (lin.weight, lin.bias) if t is not None]
+    key = tuple((t.data_ptr(), t._version, t.dtype) for t in params)
+    cache = owner.__dict__.get("_inference_weights")
+    if cache is None:
+        cache = owner.__dict__["_inference_weights"] = _WeightCache()
+    hit = cache.get(name)
+    if hit is None or hit[0] != key:
+        weight = torch.cat([lin.weight for lin in linears])
+        biases = [lin.bias for lin in linears]
+        bias = torch.cat(biases) if all(b is not None for b in biases) else None  # type: ignore[arg-type]
+        hit = cache[name] = (key, weight, bias)
+    return hit[1], hit[2]
 
 
 class MultiHeadAttention(nn.Module):
@@ -146,9 +196,10 @@ class MultiHeadAttention(nn.Module):
         B, Lq, D = query.shape
         Lk = key.shape[1]
         H = self.num_heads
-        q = self.q_proj(query).view(B, Lq, H, D // H).transpose(1, 2)  # (B, H, Lq, Dh)
-        k = self.k_proj(key).view(B, Lk, H, D // H).transpose(1, 2)  # (B, H, Lk, Dh)
-        v = self.v_proj(value).view(B, Lk, H, D // H).transpose(1, 2)
+        q, k, v = self._project(query, key, value)
+        q = q.view(B, Lq, H, D // H).transpose(1, 2)  # (B, H, Lq, Dh)
+        k = k.view(B, Lk, H, D // H).transpose(1, 2)  # (B, H, Lk, Dh)
+        v = v.view(B, Lk, H, D // H).transpose(1, 2)
 
         attn_mask = None
         empty = None
@@ -164,6 +215,23 @@ class MultiHeadAttention(nn.Module):
         if empty is not None:
             out = out.masked_fill(empty[:, None, None], 0.0)
         return out
+
+    def _project(self, query: Tensor, key: Tensor, value: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """q, k, v projections; one GEMM for the inputs that are the same tensor (inference)."""
+        if not torch.is_grad_enabled():
+            if query is key and key is value:
+                w, b = stacked_projection(self, "qkv", (self.q_proj, self.k_proj, self.v_proj))
+                q, k, v = F.linear(query, w, b).chunk(3, dim=-1)
+                return q, k, v
+            if query is key:
+                q, k = F.linear(query, *stacked_projection(self, "qk", (self.q_proj, self.k_proj))).chunk(
+                    2, -1
+                )
+                return q, k, self.v_proj(value)
+            if key is value:
+                k, v = F.linear(key, *stacked_projection(self, "kv", (self.k_proj, self.v_proj))).chunk(2, -1)
+                return self.q_proj(query), k, v
+        return self.q_proj(query), self.k_proj(key), self.v_proj(value)
 
 
 class FeedForward(nn.Module):

@@ -17,6 +17,7 @@ One inference runs at a time; requests from several clients wait in arrival orde
 
     dspv2 serve --checkpoint runs/pick_and_place                      # 127.0.0.1:8000
     DSPV2_TOKEN=secret dspv2 serve --checkpoint runs/pick_and_place --host 0.0.0.0
+    dspv2 serve --checkpoint runs/pick_and_place --precision bf16     # CPUs with AMX, CUDA
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ class PolicyRuntime:
         max_camera_resolution: (width, height) of the largest frame accepted from any camera;
             default: each camera's native size in the embodiment (1920x1080 when unknown), at least
             the size the policy was trained on.
+        precision: ``fp32`` (reference) or ``bf16`` inference (:mod:`dspv2.policies.precision`).
     """
 
     def __init__(
@@ -58,6 +60,7 @@ class PolicyRuntime:
         checkpoint: str | Path,
         device: str = "cpu",
         max_camera_resolution: tuple[int, int] | None = None,
+        precision: str = "fp32",
     ) -> None:
         import torch
 
@@ -68,7 +71,7 @@ class PolicyRuntime:
 
         self.torch = torch
         self.path = resolve_checkpoint(checkpoint)
-        self.policy = Policy.from_pretrained(self.path, device=device)
+        self.policy = Policy.from_pretrained(self.path, device=device, precision=precision)
         cfg = self.policy.config
         spec = cfg.observation
         sizes = legal_image_sizes(spec, self.policy.embodiment)
@@ -93,6 +96,7 @@ class PolicyRuntime:
             "first_executed": cfg.first_executed,
             "max_message_bytes": self.max_message_bytes,
             "max_image_size": {view: list(hw) for view, hw in sizes.items()},
+            "precision": precision,
         }
 
     def frames(self, message: Any) -> list[tuple[str, dict[str, Any]]]:
@@ -278,6 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--max-camera-resolution", type=_resolution, help="WIDTHxHEIGHT of the largest frame accepted"
     )
+    p.add_argument("--precision", choices=["fp32", "bf16"], default="fp32", help="inference precision")
     add_threads_argument(p)
     return p
 
@@ -294,6 +299,7 @@ def main(argv: list[str]) -> int:
         args.checkpoint,
         device=device,
         max_camera_resolution=args.max_camera_resolution,
+        precision=args.precision,
     )
     if not args.token and args.host not in ("127.0.0.1", "localhost", "::1"):
         log.warning(
