@@ -51,8 +51,10 @@ def test_quickstart_two_episodes_few_steps(tmp_path, capsys, fault_observed):
     run(cfg)
     assert {p: p.stat().st_mtime_ns for p in mtimes} == mtimes
     again = json.loads((qs / "quickstart.json").read_text())
-    assert again["timings_s"] == saved["timings_s"], "the skip timings replaced the real ones"
+    stages = ("collect_s", "preprocess_s", "train_s", "eval_s")  # diagnose runs afresh every time
+    kept = {k: again["timings_s"][k] for k in stages}
+    assert kept == {k: saved["timings_s"][k] for k in stages}, "the skip timings replaced the real ones"
     assert set(again["timings_reused"]) == {"collect_s", "preprocess_s", "train_s", "eval_s"}
-    kept = ", ".join(f"{k} {v:.0f}" for k, v in saved["timings_s"].items())
+    kept = ", ".join(f"{k} {v:.0f}" for k, v in saved["timings_s"].items() if k in stages)
     loss = saved["val_loss"]["val_loss"]
     fault_observed(f"second run redid nothing; timings kept ({kept}); held-out loss {loss:.4f} printed")
