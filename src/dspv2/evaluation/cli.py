@@ -2,10 +2,14 @@
 
 Example::
 
-    dspv2 eval --checkpoint runs/quickstart --task PickAndPlace --episodes 20
-    dspv2 eval --checkpoint runs/quickstart --task PickAndPlace --variant light --executor open_loop
-    dspv2 eval --checkpoint runs/quickstart --task PickAndPlace --executor async --latency-ms 200
-    dspv2 eval --checkpoint runs/quickstart --task PickAndPlace --precision bf16
+    dspv2 eval --checkpoint runs/quickstart/run --task PickAndPlace --episodes 20
+    dspv2 eval --checkpoint runs/quickstart/run --task PickAndPlace --variant light --executor open_loop
+    dspv2 eval --checkpoint runs/quickstart/run --task PickAndPlace --executor async --latency-ms 200
+    dspv2 eval --checkpoint runs/quickstart/run --task PickAndPlace --precision bf16
+
+``--checkpoint`` takes a run folder (its last checkpoint), a ``checkpoints/<step>`` folder or a
+``pretrained`` folder. Results go to ``<run>/eval/<task>[-<variant>]`` unless ``--out`` says
+otherwise; a folder holds the results of one checkpoint and one set of settings.
 
 Executors (the robot client runs the same code): ``open_loop`` executes n_action_steps of each
 chunk and waits for the next; ``ensemble`` averages every prediction of the current step;
@@ -16,14 +20,13 @@ chunk and waits for the next; ``ensemble`` averages every prediction of the curr
 from __future__ import annotations
 
 import argparse
-import sys
+from pathlib import Path
 
-from dspv2.configs import ConfigError, load_config
+from dspv2.configs import load_config
+from dspv2.threads import add_threads_argument, configure_threads
 
 
 def main(argv: list[str]) -> int:
-    from dspv2.evaluation.rollout import EvalConfig, evaluate
-
     p = argparse.ArgumentParser(
         prog="dspv2 eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -47,21 +50,19 @@ def main(argv: list[str]) -> int:
     p.add_argument(
         "--diagnose", help="diagnose.png of `dspv2 diagnose` for report.html (default: one next to it)"
     )
+    add_threads_argument(p)
     p.add_argument("overrides", nargs="*", help="dotted overrides, e.g. env_kwargs.control_hz=10")
-    args = p.parse_args(argv)
+    args = p.parse_args(argv)  # before the heavy imports: --help stays instant
+    from dspv2.evaluation.rollout import EvalConfig, evaluate
+
     overrides = [f"checkpoint={args.checkpoint}", *args.overrides]
     keys = ("task", "variant", "episodes", "seed", "execution", "latency_ms", "request_at", "blend_steps")
     for key in (*keys, "precision", "videos", "out"):
         if getattr(args, key) is not None:
             overrides.append(f"{key}={getattr(args, key)}")
-    try:
-        cfg = load_config(EvalConfig, args.config, overrides)
-        summary = evaluate(cfg)
-    except (ConfigError, FileNotFoundError) as err:
-        print(f"dspv2 eval: {err}", file=sys.stderr)
-        return 2
-    from pathlib import Path
-
+    cfg = load_config(EvalConfig, args.config, overrides)
+    configure_threads(args.threads, cfg.device)
+    summary = evaluate(cfg)
     from dspv2.evaluation.report_html import write_eval_report
 
     report = write_eval_report(summary["out"], args.diagnose)
