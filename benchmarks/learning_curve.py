@@ -35,6 +35,25 @@ VARIANTS: dict[str, list[str]] = {
     # every value inside [0, 1]: 5/95 % quantiles put rare grasp-time orientations at z = 30
     "norm0100": ["policy.normalization_quantiles=[0,100]", "dataset.stats_range_floor=0.02"],
 }
+# 2 cm voxels and three stages: the same 32 cm token cells as 1 cm with four, from ~40 % of the voxels
+# (an 84 px head depth has ~2 cm pixels at the table, so 1 cm voxels merge almost nothing); no hue
+# jitter (a tenth of a CPU step, in kornia's HSV round trip)
+FAST = [
+    *VARIANTS["norm0100"],
+    "policy.observation.pointcloud.voxel_size=0.02",
+    "policy.sparse.planes=[16,32,64]",
+    "policy.sparse.blocks=[1,1,1]",
+    "policy.sparse.max_tokens=64",
+    "dataset.image_augmentation.hue=0.0",
+]
+VARIANTS.update(
+    {
+        "fast": FAST,
+        "fast_rgb": [*FAST, "policy.observation.voxel_colors=true", "policy.sparse.in_channels=6"],
+        "fast_mask30": [*FAST, "policy.state_encoder.mask_prob=0.3"],
+        "fast_drop50": [*FAST, "policy.state_encoder.dropout_prob=0.5"],
+    }
+)
 
 
 def parse_cell(text: str) -> tuple[str, int, int]:

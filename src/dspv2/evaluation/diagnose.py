@@ -11,7 +11,9 @@ each predicted step is compared with the recorded action of the same step:
   recorded ones integrated the same way (cm, degrees);
 - grippers: absolute error of the opening (0 = closed, 1 = open).
 
-Errors are reported over all frames and over the **grasp window** (from 2 s before to 0.5 s after
+The normalized MSE is taken on the policy's features before they are decoded (the training loss's
+space, rotations as 6-D vectors), so it matches the validation loss. Errors are reported over all
+frames and over the **grasp window** (from 2 s before to 0.5 s after
 each recorded gripper closing), where a few cm decide success. Two references sit beside the policy:
 
 - ``hold``: predict the current state for every step (the chassis stands still), which a policy
@@ -138,7 +140,7 @@ def fit_blind_baseline(policy: Any, episodes: list[tuple[np.ndarray, np.ndarray]
     """A state-only MLP: normalized state features (no chassis) -> the normalized action chunk.
 
     Trained with the policy's own normalization on the given (state, action) episodes; returns a
-    function state (D,) -> chunk (T, D) in robot units.
+    function state (D,) -> (chunk (T, D) in robot units, its normalized features (T, F)).
     """
     import torch
     from torch import nn
@@ -168,10 +170,10 @@ def fit_blind_baseline(policy: Any, episodes: list[tuple[np.ndarray, np.ndarray]
     net.eval()
 
     @torch.no_grad()
-    def predict(state: np.ndarray) -> np.ndarray:
+    def predict(state: np.ndarray) -> tuple[np.ndarray, torch.Tensor]:
         s = policy.policy_state(policy.normalize("state", torch.as_tensor(state[None])))
         feats = net(s).view(1, horizon, -1)
-        return policy.unnormalize_actions(feats)[0].double().numpy()
+        return policy.unnormalize_actions(feats)[0].double().numpy(), feats[0]
 
     return predict
 
@@ -280,18 +282,22 @@ def diagnose(cfg: DiagnoseConfig) -> dict[str, Any]:
                     continue
                 target, valid = target_chunk(action, t, horizon, emb)
                 batch = processor(_frames(reader, spec, t))
-                chunk = policy.predict_action_chunk(batch)[0, policy.config.first_executed :]
-                preds = {"policy": chunk.double().cpu().numpy(), "hold": hold_chunk(emb, state[t], horizon)}
+                feats = policy.predict_action_features(batch)[0, policy.config.first_executed :].cpu()
+                hold = hold_chunk(emb, state[t], horizon)
+                # (robot units, normalized features): the features are the training loss's space
+                preds = {
+                    "policy": (policy.unnormalize_actions(feats).double().numpy(), feats),
+                    "hold": (hold, policy.normalize("action", torch.as_tensor(hold))),
+                }
                 if blind:
                     preds["blind"] = blind(state[t])
                 tgt_n = policy.normalize("action", torch.as_tensor(target[valid]))
-                for m, p in preds.items():
+                for m, (p, p_n) in preds.items():
                     errs = component_errors(emb, p, target)
                     for key, v in errs.items():
                         for group in ("all", "grasp") if grasp[t] else ("all",):
                             errors[m][group].setdefault(key, []).append(v[valid])
-                    p_n = policy.normalize("action", torch.as_tensor(p[valid]))
-                    norm_mse[m].append(float(((p_n - tgt_n) ** 2).mean()))
+                    norm_mse[m].append(float(((p_n[valid] - tgt_n) ** 2).mean()))
                 frames_done += 1
     report: dict[str, Any] = {
         "checkpoint": str(ckpt),

@@ -23,13 +23,21 @@ from torch import Tensor, nn
 
 @dataclass
 class StateEncoderConfig:
+    """``mask_prob``: each entry masked independently in training (the paper's 30 %);
+    ``dropout_prob``: in training, the whole state of a sample is masked with this probability, so
+    that on those samples the policy must act from its cameras alone (proprioception is otherwise a
+    shortcut: it predicts the next action well without saying *where* the objects are)."""
+
     mask_prob: float = 0.3
+    dropout_prob: float = 0.0
     hidden_dims: tuple[int, ...] = ()
     activation: Literal["gelu", "relu"] = "gelu"
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.mask_prob < 1.0:
             raise ValueError(f"mask_prob must be in [0, 1), got {self.mask_prob}")
+        if not 0.0 <= self.dropout_prob < 1.0:
+            raise ValueError(f"dropout_prob must be in [0, 1), got {self.dropout_prob}")
         self.hidden_dims = tuple(self.hidden_dims)
         if any(h < 1 for h in self.hidden_dims):
             raise ValueError(f"hidden_dims must all be >= 1, got {list(self.hidden_dims)}")
@@ -57,7 +65,8 @@ class StateEncoder(nn.Module):
         self.state_dim = state_dim
         self.entry_names = list(entry_names) if entry_names is not None else None
         # what a masked entry reads as; frozen when masking is off, so DDP sees no unused parameter
-        self.mask_value = nn.Parameter(torch.zeros(state_dim), requires_grad=cfg.mask_prob > 0)
+        masking = cfg.mask_prob > 0 or cfg.dropout_prob > 0
+        self.mask_value = nn.Parameter(torch.zeros(state_dim), requires_grad=masking)
         layers: list[nn.Module] = []
         width = state_dim
         for hidden in cfg.hidden_dims:
@@ -69,7 +78,8 @@ class StateEncoder(nn.Module):
     def forward(self, state: Tensor, mask: Tensor | None = None) -> Tensor:
         """state (B, S); ``mask`` (B, S) bool True = replace by the learned value (overrides sampling).
 
-        In training mode without ``mask``, each entry is masked independently with ``mask_prob``.
+        In training mode without ``mask``, each entry is masked independently with ``mask_prob`` and
+        each sample's whole state with ``dropout_prob``.
         """
         if state.dim() != 2 or state.shape[1] != self.state_dim:
             raise ValueError(f"state: expected shape (B, {self.state_dim}), got {tuple(state.shape)}")
@@ -78,8 +88,10 @@ class StateEncoder(nn.Module):
             bad = nan.nonzero().flatten().tolist()
             names = [self.entry_names[i] for i in bad] if self.entry_names else bad
             raise ValueError(f"state contains NaN in entries {names}")
-        if mask is None and self.training and self.cfg.mask_prob > 0:
+        if mask is None and self.training and (self.cfg.mask_prob > 0 or self.cfg.dropout_prob > 0):
             mask = torch.rand_like(state, dtype=torch.float32) < self.cfg.mask_prob
+            dropped = torch.rand(state.shape[0], 1, device=state.device) < self.cfg.dropout_prob
+            mask = mask | dropped
         if mask is not None:
             if mask.shape != state.shape or mask.dtype != torch.bool:
                 raise ValueError(

@@ -269,6 +269,14 @@ class Policy(nn.Module, abc.ABC):
         ``precision``: ``fp32`` or ``bf16`` (default: ``inference_precision``); normalization and the
         returned actions are fp32 either way.
         """
+        return self.unnormalize_actions(self.predict_action_features(obs, precision)).float()
+
+    @torch.no_grad()
+    def predict_action_features(
+        self, obs: dict[str, Any], precision: Precision | None = None
+    ) -> torch.Tensor:
+        """(B, T, F) normalized action features, what the network regresses (the training loss's space;
+        :meth:`unnormalize_actions` turns them into robot actions)."""
         self.validate_batch(obs, training=False)
         obs = dict(obs)
         obs[OBS_STATE] = self.normalize(OBS_STATE, obs[OBS_STATE])
@@ -277,7 +285,7 @@ class Policy(nn.Module, abc.ABC):
         expected = (obs[OBS_STATE].shape[0], self.config.chunk_size, self.features.dim)
         if tuple(actions.shape) != expected:
             raise RuntimeError(f"{self.name}: generated actions {tuple(actions.shape)}, expected {expected}")
-        return self.unnormalize_actions(actions).float()
+        return actions
 
     @torch.no_grad()
     def select_action(self, obs: dict[str, Any], precision: Precision | None = None) -> torch.Tensor:
