@@ -235,6 +235,26 @@ def test_state_encoder_masks_only_in_training_with_learned_values():
     assert enc.mask_value.grad is not None and enc.mask_value.grad.abs().sum() > 0
 
 
+def test_state_encoder_drops_whole_states_in_training_only():
+    S = 6
+    enc = StateEncoder(S, D, StateEncoderConfig(mask_prob=0.0, dropout_prob=0.5))
+    with torch.no_grad():
+        enc.mask_value.copy_(torch.full((S,), 9.0))
+    seen = capture_mlp_input(enc)
+    state = torch.rand(400, S)
+    enc.train()
+    enc(state)
+    dropped = (seen[-1] == 9.0).all(1)
+    kept = (seen[-1] == state).all(1)
+    assert torch.equal(dropped | kept, torch.ones(400, dtype=torch.bool))  # whole rows, never partial
+    assert 0.4 < dropped.float().mean().item() < 0.6
+    enc.eval()
+    enc(state)
+    assert torch.equal(seen[-1], state)
+    with pytest.raises(ValueError, match="dropout_prob"):
+        StateEncoderConfig(dropout_prob=1.0)
+
+
 def test_state_encoder_explicit_mask_hidden_layers_and_errors():
     enc = StateEncoder(3, D, StateEncoderConfig(hidden_dims=(16,)), entry_names=["torso.x", "arm.y", "grip"])
     assert len([m for m in enc.mlp if isinstance(m, nn.Linear)]) == 2
