@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
 from dspv2 import geometry
 from dspv2.data.episode import write_episode
@@ -59,6 +60,8 @@ def test_hold_reference_stands_still():
 
 def test_an_untrained_policy_is_flagged_and_the_report_is_written(tmp_path):
     policy = tiny_dspv2_policy(image=28)
+    with torch.no_grad():  # an untrained head can land near the mean by chance; push it clearly off
+        policy.model.head.action_proj.bias.add_(3.0)
     ckpt = policy.save_pretrained(tmp_path / "ckpt")
     episodes = tmp_path / "episodes"
     for i in range(2):
@@ -67,7 +70,7 @@ def test_an_untrained_policy_is_flagged_and_the_report_is_written(tmp_path):
         DiagnoseConfig(checkpoint=str(ckpt), episodes=str(episodes), out=str(tmp_path / "d"), progress=False)
     )
     assert report["which_episodes"].startswith("all episodes") and len(report["episodes"]) == 2
-    assert report["flag_reference"] == "hold" and report["flagged"]  # random weights: worse than holding
+    assert report["flag_reference"] == "hold" and report["flagged"]  # off-target weights: worse than holding
     saved = json.loads((tmp_path / "d" / "diagnose.json").read_text())
     assert set(saved["errors"]) == {"policy", "hold"}
     assert "left_arm.pos_cm" in saved["errors"]["policy"]["all"]
