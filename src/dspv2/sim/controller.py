@@ -73,6 +73,10 @@ class ControllerConfig:
         chassis_resync: (m, rad) drift between target and measured chassis pose beyond which the
             chassis target restarts from the measured pose.
         finger_speed: finger travel speed (m/s; one finger; 0.047 m = full stroke).
+        avoid_self_collisions: the IK keeps the arms off the body (chassis, torso, head) and off
+            each other (mink collision-avoidance limits on those geom pairs).
+        self_collision_margin: smallest distance (m) the IK leaves between such geoms.
+        self_collision_detection: distance (m) below which a pair is constrained at all.
     """
 
     ik_iterations: int = 4
@@ -86,6 +90,9 @@ class ControllerConfig:
     chassis_feedback: float = 20.0
     chassis_resync: tuple[float, float] = (0.05, 0.1)
     finger_speed: float = 0.12
+    avoid_self_collisions: bool = True
+    self_collision_margin: float = 0.015
+    self_collision_detection: float = 0.06
 
     def __post_init__(self) -> None:
         if self.ik_iterations < 1:
@@ -93,6 +100,8 @@ class ControllerConfig:
         if min(self.chassis_max_speed) <= 0 or self.finger_speed <= 0:
             raise ValueError("controller speed limits must be > 0")
 
+
+SETTLE_STEP = 0.15  # rad per iteration of WholeBodyController.reachable
 
 # nominal posture: torso upright, elbows bent, forearms forward and a little down
 NOMINAL_ARM = (-0.45, 0.0, 0.0, 1.5, 0.0, 0.0, 0.0)
@@ -103,6 +112,19 @@ def nominal_joints() -> dict[str, float]:
     for side in R.ARMS:
         q.update(dict(zip(R.arm_joints(side), NOMINAL_ARM)))
     return q
+
+
+def self_collision_groups(ik_model: mujoco.MjModel) -> list[tuple[list[int], list[int]]]:
+    """Geom groups whose pairs the IK keeps apart: each arm vs the body, and arm vs arm.
+
+    Groups follow the collision bits of :mod:`dspv2.sim.mjcf` (an arm's geoms sit on bodies named
+    ``<side>_...``); mink drops parent-child and same-body pairs itself.
+    """
+    solid = [g for g in range(ik_model.ngeom) if ik_model.geom_contype[g]]
+    name = lambda g: ik_model.body(int(ik_model.geom_bodyid[g])).name  # noqa: E731
+    arm = {s: [g for g in solid if name(g).startswith(f"{s}_")] for s in R.ARMS}
+    body = [g for g in solid if not any(g in a for a in arm.values())]
+    return [(arm["left"], body), (arm["right"], body), (arm["left"], arm["right"])]
 
 
 def project_torso_pose(T: np.ndarray) -> np.ndarray:
@@ -219,7 +241,25 @@ class WholeBodyController:
             mink.ConfigurationLimit(self.ik_model, gain=0.95),
             mink.VelocityLimit(self.ik_model, {j: self.kin.limits[j].vmax for j in self.ik_joints}),
         ]
+        if cfg.avoid_self_collisions:
+            self.limits.append(
+                mink.CollisionAvoidanceLimit(
+                    self.ik_model,
+                    self_collision_groups(self.ik_model),
+                    minimum_distance_from_collisions=cfg.self_collision_margin,
+                    collision_detection_distance=cfg.self_collision_detection,
+                )
+            )
+        # the IK model's head and fingers have no joints; they are posed each step like the robot's
+        # (head pan/tilt, finger travel) so that the collision limits see where they really are
+        ik = self.ik_model
+        self.ik_head_bodies = (ik.body("head_pan").id, ik.body("head_tilt").id)
+        self.ik_fingers = {
+            s: [(ik.body(f"{s}_finger_{x}").id, sign) for x, sign in (("a", 1.0), ("b", -1.0))]
+            for s in R.ARMS
+        }
         self.ik_top_body = self.ik_model.body("torso_link4").id
+        self._settle: tuple | None = None  # lazily built solver state of reachable()
         self.ik_time_ms: deque[float] = deque(maxlen=5000)  # recent IK times per control step
         self.reset()
 
@@ -320,6 +360,7 @@ class WholeBodyController:
                 mink.SE3.from_matrix(geometry.pose_to_matrix(a[s[f"{side}_arm"]]))
             )
         self.q_prev = self.q_goal.copy()
+        self._pose_ik_head_and_fingers()
         sub_dt = dt / cfg.ik_iterations
         t0 = time.perf_counter()
         for _ in range(cfg.ik_iterations):
@@ -345,6 +386,80 @@ class WholeBodyController:
         for side in R.ARMS:
             opening = float(np.clip(a[s[f"{side}_gripper"]][0], 0.0, 1.0))
             self.finger_goal[side] = opening * self.kin.finger_travel
+
+    def reachable(
+        self,
+        torso: np.ndarray,
+        arms: dict[str, np.ndarray],
+        parked: dict[str, np.ndarray] | None = None,
+        iterations: int = 60,
+    ) -> dict[str, np.ndarray]:
+        """Where the robot settles (base-frame 4x4 of ``torso``, ``left_arm``, ``right_arm``) if these
+        targets are held: the same IK (weights, joint limits, self-collision margins) iterated to
+        convergence from the current joint targets, without the per-step velocity limits.
+
+        ``arms`` maps ``"left"`` / ``"right"`` to tool targets; an arm in ``parked`` (a pose in the
+        torso frame) follows the torso instead. Reachable targets come back unchanged (to < 1 mm);
+        for the others the torso yields first, as on the robot. Scripted experts use this to command
+        only poses the robot really reaches.
+        """
+        if self._settle is None:
+            cfg = self.cfg
+            torso_task = mink.FrameTask(
+                R.TORSO_SITE,
+                "site",
+                cfg.torso_position_cost,
+                cfg.torso_orientation_cost,
+                lm_damping=cfg.lm_damping,
+            )
+            arm_tasks = {
+                side: mink.FrameTask(
+                    R.TOOL_SITES[side],
+                    "site",
+                    cfg.arm_position_cost,
+                    cfg.arm_orientation_cost,
+                    lm_damping=cfg.lm_damping,
+                )
+                for side in R.ARMS
+            }
+            # a trust region: at most this much joint motion per iteration (full Gauss-Newton steps
+            # across a large change of posture overshoot and can settle in another branch)
+            step = mink.VelocityLimit(self.ik_model, dict.fromkeys(self.ik_joints, SETTLE_STEP))
+            limits = [lim for lim in self.limits if not isinstance(lim, mink.VelocityLimit)] + [step]
+            self._settle = (mink.Configuration(self.ik_model), torso_task, arm_tasks, limits)
+        config, torso_task, arm_tasks, limits = self._settle
+        config.update(self.ik_config.q.copy())
+        parked = parked or {}
+        torso_task.set_target(mink.SE3.from_matrix(project_torso_pose(torso)))
+        for side, T in arms.items():
+            arm_tasks[side].set_target(mink.SE3.from_matrix(T))
+        tasks = [torso_task, *(arm_tasks[s] for s in R.ARMS if s in arms or s in parked), self.posture_task]
+        torso_site = self.ik_model.site(R.TORSO_SITE).id
+        for _ in range(iterations):
+            T_torso = _site_T(config.data, torso_site)
+            for side, rel in parked.items():
+                arm_tasks[side].set_target(mink.SE3.from_matrix(T_torso @ rel))
+            try:
+                v = mink.solve_ik(config, tasks, 1.0, "daqp", damping=1e-6, limits=limits)
+            except mink.NoSolutionFound:
+                break
+            config.integrate_inplace(v, 1.0)
+            if float(np.abs(v).max()) < 1e-5:
+                break
+        sites = {"torso": R.TORSO_SITE, "left_arm": R.TOOL_SITES["left"], "right_arm": R.TOOL_SITES["right"]}
+        return {name: _site_T(config.data, self.ik_model.site(site).id) for name, site in sites.items()}
+
+    def _pose_ik_head_and_fingers(self) -> None:
+        """Copy the head angles and finger travel into the IK model's rigid head and finger bodies."""
+        ik = self.ik_model
+        pan, tilt = self.head_goal
+        ik.body_quat[self.ik_head_bodies[0]] = (math.cos(pan / 2), 0.0, 0.0, math.sin(pan / 2))
+        ik.body_quat[self.ik_head_bodies[1]] = (math.cos(tilt / 2), 0.0, math.sin(tilt / 2), 0.0)
+        for side, fingers in self.ik_fingers.items():
+            travel = float(self.data.qpos[self.finger_qadr[side]].mean())
+            for body, sign in fingers:
+                ik.body_pos[body, 1] = sign * travel
+        self.ik_config.update()
 
     def apply_substep(self, frac: float, sub_dt: float) -> None:
         """Actuator commands at fraction ``frac`` in (0, 1] of the control step (hot path: scalar math)."""

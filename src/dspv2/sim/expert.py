@@ -12,6 +12,10 @@ generator that sets commands and ``yield``s once per control step::
 
 Commands persist between steps (``self.cmd``), component motions run concurrently (a ``plan``
 continues while the chassis drives), and ``look_at`` keeps the head pointed at a world point.
+An arm the script is not using is *parked*: its command follows the commanded torso at a fixed pose
+in the torso frame (its joints stay still), so a crouch or lean never leaves it commanded to a
+base-frame pose the robot cannot reach. Both arms start parked at the start posture; ``plan`` with an
+arm target unparks it, ``park`` parks it again (``park(arm, 1.5, self.home[arm])`` brings it back).
 Diversity comes from the caller's RNG (task-specific parameter jitter) and optional smooth action
 noise (``noise`` = scale of an AR(1) perturbation on the chassis and tool-point commands).
 """
@@ -33,6 +37,8 @@ if TYPE_CHECKING:
     from dspv2.sim.env import SimEnv
 
 POSE_COMPONENTS = ("torso", "left_arm", "right_arm", "head")
+ARM_COMPONENTS = ("left_arm", "right_arm")
+BODY_COMPONENTS = ("torso", "left_arm", "right_arm")  # the IK's targets
 GRIPPERS = ("left_gripper", "right_gripper")
 
 
@@ -90,6 +96,12 @@ def rot2d(yaw: float) -> np.ndarray:
     return np.array([[c, -s], [s, c]])
 
 
+def _angle(A: np.ndarray, B: np.ndarray) -> float:
+    """Rotation angle (rad) between the orientations of two 4x4 poses."""
+    c = (float(np.trace(A[:3, :3].T @ B[:3, :3])) - 1.0) / 2.0
+    return math.acos(min(max(c, -1.0), 1.0))
+
+
 @dataclass
 class _Motion:
     start: np.ndarray | float
@@ -132,6 +144,9 @@ class Expert(abc.ABC):
         self.chassis_cmd = np.zeros(3)
         self.gaze: np.ndarray | None = None
         self._motions: dict[str, _Motion] = {}
+        torso_inv = geometry.invert_transform(self.cmd["torso"])
+        self.home = {arm: torso_inv @ self.cmd[arm] for arm in ARM_COMPONENTS}  # start posture, torso frame
+        self._parked: dict[str, np.ndarray | _Motion] = dict(self.home)
         self._step = 0
         self._noise_chassis = np.zeros(3)
         self._noise_arms = {"left_arm": np.zeros(3), "right_arm": np.zeros(3)}
@@ -166,6 +181,39 @@ class Expert(abc.ABC):
                 raise KeyError(f"unknown component {name!r}; known: {sorted(self.cmd)}")
             start = self.cmd[name].copy() if isinstance(self.cmd[name], np.ndarray) else self.cmd[name]
             self._motions[name] = _Motion(start, goal, self._step, steps)
+            self._parked.pop(name, None)
+        if any(c in self._motions for c in BODY_COMPONENTS):
+            self._make_reachable(steps)
+
+    def _make_reachable(self, steps: int) -> None:
+        """Replace the torso and arm goals by the poses the robot settles at for them (see
+        :meth:`~dspv2.sim.controller.WholeBodyController.reachable`): every stationary command is then
+        one the robot really reaches, and a component that must yield (the torso bending further so
+        a hand reaches the floor) moves there in the same time."""
+        goal = {c: self._motions[c].goal if c in self._motions else self.cmd[c] for c in BODY_COMPONENTS}
+        parked = {a: p.goal if isinstance(p, _Motion) else p for a, p in self._parked.items()}
+        arms = {a.split("_")[0]: goal[a] for a in ARM_COMPONENTS if a not in parked}
+        got = self.sim.controller.reachable(
+            goal["torso"], arms, {a.split("_")[0]: p for a, p in parked.items()}
+        )
+        for c in BODY_COMPONENTS:
+            if c in self._parked:
+                continue
+            T = got[c]
+            if c in self._motions:
+                self._motions[c].goal = T
+            elif np.linalg.norm(T[:3, 3] - self.cmd[c][:3, 3]) > 1e-3 or _angle(T, self.cmd[c]) > 0.01:
+                self._motions[c] = _Motion(self.cmd[c].copy(), T, self._step, steps)
+
+    def park(self, arm: str, duration: float = 0.0, pose_in_torso: np.ndarray | None = None) -> None:
+        """Hold ``arm`` at a fixed pose in the torso frame from now on (default: where it is now),
+        moving there smoothly in ``duration`` seconds; ``self.home[arm]`` is the start posture."""
+        arm = {"left": "left_arm", "right": "right_arm"}.get(arm, arm)
+        self._motions.pop(arm, None)
+        now = geometry.invert_transform(self.cmd["torso"]) @ self.cmd[arm]
+        goal = now if pose_in_torso is None else np.asarray(pose_in_torso, float)
+        steps = math.ceil(duration / self.dt - 1e-9)
+        self._parked[arm] = _Motion(now, goal, self._step, steps) if steps > 0 else goal
 
     def move(self, duration: float, **targets: Any) -> Iterator[None]:
         """:meth:`plan`, then wait until the motions are done."""
@@ -177,7 +225,7 @@ class Expert(abc.ABC):
             yield
 
     def wait_motions(self) -> Iterator[None]:
-        while self._motions:
+        while self._motions or any(isinstance(p, _Motion) for p in self._parked.values()):
             yield
 
     def look_at(self, point_world: np.ndarray | None) -> None:
@@ -237,6 +285,16 @@ class Expert(abc.ABC):
                 self.cmd[name] = float(m.start + s * (m.goal - m.start))  # type: ignore[operator]
             if self._step + 1 - m.t0 >= m.steps:
                 del self._motions[name]
+        for arm, park in list(self._parked.items()):
+            if isinstance(park, _Motion):
+                rel = interpolate_pose(
+                    park.start, park.goal, min_jerk((self._step + 1 - park.t0) / park.steps)
+                )
+                if self._step + 1 - park.t0 >= park.steps:
+                    self._parked[arm] = park.goal
+            else:
+                rel = park
+            self.cmd[arm] = self.cmd["torso"] @ rel
         if self.gaze is not None:
             head = self.cmd["head"].copy()
             p_head = geometry.pose_to_matrix(self.obs["state"][self.slices["head"]])[:3, 3]

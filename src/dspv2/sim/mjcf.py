@@ -7,10 +7,14 @@ variant) is compiled from code and nothing is patched after the fact.
 
 Collision filtering (``contype`` / ``conaffinity`` bits) used throughout the project:
 
-- robot geoms: contype ``ROBOT`` (2), conaffinity ``WORLD`` (1): they touch the world and objects
-  but never each other (self-collision is excluded wholesale; the controller keeps the arms apart);
-- world and object geoms: contype ``WORLD`` (1), conaffinity ``WORLD | ROBOT`` (3);
-- visual-only geoms: 0 / 0.
+- world and object geoms: contype ``WORLD`` (1), conaffinity all bits: they touch everything;
+- robot body geoms (chassis, torso links, head): contype ``BODY`` (2), conaffinity ``WORLD | LEFT |
+  RIGHT``: they touch the world, objects and both arms, but not each other;
+- robot arm geoms (arm links, gripper): contype ``LEFT`` (4) or ``RIGHT`` (8), conaffinity ``WORLD |
+  BODY | <other arm>``: an arm touches the world, the body and the other arm, not itself (links of one
+  arm cannot meet within the joint ranges, except through the elbow's full flex, which the IK avoids);
+  MuJoCo also drops every parent-child pair (``filterparent``), so adjacent links never collide;
+- visual-only geoms: 0 / 0, and no mass (``density 0``) unless a mass is given explicitly.
 """
 
 from __future__ import annotations
@@ -24,13 +28,26 @@ import mujoco
 import numpy as np
 
 WORLD_BIT = 1
-ROBOT_BIT = 2
+BODY_BIT = 2
+ARM_BITS = {"left": 4, "right": 8}
+ALL_BITS = WORLD_BIT | BODY_BIT | ARM_BITS["left"] | ARM_BITS["right"]
 
 # geom "classes" as attribute dicts (explicit attributes instead of MJCF default classes, so a
 # fragment means the same wherever it is inserted)
-COLLIDE_WORLD = {"contype": str(WORLD_BIT), "conaffinity": str(WORLD_BIT | ROBOT_BIT)}
-COLLIDE_ROBOT = {"contype": str(ROBOT_BIT), "conaffinity": str(WORLD_BIT)}
-VISUAL = {"contype": "0", "conaffinity": "0", "group": "1"}
+COLLIDE_WORLD = {"contype": str(WORLD_BIT), "conaffinity": str(ALL_BITS)}
+COLLIDE_BODY = {
+    "contype": str(BODY_BIT),
+    "conaffinity": str(WORLD_BIT | ARM_BITS["left"] | ARM_BITS["right"]),
+}
+VISUAL = {"contype": "0", "conaffinity": "0", "group": "1", "density": "0"}
+FLOOR_SOLREF = (0.005, 1.0)  # time constant (s), damping ratio
+FLOOR_SOLIMP = (0.95, 0.99, 0.001)
+
+
+def collide_arm(side: str) -> dict[str, str]:
+    """Collision bits of one arm's geoms: world, body and the other arm (see the module docstring)."""
+    other = "right" if side == "left" else "left"
+    return {"contype": str(ARM_BITS[side]), "conaffinity": str(WORLD_BIT | BODY_BIT | ARM_BITS[other])}
 
 
 def fmt(values: float | Iterable[float]) -> str:
@@ -131,7 +148,7 @@ class SceneBuilder:
         )
 
     def add_room(self, floor_half_size: float = 8.0, wall_distance: float | None = 6.0) -> None:
-        """Floor (coarse checker: a fine grid costs ~3x render time) and, optionally, four walls."""
+        """Floor (coarse checker: a fine grid costs ~3x render time) and, optionally, four solid walls."""
         sub(
             self.asset,
             "texture",
@@ -163,6 +180,12 @@ class SceneBuilder:
             size=(floor_half_size, floor_half_size, 0.05),
             material="floor_mat",
             friction=(1.0, 0.005, 0.0001),
+            # a hard floor: MuJoCo's default contact (solref 0.02 s) let a dropped 0.5 kg bottle sink
+            # 2.6 cm; the large solmix makes the floor's stiffness win in every contact (friction and
+            # condim still take the larger of the two geoms')
+            solref=FLOOR_SOLREF,
+            solimp=FLOOR_SOLIMP,
+            solmix=1000.0,
             **COLLIDE_WORLD,
         )
         if wall_distance is not None:
@@ -175,7 +198,14 @@ class SceneBuilder:
                 ("wall_w", (0, -d - t, h), (d, t, h)),
             ):
                 sub(
-                    self.worldbody, "geom", name=name, type="box", pos=pos, size=size, material=wall, **VISUAL
+                    self.worldbody,
+                    "geom",
+                    name=name,
+                    type="box",
+                    pos=pos,
+                    size=size,
+                    material=wall,
+                    **COLLIDE_WORLD,
                 )
 
     def add_overview_camera(self, target: str = "torso_link3") -> None:

@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dspv2.sim.mjcf import COLLIDE_ROBOT, VISUAL, SceneBuilder, sub
+from dspv2.sim.mjcf import COLLIDE_BODY, VISUAL, SceneBuilder, collide_arm, sub
 
 ARMS = ("left", "right")
 CHASSIS_JOINTS = ("chassis_x", "chassis_y", "chassis_yaw")
@@ -194,7 +194,6 @@ class _RobotWriter:
 
     def __init__(self, scene: SceneBuilder, kin: S1Kinematics, act: S1Actuation, for_ik: bool) -> None:
         self.s, self.k, self.a, self.ik = scene, kin, act, for_ik
-        self.collide = dict(VISUAL) if for_ik else dict(COLLIDE_ROBOT)
         m = scene.material
         self.m_body = m("robot_white", (0.88, 0.88, 0.86, 1))
         self.m_dark = m("robot_dark", (0.18, 0.19, 0.21, 1))
@@ -232,7 +231,13 @@ class _RobotWriter:
             )
 
     def geom(self, body: ET.Element, solid: bool = True, **attrs: object) -> None:
-        base = self.collide if solid else dict(VISUAL)
+        """A geom on ``body``: collision bits of its part (an arm's bodies are named ``<side>_...``,
+        everything else is the body: chassis, torso, head), or visual only (no mass unless given)."""
+        if not solid:
+            base = VISUAL
+        else:
+            side = body.get("name", "").split("_", 1)[0]
+            base = collide_arm(side) if side in ARMS else COLLIDE_BODY
         sub(body, "geom", **{**base, **attrs})
 
     # -- parts -----------------------------------------------------------------------------
@@ -656,8 +661,9 @@ def add_robot(
     """Write the robot into ``scene``.
 
     ``for_ik=True`` writes the fixed-base kinematic copy the controller's IK runs on: no chassis,
-    head or finger joints, no actuators or cameras, no collisions; its world frame *is* the base
-    frame, so IK targets are the action's base-relative poses as they are.
+    head or finger joints, no actuators or cameras (the geoms keep their collision bits, for the
+    IK's self-collision limits); its world frame *is* the base frame, so IK targets are the
+    action's base-relative poses as they are.
     """
     _RobotWriter(scene, kin or S1Kinematics(), act or S1Actuation(), for_ik).build()
 
@@ -665,6 +671,9 @@ def add_robot(
 def build_ik_model(kin: S1Kinematics | None = None):
     """Compile the fixed-base kinematic model used by the whole-body IK."""
     scene = SceneBuilder("s1_ik")
+    # geoms keep their collision bits (the IK's self-collision limits pick pairs by them), but this
+    # model never simulates contacts
+    sub(scene.root.find("option"), "flag", contact="disable")
     add_robot(scene, kin, for_ik=True)
     return scene.compile()
 

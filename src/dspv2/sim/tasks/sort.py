@@ -472,7 +472,6 @@ class SortExpert(Expert):
 
     # ------------------------------------------------------------------------------- script
     def script(self) -> Iterator[None]:
-        self.home = {arm: self.cmd[arm].copy() for arm in ("left_arm", "right_arm")}
         for name, side in (("bucket_1", "left"), ("bucket_2", "right")):
             yield from self._pick(name, side)
             yield from self._place(name, side)
@@ -491,7 +490,8 @@ class SortExpert(Expert):
         # torso half bent; crouch and lower the hand only at the goal
         high = self._tool_pose(T_goal_frame, spec, side, back=0.08, up=self.travel_height)
         other = "right_arm" if side == "left" else "left_arm"
-        self.plan(1.5, **{arm: high, other: self.home[other], grip: 1.0, "torso": self.torso_pose(0.3, 0.4)})
+        self.plan(1.5, **{arm: high, grip: 1.0, "torso": self.torso_pose(0.3, 0.4)})
+        self.park(other, 1.5, self.home[other])
         yield from self.wait(0.8)
         yield from self._drive_route(heading, xy, vias)
         yield from self.wait_motions()
@@ -565,7 +565,8 @@ class SortExpert(Expert):
         away[:3, 3] -= 0.10 * away[:3, 0]
         away[2, 3] += 0.10
         yield from self.move(1.0, **{arm: away})
-        yield from self.move(1.5, **{arm: self.home[arm], "torso": self.torso_pose(crouch=0.3, lean=0.4)})
+        self.park(arm, 1.5, self.home[arm])
+        yield from self.move(1.5, torso=self.torso_pose(crouch=0.3, lean=0.4))
 
     def _lowest_pad_z(self, arm: str) -> float:
         """Height (base frame) of the lowest pad corner for the current commanded tool pose."""
