@@ -8,7 +8,7 @@ import pytest
 
 from dspv2 import geometry as G
 from dspv2.sim import robot as R
-from dspv2.sim.controller import head_angles, nominal_joints, project_torso_pose
+from dspv2.sim.controller import head_angles, nominal_joints, project_torso_pose, self_collision_groups
 from dspv2.sim.mjcf import SceneBuilder
 from dspv2.sim.simulation import Simulation
 
@@ -36,13 +36,26 @@ def _run(sim, action, steps):
     return state
 
 
+def _self_clearance(ik, data):
+    """Smallest distance between the geom pairs the IK keeps apart (arms vs body, arm vs arm)."""
+    fromto = np.zeros(6)
+    best = np.inf
+    for group_a, group_b in self_collision_groups(ik):
+        for a in group_a:
+            for b in group_b:
+                if ik.body_parentid[ik.geom_bodyid[a]] != ik.geom_bodyid[b]:
+                    best = min(best, mujoco.mj_geomDistance(ik, data, a, b, 0.2, fromto))
+    return best
+
+
 def _random_reachable_targets(rng, n):
-    """Tool/torso poses from FK of random joint configurations around the nominal posture."""
+    """Tool/torso poses from FK of random joint configurations around the nominal posture whose
+    arms stay 2 cm clear of the body and of each other (so the self-collision margins allow them)."""
     ik = R.build_ik_model()
     data = mujoco.MjData(ik)
     kin = R.S1Kinematics()
     out = []
-    for _ in range(n):
+    while len(out) < n:
         q = nominal_joints()
         a = rng.uniform(0.0, 0.5)
         q.update(
@@ -55,6 +68,8 @@ def _random_reachable_targets(rng, n):
         for name, value in q.items():
             data.qpos[ik.joint(name).qposadr[0]] = value
         mujoco.mj_forward(ik, data)
+        if _self_clearance(ik, data) < 0.02:
+            continue
         poses = {}
         for name, site in (
             ("torso", R.TORSO_SITE),
@@ -188,3 +203,55 @@ def test_bad_actions_raise_clear_errors(sim):
     bad[sim.controller.slices["left_arm"].start] = np.nan
     with pytest.raises(ValueError, match="left_arm"):
         sim.step(bad)
+
+
+def _robot_contacts(sim):
+    m, d = sim.model, sim.data
+    robot = sim.geoms_of("base", subtree=True)
+    out = []
+    for i in range(d.ncon):
+        g1, g2 = int(d.contact.geom[i][0]), int(d.contact.geom[i][1])
+        if g1 in robot and g2 in robot:
+            out.append((m.geom(g1).name, m.geom(g2).name, float(d.contact.dist[i])))
+    return out
+
+
+def test_ik_keeps_the_hands_out_of_the_body_and_out_of_each_other(sim):
+    state = _reset(sim)
+    sl = sim.controller.slices
+    action = state.copy()
+    action[sl["left_arm"]][:3] = [0.0, 0.0, 1.1]  # inside the chest
+    action[sl["right_arm"]][:3] = [0.0, 0.0, 1.1]  # ... and where the left hand is sent
+    worst = 0.0
+    for _ in range(30):
+        sim.step(action)
+        for _, _, dist in _robot_contacts(sim):
+            worst = max(worst, -dist)
+    assert worst < 0.002, _robot_contacts(sim)
+    # the hands stop in front of the chest, clear of it and of each other
+    m, d = sim.model, sim.data
+    fromto = np.zeros(6)
+    for a, b in (("left_palm", "chest"), ("right_palm", "chest"), ("left_palm", "right_palm")):
+        dist = mujoco.mj_geomDistance(m, d, m.geom(a).id, m.geom(b).id, 0.1, fromto)
+        assert dist > 0.005, (a, b, dist)
+
+
+def test_reachable_keeps_reachable_targets_and_predicts_where_the_robot_settles(sim):
+    rng = np.random.default_rng(3)
+    sl = sim.controller.slices
+    for targets in _random_reachable_targets(rng, 2):
+        _reset(sim)
+        T = {name: G.pose_to_matrix(pose) for name, pose in targets.items()}
+        got = sim.controller.reachable(T["torso"], {"left": T["left_arm"], "right": T["right_arm"]})
+        for name in T:
+            assert np.linalg.norm(got[name][:3, 3] - T[name][:3, 3]) < 1e-3, name
+    # an arm target out of reach: the torso leans towards it; the robot settles where predicted
+    state = _reset(sim)
+    action = state.copy()
+    action[sl["left_arm"]][:3] = [1.1, 0.3, 0.6]
+    T = {name: G.pose_to_matrix(action[sl[name]]) for name in ("torso", "left_arm", "right_arm")}
+    got = sim.controller.reachable(T["torso"], {"left": T["left_arm"], "right": T["right_arm"]})
+    assert np.linalg.norm(got["left_arm"][:3, 3] - T["left_arm"][:3, 3]) > 0.05  # not reachable
+    final = _run(sim, action, 40)
+    for name in T:
+        assert np.linalg.norm(final[sl[name]][:3] - got[name][:3, 3]) < 0.01, name

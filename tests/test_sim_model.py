@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from dspv2.sim import robot as R
-from dspv2.sim.mjcf import SceneBuilder
+from dspv2.sim.mjcf import COLLIDE_WORLD, SceneBuilder, sub
 from dspv2.sim.simulation import Simulation
 
 
@@ -113,14 +113,68 @@ def test_equality_constraints_only_couple_fingers(sim):
         assert joints in [set(R.finger_joints(s)) for s in R.ARMS]
 
 
-def test_robot_is_gravity_compensated_and_self_collision_free(sim):
+def _part(m, g):
+    """'left' / 'right' (arm geoms), 'body' (chassis, torso, head) of a robot geom."""
+    side = m.body(int(m.geom_bodyid[g])).name.split("_", 1)[0]
+    return side if side in R.ARMS else "body"
+
+
+def test_self_collisions_arms_vs_body_and_arm_vs_arm(sim):
     m = sim.model
     robot_bodies = [b for b in range(m.nbody) if sim._root_in(b, {m.body("base").id})]
     assert all(m.body_gravcomp[b] == 1.0 for b in robot_bodies)
-    robot_geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] in robot_bodies]
-    for g1 in robot_geoms:
-        for g2 in robot_geoms:
-            assert not (m.geom_contype[g1] & m.geom_conaffinity[g2])
+    solid = [g for g in range(m.ngeom) if m.geom_bodyid[g] in robot_bodies and m.geom_contype[g]]
+    pairs = set()
+    for g1 in solid:
+        for g2 in solid:
+            if m.geom_contype[g1] & m.geom_conaffinity[g2] or m.geom_contype[g2] & m.geom_conaffinity[g1]:
+                pairs.add(tuple(sorted((_part(m, g1), _part(m, g2)))))
+    assert pairs == {("body", "left"), ("body", "right"), ("left", "right")}
+    names = {m.geom(g).name for g in solid}
+    assert {"chest", "head_geom", "chassis", "torso_link2_geom", "left_upper_arm", "right_pad_a"} <= names
+    # at the start posture nothing penetrates (the upper arms hang just clear of the chest)
+    _set(sim, {})
+    robot = set(solid)
+    for i in range(sim.data.ncon):
+        c = sim.data.contact[i]
+        if c.geom[0] in robot and c.geom[1] in robot:
+            assert c.dist > -1e-3, (m.geom(c.geom[0]).name, m.geom(c.geom[1]).name, c.dist)
+
+
+def test_visual_geoms_add_no_mass(sim):
+    m = sim.model
+    act = R.S1Actuation()
+    designed = (
+        act.chassis_mass
+        + sum(act.torso_masses)
+        + act.head_mass
+        + 0.1  # head pan housing
+        + 0.2  # neck
+        + 2 * (sum(act.arm_masses) + 0.3 + 0.2 + 2 * (act.finger_mass + 0.02))  # + elbow, wrist, fingers
+    )
+    assert abs(m.body_subtreemass[m.body("base").id] - designed) < 1e-6
+    visual = [g for g in range(m.ngeom) if m.geom_contype[g] == 0 and m.geom_conaffinity[g] == 0]
+    assert {m.geom(g).name for g in visual} >= {"chassis_stripe", "wheel_0", "chest_panel", "head_visor"}
+
+
+def test_floor_is_hard_and_walls_are_solid():
+    """A 0.5 kg bottle-sized cylinder dropped from 0.3 m sinks < 5 mm into the floor; walls collide."""
+    scene = SceneBuilder("drop")
+    scene.add_room()
+    body = sub(scene.worldbody, "body", name="bottle", pos=(0, 0, 0.3))
+    sub(body, "freejoint")
+    sub(body, "geom", type="cylinder", size=(0.0335, 0.1), mass=0.5, **COLLIDE_WORLD)
+    m = scene.compile()
+    d = mujoco.MjData(m)
+    deepest = 0.0
+    for _ in range(500):
+        mujoco.mj_step(m, d)
+        if d.ncon:
+            deepest = max(deepest, float(-d.contact.dist[: d.ncon].min()))
+    assert 0.0 < deepest < 0.005
+    for wall in ("wall_n", "wall_s", "wall_e", "wall_w"):
+        g = m.geom(wall).id
+        assert m.geom_contype[g] and m.geom_conaffinity[g]
 
 
 def test_torso_closed_form_matches_model():

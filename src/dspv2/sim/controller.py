@@ -392,7 +392,7 @@ class WholeBodyController:
         torso: np.ndarray,
         arms: dict[str, np.ndarray],
         parked: dict[str, np.ndarray] | None = None,
-        iterations: int = 60,
+        iterations: int = 200,
     ) -> dict[str, np.ndarray]:
         """Where the robot settles (base-frame 4x4 of ``torso``, ``left_arm``, ``right_arm``) if these
         targets are held: the same IK (weights, joint limits, self-collision margins) iterated to

@@ -346,7 +346,7 @@ class _RobotWriter:
             top,
             name="chest",
             type="box",
-            size=(0.09, 0.10, 0.19),
+            size=(0.09, 0.08, 0.19),  # narrower than the shoulders: the arms hang 2 cm clear
             pos=(0, 0, 0.23),
             mass=a.torso_masses[3],
             material=self.m_body,
@@ -356,7 +356,7 @@ class _RobotWriter:
             solid=False,
             name="chest_panel",
             type="box",
-            size=(0.005, 0.07, 0.06),
+            size=(0.005, 0.06, 0.06),
             pos=(0.09, 0, 0.30),
             material=self.m_accent,
         )
