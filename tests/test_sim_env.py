@@ -10,7 +10,8 @@ from dspv2 import geometry as G
 from dspv2.configs import ConfigError
 from dspv2.sim.env import make_env
 
-IMG = 48
+IMG = 64  # camera width: 64 x 36 images (16:9)
+H, W = 36, 64
 
 
 @pytest.fixture(scope="module")
@@ -48,20 +49,64 @@ def test_observation_layout(env):
     cams = ("head", "left_wrist", "right_wrist", "torso")
     assert tuple(obs["rgb"]) == cams
     for c in cams:
-        assert obs["rgb"][c].shape == (IMG, IMG, 3) and obs["rgb"][c].dtype == np.uint8
+        assert obs["rgb"][c].shape == (H, W, 3) and obs["rgb"][c].dtype == np.uint8
         assert obs["intrinsics"][c].shape == (4,) and obs["intrinsics"][c].dtype == np.float64
         T = obs["T_base_cam"][c]
         assert T.shape == (4, 4) and T.dtype == np.float64
         np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
         assert obs["rgb"][c].std() > 1.0, f"camera {c} renders a blank image"
     assert set(obs["depth"]) == {"head"}
-    assert obs["depth"]["head"].shape == (IMG, IMG) and obs["depth"]["head"].dtype == np.float32
+    assert obs["depth"]["head"].shape == (H, W) and obs["depth"]["head"].dtype == np.float32
     assert obs["state"].shape == (33,) and obs["state"].dtype == np.float64
     assert obs["chassis_world"].shape == (3,) and obs["chassis_world"].dtype == np.float64
     assert env.observation_space.contains(obs)
     # head camera at ~1.67 m, looking forward (OpenCV +z) when the robot stands upright
     T = obs["T_base_cam"]["head"]
     assert abs(T[2, 3] + 0.095 - 1.667) < 0.01 and T[0, 2] > 0.9
+
+
+def test_cameras_have_the_real_sensors_aspect_ratio_and_fields_of_view():
+    """16:9 at every size, horizontal / vertical FOV of Femto Bolt, D401 and Gemini 335; intrinsics
+    follow the rendered size (half the width: half the focal length, same field of view)."""
+    expected = {
+        "head": (81.0, 51.4),
+        "left_wrist": (88.6, 58.0),
+        "right_wrist": (88.6, 58.0),
+        "torso": (85.5, 55.0),
+    }
+    small = make_env("PickAndPlace", image_size=128, render=False)
+    large = make_env("PickAndPlace", image_size=256, render=False)
+    assert small.config.image_shape == (72, 128) and large.config.image_shape == (144, 256)
+    for cam, (hfov, vfov) in expected.items():
+        for e in (small, large):
+            h, w = e.config.image_shape
+            fx, fy, cx, cy = e._intrinsics[cam]
+            assert fx == fy and (cx, cy) == ((w - 1) / 2, (h - 1) / 2)
+            assert abs(np.degrees(2 * np.arctan(w / 2 / fx)) - hfov) < 1.0, cam
+            assert abs(np.degrees(2 * np.arctan(h / 2 / fy)) - vfov) < 0.1, cam
+        np.testing.assert_allclose(large._intrinsics[cam][:2], 2 * small._intrinsics[cam][:2])
+    for e in (small, large):
+        e.close()
+
+
+def test_torso_camera_sees_the_workspace_in_front():
+    """At the grasp, the torso camera sees the basket and table, and the robot fills < half its image."""
+    from dspv2.sim.cameras import CameraRenderer
+
+    e = make_env("PickAndPlace", render=False)
+    obs, _ = e.reset(seed=0)
+    expert = e.make_expert()
+    expert.reset(obs)
+    for _ in range(75):  # the expert stands at the table, hands at the rim
+        obs, *_ = e.step(expert.act(obs))
+    renderer = CameraRenderer(e.sim.model, ("torso",), 128, 72, ())
+    ids = renderer.render_geom_ids(e.sim.data)["torso"]
+    renderer.close()
+    robot = np.isin(ids, sorted(e.sim.geoms_of("base", subtree=True))).mean()
+    basket = np.isin(ids, sorted(e.sim.geoms_of("basket"))).mean()
+    table = np.isin(ids, sorted(e.sim.geoms_of("table"))).mean()
+    assert robot < 0.5 and basket > 0.1 and table > 0.02, (robot, basket, table)
+    e.close()
 
 
 def test_reset_is_deterministic_per_seed(env):
@@ -91,8 +136,8 @@ def test_head_depth_unprojects_onto_the_scene(env):
     floor = m.geom("floor").id
     geomid = np.zeros(1, dtype=np.int32)
     errs, floor_z = [], []
-    for v in range(0, IMG, 2):
-        for u in range(0, IMG, 2):
+    for v in range(0, H, 2):
+        for u in range(0, W, 2):
             ray_cam = np.array([(u - cx) / fx, (v - cy) / fy, 1.0])
             ray = T_world_cam[:3, :3] @ ray_cam
             hit = mujoco.mj_ray(m, d, T_world_cam[:3, 3], ray, None, 1, -1, geomid)
@@ -103,7 +148,7 @@ def test_head_depth_unprojects_onto_the_scene(env):
                 p_cam = ray_cam * depth[v, u]
                 floor_z.append((T_world_cam @ np.append(p_cam, 1.0))[2])
     errs = np.array(errs)
-    assert len(errs) > 300 and len(floor_z) > 80
+    assert len(errs) > 300 and len(floor_z) > 60
     assert np.median(errs) < 0.002 and np.mean(errs < 0.02) > 0.95
     assert np.median(np.abs(floor_z)) < 0.003
 
@@ -167,5 +212,5 @@ def test_render_mode_rgb_array_tiles_the_cameras():
     e = make_env("PickAndPlace", image_size=32, render=False, render_mode="rgb_array")
     e.reset(seed=0)
     frame = e.render()
-    assert frame.shape == (64, 64, 3) and frame.dtype == np.uint8 and frame.std() > 1.0
+    assert frame.shape == (2 * 18, 2 * 32, 3) and frame.dtype == np.uint8 and frame.std() > 1.0
     e.close()

@@ -15,3 +15,9 @@ ACTION_IS_PAD = "action_is_pad"  # (B, T) bool, True where the chunk runs past t
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
 NORMALIZATION_NAME = "normalization.json"
+
+# The simulated cameras' model, stored with every simulated episode (episode metadata ``camera_model``)
+# and every cache entry built from one. v2: the real sensors' 16:9 aspect ratio and fields of view and
+# the torso camera looking over the forearms; v1 (no entry) were square images. Preprocessing and
+# training refuse simulated data recorded with another camera model.
+SIM_CAMERA_MODEL = "s1-16x9-v2"

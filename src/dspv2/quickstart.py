@@ -91,6 +91,7 @@ def _run(cfg: QuickstartConfig) -> dict:
     from dspv2.data.preprocess import PreprocessConfig, preprocess
     from dspv2.evaluation.rollout import EvalConfig, evaluate
     from dspv2.sim.collect import collect
+    from dspv2.sim.robot import width_covering
     from dspv2.training.checkpoint import last_checkpoint
     from dspv2.training.trainer import check_same_run, train
 
@@ -101,7 +102,8 @@ def _run(cfg: QuickstartConfig) -> dict:
 
     t = time.perf_counter()
     print(f"[1/4] collecting {cfg.episodes} {cfg.task} demonstrations -> {out / 'episodes'}")
-    collect(cfg.task, cfg.episodes, out / "episodes", image_size=int(obs.image_size[0]), workers=cfg.workers)
+    width = width_covering(*obs.image_size)  # 16:9 frames that cover the policy's input size
+    collect(cfg.task, cfg.episodes, out / "episodes", image_size=width, workers=cfg.workers)
     timings["collect_s"] = time.perf_counter() - t
 
     t = time.perf_counter()

@@ -39,6 +39,7 @@ from dspv2.constants import (
     OBS_STATE,
     OBS_VOXEL_COORDS,
     OBS_VOXEL_FEATS,
+    SIM_CAMERA_MODEL,
 )
 from dspv2.embodiment import Embodiment
 from dspv2.normalization import NormalizationStats, compute_stats
@@ -136,9 +137,34 @@ class CacheIndex:
         self.names: list[str] = sorted(self.meta["episodes"])
         if not self.names:
             raise ValueError(f"{self.root}: the cache holds no episodes")
+        self._check_camera_model()
         self.config: dict[str, Any] = self.meta["config"]
         self._files: dict[str, h5py.File] = {}
         self._pid = os.getpid()
+
+    def _check_camera_model(self) -> None:
+        """Refuse caches of simulated episodes recorded with other simulated cameras (or built before
+        caches recorded the camera model): their images would silently mix with today's."""
+        why = (
+            "the simulated cameras changed (the real sensors' 16:9 aspect ratio and fields of view, another "
+            "torso-camera mount), so frames from different camera models must not be mixed; record the "
+            "episodes again with `dspv2 collect` and run `dspv2 preprocess` again"
+        )
+        if int(self.meta.get("version", 1)) < 2:
+            raise ConfigError(
+                f"{self.root}: cache built by an older dspv2 that did not record camera models; {why}"
+            )
+        stale = [
+            n
+            for n, e in self.meta["episodes"].items()
+            if e.get("recorded_by") == "sim" and e.get("camera_model") != SIM_CAMERA_MODEL
+        ]
+        if stale:
+            got = self.meta["episodes"][stale[0]].get("camera_model") or "v1 (square)"
+            raise ConfigError(
+                f"{self.root}: {len(stale)} cached episode(s) (e.g. {stale[0]}) come from simulated "
+                f"cameras {got}, not {SIM_CAMERA_MODEL}; {why}"
+            )
 
     def frames(self, name: str) -> int:
         return int(self.meta["episodes"][name]["frames"])

@@ -35,13 +35,14 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from dspv2.configs import ConfigError, load_config, to_dict
+from dspv2.constants import SIM_CAMERA_MODEL
 from dspv2.data.episode import EpisodeError, EpisodeReader, list_episodes
 from dspv2.normalization import NormalizationStats, compute_stats
 from dspv2.observation import ObservationSpec, cloud_voxels, resize_images, sample_points
 from dspv2.pointcloud import PointCloudConfig
 
 CACHE_FORMAT = "dspv2-cache"
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: entries record who recorded the source and its camera model
 
 
 @dataclass
@@ -118,10 +119,29 @@ def _up_to_date(target: Path, source: Path, config_hash: str) -> bool | None:
         return None
 
 
+def check_camera_model(ep: EpisodeReader, source: Path) -> None:
+    """Refuse a simulated episode recorded with other simulated cameras than today's."""
+    if ep.source != "sim":
+        return
+    got = ep.metadata.get("camera_model")
+    if got != SIM_CAMERA_MODEL:
+        old = f"camera model {got!r}" if got else "the old square cameras (camera model v1)"
+        raise EpisodeError(
+            f"was recorded by the simulator with {old}, not {SIM_CAMERA_MODEL!r}: the simulated cameras now "
+            "have the real sensors' 16:9 aspect ratio and fields of view and another torso-camera mount, "
+            "so its images and intrinsics cannot be mixed with new episodes; record it again with "
+            "`dspv2 collect`",
+            source,
+            "/metadata/camera_model",
+        )
+
+
 def process_episode(source: Path, cfg: PreprocessConfig, config_hash: str) -> dict[str, Any]:
     """Convert one episode into its cache file; returns its index entry (or a skip/error record)."""
     out = Path(cfg.out)
     target = cache_file(out, source)
+    with EpisodeReader(source, validate=False) as ep:
+        check_camera_model(ep, source)
     status = None if cfg.overwrite else _up_to_date(target, source, config_hash)
     if status is True:
         with h5py.File(target, "r") as f:
@@ -200,6 +220,8 @@ def process_episode(source: Path, cfg: PreprocessConfig, config_hash: str) -> di
                     "variant": ep.variant,
                     "success": ep.success,
                     "seed": ep.seed,
+                    "recorded_by": ep.source,
+                    "camera_model": str(ep.metadata.get("camera_model", "")),
                     "views": views,
                     "mean_voxels": float(np.mean(voxel_counts)) if voxel_counts else 0.0,
                     "empty_clouds": int(sum(c == 0 for c in voxel_counts)),

@@ -47,6 +47,8 @@ class CompareConfig:
         policy_overrides: method -> dotted overrides of its preset, e.g. {"dp": ["n_action_steps=4"]}.
         demos / steps / batch_size / eval_episodes: campaign sizes (the paper: 100 demos, 20 trials).
         eval_max_steps: cut evaluation episodes short (default: each task's time limit).
+        image_size: width of the recorded 16:9 camera frames (default: the smallest that covers
+            every policy's input size; each policy resizes down to its own).
     """
 
     tasks: list[str] = field(default_factory=lambda: ["PickAndPlace"])
@@ -114,21 +116,16 @@ def run_compare(cfg: CompareConfig) -> dict[str, Any]:
     from dspv2.evaluation.rollout import EvalConfig, evaluate
     from dspv2.pointcloud import PointCloudConfig
     from dspv2.sim.collect import collect
+    from dspv2.sim.robot import width_covering
     from dspv2.training.checkpoint import last_checkpoint
     from dspv2.training.config import EMAConfig, TrainConfig
     from dspv2.training.trainer import check_same_run, train
 
     out = Path(cfg.out)
     presets = {p: policy_preset(p, cfg.size, cfg.policy_overrides.get(p, [])) for p in cfg.policies}
-    for name, pcfg in presets.items():  # fail before hours of training, not after
-        h, w = pcfg.observation.image_size
-        if pcfg.observation.views and h != w:
-            raise ConfigError(
-                f"{name}: observation.image_size {h}x{w} is not square, and the simulator renders square "
-                f"images; override it, e.g. policy_overrides.{name}='[\"observation.image_size=[{h},{h}]\"]'"
-            )
+    # one recording for all policies: 16:9 frames that cover every policy's input size (each resizes down)
     sizes = {tuple(c.observation.image_size) for c in presets.values() if c.observation.views}
-    image_size = cfg.image_size or (max(s[0] for s in sizes) if sizes else 96)
+    image_size = cfg.image_size or max((width_covering(h, w) for h, w in sizes), default=128)
     results: dict[str, Any] = {"config": to_dict(cfg), "tasks": {}}
     for task in cfg.tasks:
         episodes = out / task / "episodes"

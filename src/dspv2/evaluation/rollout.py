@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 
 from dspv2.configs import to_dict
 from dspv2.evaluation.report import bar_chart, markdown_table, stage_rates, write_json
-from dspv2.observation import ObservationProcessor
+from dspv2.observation import ObservationProcessor, ObservationSpec
 from dspv2.policies.base import Policy
 
 
@@ -164,6 +164,23 @@ def run_episode(
     return record_, frames
 
 
+def sim_render_width(spec: ObservationSpec) -> int:
+    """The simulator camera width to evaluate a policy at: the size of its training frames
+    (``render_size``) when recorded, else the smallest 16:9 frame that covers its input size."""
+    from dspv2.sim.robot import image_shape, width_covering
+
+    if spec.render_size is None:
+        return width_covering(*spec.image_size)
+    h, w = (int(v) for v in spec.render_size)
+    if image_shape(w) != (h, w):
+        raise ValueError(
+            f"the policy was trained on {h}x{w} frames, which the simulator's 16:9 cameras do not render "
+            f"(at width {w} they give {image_shape(w)[0]}x{w}); frames from the simulator's old square "
+            "cameras cannot be reproduced: train on episodes recorded with the current cameras"
+        )
+    return w
+
+
 def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     """Run (or resume) an evaluation campaign; returns the summary written to ``eval.json``."""
     import gymnasium as gym
@@ -182,10 +199,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     name = cfg.task + (f"-{cfg.variant}" if cfg.variant else "")
     out = Path(cfg.out) if cfg.out else default_output_dir(ckpt) / name
     out.mkdir(parents=True, exist_ok=True)
-    h, w = spec.render_size or spec.image_size  # the resolution the training frames had
-    if h != w:
-        raise ValueError(f"the simulator renders square images; the policy needs {h}x{w}")
-    env_kwargs = {"image_size": int(h), **cfg.env_kwargs}
+    env_kwargs = {"image_size": sim_render_width(spec), **cfg.env_kwargs}
     if cfg.variant:
         env_kwargs["variant"] = cfg.variant
     env = gym.make(f"dspv2/{cfg.task}-v0", **env_kwargs)

@@ -7,7 +7,8 @@ Settings follow ``reference/simulation_notes.md``: no shadows and no MSAA (set i
 Conventions:
 
 - intrinsics ``(fx, fy, cx, cy)`` in pixels, pixel (0, 0) centred at (0, 0) (OpenCV): square
-  pixels, ``f = (H / 2) / tan(fovy / 2)``, ``cx = (W - 1) / 2``, ``cy = (H - 1) / 2``;
+  pixels, ``f = (H / 2) / tan(fovy / 2)``, ``cx = (W - 1) / 2``, ``cy = (H - 1) / 2``, computed for
+  the size actually rendered (so they scale with it: half the width, half the focal length);
 - ``T_base_cam`` maps OpenCV camera coordinates (+x right, +y down, +z forward) to the base
   frame. MuJoCo cameras look along their -z with +y up, hence ``R_cv = R_mj @ diag(1, -1, -1)``;
 - depth: metric distance along the optical axis (z in the OpenCV camera frame), float32 metres,
@@ -156,6 +157,34 @@ class CameraRenderer:
             if want_depth:
                 depth_out[cam] = self._to_metres(np.flipud(self._depth))
         return rgb_out, depth_out
+
+    def render_geom_ids(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
+        """``{cam: int32 (H, W)}`` id of the model geom seen at each pixel (-1 = none): for checks
+        of what a camera sees (segmentation rendering; not an observation)."""
+        self._gl.make_current()
+        flags = self._scene.flags
+        flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 1
+        out = {}
+        try:
+            for cam in self.cameras:
+                self._cam.fixedcamid = self._cam_ids[cam]
+                mujoco.mjv_updateScene(
+                    self.model, data, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL, self._scene
+                )
+                mujoco.mjr_render(self._rect, self._scene, self._ctx)
+                mujoco.mjr_readPixels(self._rgb, None, self._rect, self._ctx)
+                rgb = np.flipud(self._rgb).astype(np.int64)
+                seg = rgb[..., 0] + 256 * rgb[..., 1] + 65536 * rgb[..., 2] - 1  # scene geom index
+                lookup = np.full(self._scene.ngeom + 1, -1, dtype=np.int32)
+                for i in range(self._scene.ngeom):
+                    g = self._scene.geoms[i]
+                    if g.objtype == mujoco.mjtObj.mjOBJ_GEOM:
+                        lookup[i] = g.objid
+                seg[(seg < 0) | (seg >= self._scene.ngeom)] = self._scene.ngeom
+                out[cam] = lookup[seg]
+        finally:
+            flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 0
+        return out
 
     def close(self) -> None:
         if getattr(self, "_ctx", None) is not None:

@@ -22,6 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dspv2.data.episode import CameraData, Episode, episode_filename, write_episode
+from dspv2.sim import robot as R
 
 
 def depth_to_mm(depth: np.ndarray) -> np.ndarray:
@@ -83,6 +84,7 @@ def record_episode(env: Any, seed: int, expert_kwargs: dict[str, Any] | None = N
         metadata={
             "failure": info["failure"] or "",
             "image_size": int(env.config.image_size),
+            "camera_model": R.CAMERA_MODEL,
             "expert": type(expert).__name__,
             "expert_kwargs": json.dumps(expert_kwargs or {}),
         },

@@ -5,7 +5,7 @@ Usage::
     import gymnasium as gym
     import dspv2.sim  # registers the environments
 
-    env = gym.make("dspv2/PickAndPlace-v0", variant="light", image_size=128)
+    env = gym.make("dspv2/PickAndPlace-v0", variant="light", image_size=128)  # 128 x 72 images
     obs, info = env.reset(seed=0)
     expert = env.unwrapped.make_expert()
     expert.reset(obs)
@@ -17,7 +17,7 @@ Usage::
 
 Observation (exactly this layout; the evaluation and collection code rely on it)::
 
-    {"rgb": {cam: uint8 (H, W, 3)},          # cameras head, left_wrist, right_wrist, torso
+    {"rgb": {cam: uint8 (H, W, 3)},          # cameras head, left_wrist, right_wrist, torso; 16:9
      "depth": {"head": float32 (H, W)},      # metres along the optical axis, 0 = invalid
      "intrinsics": {cam: float64 (4,)},      # fx, fy, cx, cy at (H, W)
      "T_base_cam": {cam: float64 (4, 4)},    # OpenCV camera frame -> base frame, this frame
@@ -56,7 +56,8 @@ class EnvConfig:
     """Settings of a simulated task environment.
 
     Args:
-        image_size: side of the square camera images (96 default for CPU; 224 for the paper's size).
+        image_size: width in pixels of every camera image; the height follows the real sensors'
+            16:9 aspect ratio (128 -> 128 x 72; see :func:`dspv2.sim.robot.image_shape`).
         control_hz: action rate.
         physics_dt: physics timestep (must divide the control period).
         max_steps: episode length in control steps (None = the task's default).
@@ -67,7 +68,7 @@ class EnvConfig:
         controller: whole-body controller settings.
     """
 
-    image_size: int = 96
+    image_size: int = 128
     control_hz: float = 10.0
     physics_dt: float = 0.002
     max_steps: int | None = None
@@ -86,6 +87,11 @@ class EnvConfig:
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
         SimConfig(self.control_hz, self.physics_dt)  # validates the substep ratio
+
+    @property
+    def image_shape(self) -> tuple[int, int]:
+        """(H, W) of the camera images."""
+        return R.image_shape(self.image_size)
 
 
 def _apply_overrides(config: EnvConfig | None, overrides: dict[str, Any]) -> EnvConfig:
@@ -133,7 +139,7 @@ class SimEnv(gym.Env):
 
         scene = SceneBuilder(
             f"dspv2_{task}", timestep=cfg.physics_dt, offscreen_size=max(256, cfg.image_size)
-        )
+        )  # (the offscreen buffer is square; the images use its lower-left H x W corner)
         scene.set_lighting(self.task.lighting())
         scene.add_room()
         R.add_robot(scene)
@@ -146,9 +152,8 @@ class SimEnv(gym.Env):
         self.cameras = tuple(cfg.cameras)
         self.depth_cameras = tuple(c for c in ("head",) if c in self.cameras)
         self._renderer: C.CameraRenderer | None = None
-        self._intrinsics = {
-            c: C.intrinsics(self.sim.model, c, cfg.image_size, cfg.image_size) for c in self.cameras
-        }
+        h, w = cfg.image_shape
+        self._intrinsics = {c: C.intrinsics(self.sim.model, c, w, h) for c in self.cameras}
         self.observation_space = self._make_observation_space()
         self.action_space = self._make_action_space()
         self._needs_reset = True
@@ -157,13 +162,13 @@ class SimEnv(gym.Env):
 
     # ------------------------------------------------------------------------------- spaces
     def _make_observation_space(self) -> spaces.Dict:
-        n = self.config.image_size
+        h, w = self.config.image_shape
         big = np.inf
         parts: dict[str, spaces.Space] = {}
         if self.config.render:
-            parts["rgb"] = spaces.Dict({c: spaces.Box(0, 255, (n, n, 3), np.uint8) for c in self.cameras})
+            parts["rgb"] = spaces.Dict({c: spaces.Box(0, 255, (h, w, 3), np.uint8) for c in self.cameras})
             parts["depth"] = spaces.Dict(
-                {c: spaces.Box(0.0, big, (n, n), np.float32) for c in self.depth_cameras}
+                {c: spaces.Box(0.0, big, (h, w), np.float32) for c in self.depth_cameras}
             )
         parts["intrinsics"] = spaces.Dict({c: spaces.Box(0.0, big, (4,), np.float64) for c in self.cameras})
         parts["T_base_cam"] = spaces.Dict(
@@ -265,9 +270,9 @@ class SimEnv(gym.Env):
 
     def _get_renderer(self) -> C.CameraRenderer:
         if self._renderer is None:
-            n = self.config.image_size
+            h, w = self.config.image_shape
             self._renderer = C.CameraRenderer(
-                self.sim.model, self.cameras, n, n, self.depth_cameras, depth_max=self.config.depth_max
+                self.sim.model, self.cameras, w, h, self.depth_cameras, depth_max=self.config.depth_max
             )
         return self._renderer
 

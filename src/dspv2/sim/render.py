@@ -144,7 +144,8 @@ def rollout_frames(
     from dspv2.sim.env import make_env
 
     env = make_env(task, variant, image_size=image_size, render=True)
-    extra = CameraRenderer(env.sim.model, ("overview",), image_size, image_size, ()) if overview else None
+    h, w = env.config.image_shape
+    extra = CameraRenderer(env.sim.model, ("overview",), w, h, ()) if overview else None
 
     def frame(obs: dict) -> dict[str, np.ndarray]:
         return {**obs["rgb"], **(extra.render(env.sim.data)[0] if extra else {})}
@@ -189,7 +190,9 @@ def main(argv: list[str] | None = None) -> int:
     src.add_argument("--task", help="run this task's expert live instead, e.g. PickAndPlace")
     parser.add_argument("--seed", type=int, default=0, help="seed of the live rollout")
     parser.add_argument("--variant", default=None, help="variant of the live rollout (default: original)")
-    parser.add_argument("--image-size", type=int, default=128, help="camera image side of the live rollout")
+    parser.add_argument(
+        "--image-size", type=int, default=128, help="camera image width of the live rollout (16:9)"
+    )
     parser.add_argument("--noise", type=float, default=0.5, help="expert action-noise scale")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument("--frames", type=int, default=8, help="frames on the contact sheet")

@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dspv2.constants import SIM_CAMERA_MODEL as CAMERA_MODEL  # noqa: F401  (re-exported)
 from dspv2.sim.mjcf import COLLIDE_BODY, VISUAL, SceneBuilder, collide_arm, sub
 
 ARMS = ("left", "right")
@@ -69,6 +70,23 @@ TORSO_SITE = "torso_frame"
 HEAD_SITE = "head_frame"
 TOOL_SITES = {"left": "left_tool", "right": "right_tool"}
 CAMERAS = ("head", "left_wrist", "right_wrist", "torso")
+# Every S1 camera delivers 16:9 colour frames: Femto Bolt colour (80 x 51 deg; the S1 records 1280 x 720),
+# the D401 wrist modules (87 x 58 deg; recorded at 640 x 360) and the Gemini 335 colour camera
+# (86 x 55 deg, 1920 x 1080). The simulated cameras keep that aspect ratio at any size.
+CAMERA_ASPECT = 16 / 9
+
+
+def image_shape(width: int) -> tuple[int, int]:
+    """(H, W) of the simulated camera images ``width`` pixels wide (height from the 16:9 sensors)."""
+    return max(1, round(width / CAMERA_ASPECT)), int(width)
+
+
+def width_covering(height: int, width: int) -> int:
+    """The smallest camera width whose images are at least ``height`` x ``width`` (for resizing down)."""
+    w = max(int(width), math.ceil(height * CAMERA_ASPECT - 1e-9))
+    while image_shape(w)[0] < height:
+        w += 1
+    return w
 
 
 @dataclass(frozen=True)
@@ -126,7 +144,7 @@ class S1Kinematics:
     head_pan_height: float = 0.468
     head_cam_up: float = 0.214  # head RGB-D camera above the pan/tilt point ...
     head_cam_forward: float = 0.06  # ... and forward of it
-    head_fovy_deg: float = 51.42  # Femto Bolt colour camera
+    head_fovy_deg: float = 51.42  # Femto Bolt colour camera (horizontal ~81 deg at 16:9)
     arm_j3_offset: float = 0.05  # upper-arm twist joint along the arm
     upper_arm: float = 0.309  # j3 -> elbow
     elbow_offset: float = 0.03  # elbow axis offset (forward at zero pose)
@@ -137,13 +155,15 @@ class S1Kinematics:
     pad_centre: float = 0.17  # wrist centre -> pad centre
     pad_size: tuple[float, float, float] = (0.027, 0.010, 0.060)  # width, thickness, length
     finger_travel: float = 0.047  # per finger: pad gap 0 .. 94 mm
-    wrist_fovy_deg: float = 57.5  # D401 depth/RGB module
+    wrist_fovy_deg: float = 58.0  # D401 module, 87 x 58 deg (horizontal ~89 deg at 16:9)
     wrist_cam_back: float = 0.10  # wrist camera: this far past the wrist centre ...
     wrist_cam_side: float = 0.06  # ... offset this much along the tool z axis ...
     wrist_cam_tilt_deg: float = 25.0  # ... and tilted towards the fingers
-    torso_cam_pos: tuple[float, float, float] = (0.12, 0.0, 0.25)  # chest, from the waist-yaw origin
-    torso_cam_pitch_deg: float = 40.0  # pitched down at the workspace [our choice; unverified]
-    torso_fovy_deg: float = 58.0
+    # torso camera [our choice; the real mount is unverified]: top of the chest front between the
+    # shoulders, pitched 25 deg down, so it looks over the forearms at the workspace in front
+    torso_cam_pos: tuple[float, float, float] = (0.10, 0.0, 0.38)  # from the waist-yaw origin
+    torso_cam_pitch_deg: float = 25.0
+    torso_fovy_deg: float = 55.0  # Gemini 335 colour camera, 86 x 55 deg (horizontal ~86 deg at 16:9)
     limits: dict[str, JointSpec] = field(default_factory=_default_limits)
 
     @property
