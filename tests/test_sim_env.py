@@ -9,6 +9,7 @@ import dspv2.sim  # noqa: F401  (registers the environments)
 from dspv2 import geometry as G
 from dspv2.configs import ConfigError
 from dspv2.sim.env import make_env
+from dspv2.sim.lighting import kelvin_to_rgb
 
 IMG = 64  # camera width: 64 x 36 images (16:9)
 H, W = 36, 64
@@ -166,12 +167,28 @@ def test_variants_change_the_scene():
 
     assert abs(table_top(spatial) - table_top(base) - 0.05) < 1e-9
     assert abs(table_top(base) - 0.74) < 1e-9
-    m0, m1 = lit.sim.model, light.sim.model
-    assert np.all(m1.vis.headlight.diffuse < 0.5 * m0.vis.headlight.diffuse)
-    assert np.all(m1.light_diffuse < 0.5 * m0.light_diffuse)
+    # light: per seed a lamp from another direction, of another colour and intensity, with shadows;
+    # the layout of a seed is the one of the original setting
     o0, _ = lit.reset(seed=0)
-    o1, _ = light.reset(seed=0)
-    assert o1["rgb"]["head"].mean() < 0.6 * o0["rgb"]["head"].mean()
+    m1, ranges = light.sim.model, light.task.light_variation
+    main = m1.light("main_light").id
+    conditions = []
+    for seed in (0, 1, 2):
+        o1, _ = light.reset(seed=seed)
+        if seed == 0:
+            np.testing.assert_allclose(light.sim.body_pose("basket"), lit.sim.body_pose("basket"))
+            assert np.abs(o1["rgb"]["head"].astype(float) - o0["rgb"]["head"]).mean() > 10
+        c = light.task.current_lighting
+        assert ranges.elevation_deg[0] <= np.degrees(c.elevation) <= ranges.elevation_deg[1]
+        assert ranges.main_diffuse[0] <= c.main_diffuse <= ranges.main_diffuse[1] and c.shadows
+        np.testing.assert_allclose(m1.light_diffuse[main], c.main_diffuse * np.asarray(c.colour))
+        lamp_dir = light.sim.data.light_xdir[main]
+        assert m1.light_castshadow[main] and lamp_dir[2] < -0.3  # aimed down at the robot
+        conditions.append((c.azimuth, c.colour[2], c.main_diffuse, tuple(lamp_dir)))
+    for i in range(4):  # direction, colour temperature (blue channel), intensity all differ per seed
+        assert len({round(float(np.sum(x[i])), 3) for x in conditions}) == 3
+    assert m1.vis.quality.shadowsize == ranges.shadow_size and lit.sim.model.vis.quality.shadowsize == 0
+    assert kelvin_to_rgb(2700)[2] < 0.4 < 0.95 < kelvin_to_rgb(6500)[2]  # incandescent vs daylight
     # spatial: the basket rests on the raised table
     spatial.reset(seed=0)
     assert abs(spatial.sim.body_pose("basket")[2, 3] - 0.79) < 0.005

@@ -17,7 +17,6 @@ Conventions:
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 
@@ -195,5 +194,7 @@ class CameraRenderer:
             self._gl = None
 
     def __del__(self) -> None:  # pragma: no cover - best effort at interpreter exit
-        with contextlib.suppress(Exception):
+        try:  # noqa: SIM105 - contextlib may already be torn down at interpreter exit
             self.close()
+        except Exception:  # noqa: BLE001, S110 - and the GL library too
+            pass

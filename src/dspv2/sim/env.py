@@ -140,7 +140,7 @@ class SimEnv(gym.Env):
         scene = SceneBuilder(
             f"dspv2_{task}", timestep=cfg.physics_dt, offscreen_size=max(256, cfg.image_size)
         )  # (the offscreen buffer is square; the images use its lower-left H x W corner)
-        scene.set_lighting(self.task.lighting())
+        scene.set_lighting(self.task.lighting(), self.task.light_variation)
         scene.add_room()
         R.add_robot(scene)
         self.task.build(scene)
@@ -206,6 +206,7 @@ class SimEnv(gym.Env):
         self._seed = seed
         self.sim.reset_data()
         self.task.reset(self.sim, self.np_random)
+        self.task.reset_lighting(self.sim, self.np_random)
         self.sim.finish_reset(self.config.settle_time)
         self._stages = dict.fromkeys(self.task.stages, False)
         self._failure: str | None = None

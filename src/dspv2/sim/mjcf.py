@@ -22,10 +22,11 @@ from __future__ import annotations
 import copy
 import xml.etree.ElementTree as ET
 from collections.abc import Iterable
-from dataclasses import dataclass, fields
 
 import mujoco
 import numpy as np
+
+from dspv2.sim.lighting import MAIN_LIGHT, Lighting, LightVariation
 
 WORLD_BIT = 1
 BODY_BIT = 2
@@ -66,19 +67,6 @@ def sub(parent: ET.Element, tag: str, **attrs: object) -> ET.Element:
         key = key.rstrip("_")  # class_ -> class
         out[key] = value if isinstance(value, str) else fmt(value)  # type: ignore[arg-type]
     return ET.SubElement(parent, tag, out)
-
-
-@dataclass
-class Lighting:
-    """Scene light levels; the ``light`` variant scales them down (DSPv2's "room lights off")."""
-
-    headlight_ambient: float = 0.35
-    headlight_diffuse: float = 0.45
-    ceiling_diffuse: float = 0.55
-    ceiling_ambient: float = 0.05
-
-    def scaled(self, factor: float) -> Lighting:
-        return Lighting(**{f.name: getattr(self, f.name) * factor for f in fields(self)})
 
 
 class SceneBuilder:
@@ -126,25 +114,48 @@ class SceneBuilder:
             self._materials.add(name)
         return name
 
-    def set_lighting(self, lighting: Lighting) -> None:
-        """Headlight plus one ceiling light; no shadows (they cost ~80 ms a camera on llvmpipe)."""
-        h = lighting.headlight_ambient
-        d = lighting.headlight_diffuse
+    def set_lighting(self, lighting: Lighting, variation: LightVariation | None = None) -> None:
+        """Headlight plus the main light (see :mod:`dspv2.sim.lighting`): a directional ceiling light
+        without shadows, or, for ``lighting.is_lamp``, a shadow-casting spot light that follows the
+        robot (its position and colour are set per seed at reset)."""
+        c = np.asarray(lighting.colour)
         self.headlight.attrib.update(
-            {"ambient": fmt((h, h, h)), "diffuse": fmt((d, d, d)), "specular": fmt((0.05, 0.05, 0.05))}
+            {
+                "ambient": fmt(lighting.headlight_ambient * c),
+                "diffuse": fmt(lighting.headlight_diffuse * c),
+                "specular": fmt((0.05, 0.05, 0.05)),
+            }
         )
-        c, a = lighting.ceiling_diffuse, lighting.ceiling_ambient
+        common = {
+            "name": MAIN_LIGHT,
+            "diffuse": lighting.main_diffuse * c,
+            "ambient": lighting.main_ambient * c,
+            "specular": (0.1, 0.1, 0.1),
+            "castshadow": "true" if lighting.shadows else "false",
+        }
+        if not lighting.is_lamp:
+            sub(
+                self.worldbody,
+                "light",
+                pos=(0.0, 0.0, 4.0),
+                dir=(0.0, 0.0, -1.0),
+                directional="true",
+                **common,
+            )
+            return
+        variation = variation or LightVariation()
+        self.root.find("visual/quality").set("shadowsize", str(variation.shadow_size))
         sub(
             self.worldbody,
             "light",
-            name="ceiling",
-            pos=(0.0, 0.0, 4.0),
+            pos=(0.0, 0.0, 3.0),
             dir=(0.0, 0.0, -1.0),
-            directional="true",
-            castshadow="false",
-            diffuse=(c, c, c),
-            ambient=(a, a, a),
-            specular=(0.1, 0.1, 0.1),
+            mode="targetbody",
+            target="torso_link3",  # the robot's hip: the lamp keeps the robot in its cone
+            cutoff=variation.cutoff_deg,
+            exponent=2,
+            attenuation=(1.0, 0.0, 0.0),
+            **common,
         )
 
     def add_room(self, floor_half_size: float = 8.0, wall_distance: float | None = 6.0) -> None:

@@ -29,7 +29,8 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from dspv2.sim.mjcf import Lighting, SceneBuilder
+from dspv2.sim.lighting import Lighting, LightVariation, apply_lighting, lamp_position
+from dspv2.sim.mjcf import SceneBuilder
 from dspv2.sim.simulation import Simulation
 
 if TYPE_CHECKING:
@@ -53,14 +54,15 @@ class Task(abc.ABC):
         stages: ordered sub-stage names (the paper's metrics, e.g. ``("pick", "place")``).
         variants: generalization variants this task supports (e.g. ``("light", "spatial")``).
         max_steps: default episode length in control steps at 10 Hz.
-        dim_factor: light scale of the ``light`` variant ("main room lights turned off").
+        light_variation: ranges of the ``light`` variant (a lamp whose direction, colour temperature
+            and intensity change per seed; see :mod:`dspv2.sim.lighting`).
     """
 
     name: ClassVar[str] = ""
     stages: ClassVar[tuple[str, ...]] = ()
     variants: ClassVar[tuple[str, ...]] = ()
     max_steps: ClassVar[int] = 400
-    dim_factor: ClassVar[float] = 0.25
+    light_variation: ClassVar[LightVariation] = LightVariation()
 
     def __init__(self, variant: str | None = None) -> None:
         if variant is not None and variant not in self.variants:
@@ -71,9 +73,20 @@ class Task(abc.ABC):
 
     # -- build time --------------------------------------------------------------------------
     def lighting(self) -> Lighting:
-        """Scene light levels; the ``light`` variant dims every light by ``dim_factor``."""
-        base = Lighting()
-        return base.scaled(self.dim_factor) if self.variant == "light" else base
+        """Build-time lights: the original white ceiling light, or for the ``light`` variant a
+        shadow-casting lamp (placed, coloured and dimmed per seed by :meth:`reset_lighting`)."""
+        if self.variant == "light":
+            return self.light_variation.sample(np.random.default_rng(0))
+        return Lighting()
+
+    def reset_lighting(self, sim: Simulation, rng: np.random.Generator) -> None:
+        """The ``light`` variant: this seed's lighting condition (after :meth:`reset`, so the layout
+        of a seed is the same as in the original setting). Other settings keep the build-time lights."""
+        if self.variant != "light":
+            return
+        self.current_lighting = self.light_variation.sample(rng)
+        lamp = lamp_position(self.current_lighting, sim.base_world()[:2], self.light_variation.distance)
+        apply_lighting(sim.model, self.current_lighting, lamp)
 
     @abc.abstractmethod
     def build(self, scene: SceneBuilder) -> None:

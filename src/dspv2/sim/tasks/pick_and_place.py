@@ -20,7 +20,8 @@ Stages (physics only):
 Failures (episode ends): the basket reaches the floor before being picked; it is dropped (after the
 pick it touches nothing and hangs > 3 cm above the floor: released in mid-air); it tips over.
 
-Variants: ``light`` (all lights at 25 %), ``spatial`` (table 5 cm higher).
+Variants: ``light`` (per seed a shadow-casting lamp of another direction, colour temperature and
+intensity, the room lights dimmed: :mod:`dspv2.sim.lighting`), ``spatial`` (table 5 cm higher).
 
 Expert: drives up to face the basket, grasps the two short end walls with both grippers (approach
 tilted ~35 deg forward so the wrists stay within limits), lifts, backs away, turns and drives to
