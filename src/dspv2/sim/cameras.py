@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Sequence
 
 import mujoco
 import numpy as np
@@ -26,6 +27,28 @@ import numpy as np
 from dspv2 import geometry
 
 MJ_TO_CV = np.diag([1.0, -1.0, -1.0])
+
+VIEW_ORDER = ("overview", "head", "left_wrist", "right_wrist", "torso")
+
+
+def tile_frame(rgb: dict[str, np.ndarray], order: Sequence[str] | None = None) -> np.ndarray:
+    """Tile camera images (same size) into a near-square grid, in ``order`` (default: view order)."""
+    names = [c for c in (order or VIEW_ORDER) if c in rgb] + [
+        c for c in rgb if c not in (order or VIEW_ORDER)
+    ]
+    if not names:
+        raise ValueError("no camera images to tile")
+    h, w = rgb[names[0]].shape[:2]
+    cols = math.ceil(math.sqrt(len(names)))
+    rows = math.ceil(len(names) / cols)
+    out = np.zeros((rows * h, cols * w, 3), dtype=np.uint8)
+    for i, name in enumerate(names):
+        r, c = divmod(i, cols)
+        img = rgb[name]
+        if img.shape[:2] != (h, w):
+            raise ValueError(f"camera {name!r} image is {img.shape[:2]}, expected {(h, w)} like {names[0]!r}")
+        out[r * h : (r + 1) * h, c * w : (c + 1) * w] = img
+    return out
 
 
 def _gl_context(width: int, height: int):

@@ -237,13 +237,11 @@ class SimEnv(gym.Env):
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
             return None
-        from dspv2.sim.render import tile_frame
-
         obs = self._last_obs if self._last_obs is not None else self._observe()
         if "rgb" not in obs:
             rgb, _ = self._get_renderer().render(self.sim.data)
             obs = {**obs, "rgb": rgb}
-        return tile_frame(obs["rgb"], list(self.cameras))
+        return C.tile_frame(obs["rgb"], list(self.cameras))
 
     def close(self) -> None:
         if self._renderer is not None:

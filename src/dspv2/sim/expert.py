@@ -26,15 +26,12 @@ import abc
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from dspv2 import geometry
 from dspv2.sim import robot as R
-
-if TYPE_CHECKING:
-    from dspv2.sim.env import SimEnv
 
 POSE_COMPONENTS = ("torso", "left_arm", "right_arm", "head")
 ARM_COMPONENTS = ("left_arm", "right_arm")
@@ -114,13 +111,15 @@ class Expert(abc.ABC):
     """Base class of the scripted experts (see the module docstring).
 
     Args:
-        env: the environment (possibly wrapped); the expert steps nothing itself.
+        env: the environment (a :class:`~dspv2.sim.env.SimEnv`, possibly wrapped); the expert steps
+            nothing itself.
         rng: randomness for the task's plan jitter and the action noise.
         noise: scale of the smooth action noise (0 = none; 1 = ~3 mm / 0.005 rad per step on the
             chassis and ~3 mm on the tool points).
+        jitter: draw the task's plan parameters at random (:meth:`draw`); off = their midpoints.
     """
 
-    def __init__(self, env: SimEnv, rng: np.random.Generator, noise: float = 0.0) -> None:
+    def __init__(self, env: Any, rng: np.random.Generator, noise: float = 0.0, jitter: bool = True) -> None:
         self.env = env.unwrapped  # type: ignore[assignment]
         self.sim = self.env.sim
         self.task = self.env.task
@@ -129,7 +128,12 @@ class Expert(abc.ABC):
         self.noise = float(noise)
         self.dt = self.sim.cfg.control_dt
         self.slices = self.sim.controller.slices
+        self.jitter = bool(jitter)
         self.done = False
+
+    def draw(self, lo: float, hi: float) -> float:
+        """A plan parameter: uniform in [lo, hi] with ``jitter``, else the midpoint."""
+        return float(self.rng.uniform(lo, hi)) if self.jitter else (lo + hi) / 2
 
     # ------------------------------------------------------------------------------- driver
     def reset(self, obs: dict[str, Any]) -> None:

@@ -1,7 +1,12 @@
-"""The task framework: what one simulated task (scene elements, randomization, stage flags,
-variants, expert) must provide. Adding a task = one new module in ``dspv2/sim/tasks/`` with a
-``@register_task`` subclass of :class:`Task` (plus its expert); the environment id
-``dspv2/<Task.name>-v0`` appears automatically.
+"""The task framework and the pieces tasks share. Adding a task = one new module in
+``dspv2/sim/tasks/`` with a ``@register_task`` subclass of :class:`Task` and its :class:`Expert`;
+the environment id ``dspv2/<Task.name>-v0`` appears automatically. Everything a task file needs
+comes from this module (scene pieces, contact and release checks, the expert base class and its
+geometry helpers), so one task reads on its own.
+
+Layers (imports run one way): the environment (:mod:`dspv2.sim.env`, collection, rendering) uses
+the tasks (this package and :mod:`dspv2.sim.expert`), which use the simulation (:mod:`~dspv2.sim.
+simulation`, controller, robot, MJCF builder, cameras, lighting); nothing below imports upwards.
 
 Lifecycle (driven by :class:`dspv2.sim.env.SimEnv`)::
 
@@ -11,31 +16,138 @@ Lifecycle (driven by :class:`dspv2.sim.env.SimEnv`)::
     sim = Simulation(scene)              # compile once per (task, variant)
     task.bind(sim)                       # cache ids
     per episode:  task.reset(sim, rng)   # robot start pose + object poses (reset time only)
+                  task.reset_lighting(sim, rng)   # the light variant's lamp for this seed
                   sim.finish_reset()     # objects settle under physics
     per step:     flags = task.evaluate(sim)   -> TaskStatus(stages, failure)
 
 Rules: objects are free bodies moved only by physics after reset (no welds, no equality
-constraints, no pose writes); stage flags are computed from the physics state (poses, contacts).
-The environment latches stage flags (once achieved, a stage stays achieved) and ends the episode
-when all stages are done or ``failure`` is set.
+constraints, no pose writes); stage flags are computed from the physics state (poses, contacts),
+and each check says what it refuses (a cheat that reaches the end state the wrong way must fail:
+``tests/test_sim_cheats.py``). The environment latches stage flags (once achieved, a stage stays
+achieved) and ends the episode when all stages are done or ``failure`` is set.
 """
 
 from __future__ import annotations
 
 import abc
 import math
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
+from dspv2.sim.expert import Expert, frame_from_x, planar_frame, raised, rot2d
 from dspv2.sim.lighting import Lighting, LightVariation, apply_lighting, lamp_position
-from dspv2.sim.mjcf import SceneBuilder
+from dspv2.sim.mjcf import COLLIDE_WORLD, VISUAL, SceneBuilder, sub
 from dspv2.sim.simulation import Simulation
 
-if TYPE_CHECKING:
-    from dspv2.sim.env import SimEnv
-    from dspv2.sim.expert import Expert
+__all__ = [
+    "COLLIDE_WORLD",
+    "VISUAL",
+    "Carried",
+    "Expert",
+    "SceneBuilder",
+    "Simulation",
+    "Task",
+    "TaskStatus",
+    "add_table",
+    "frame_from_x",
+    "geom",
+    "planar_frame",
+    "raised",
+    "rot2d",
+    "static_body",
+    "sub",
+]
+
+
+# ----------------------------------------------------------------------------------- scene pieces
+def static_body(scene: SceneBuilder, name: str) -> ET.Element:
+    """A static (mocap) body at the origin: furniture and markers, placed at reset by ``place_static``."""
+    return sub(scene.worldbody, "body", name=name, mocap="true", pos=(0, 0, 0))
+
+
+def geom(body: ET.Element, name: str, kind: str, size: Any, solid: bool = True, **attrs: Any) -> ET.Element:
+    """A geom of a task element: solid (touches the robot and every object) or visual only (no mass)."""
+    return sub(body, "geom", name=name, type=kind, size=size, **attrs, **(COLLIDE_WORLD if solid else VISUAL))
+
+
+def add_table(
+    scene: SceneBuilder,
+    name: str,
+    depth: float,
+    length: float,
+    height: float,
+    thickness: float,
+    leg: float,
+    top_material: str,
+    leg_material: str,
+    leg_bottom: float = 0.0,
+) -> ET.Element:
+    """A four-legged table as a static body: top ``depth`` (x) by ``length`` (y) at ``height``, square
+    legs of side ``leg`` down to ``leg_bottom`` (below 0 so it can be raised at reset); geoms are
+    named ``<name>_top`` and ``<name>_leg<i>``."""
+    table = static_body(scene, name)
+    geom(
+        table,
+        f"{name}_top",
+        "box",
+        (depth / 2, length / 2, thickness / 2),
+        pos=(0, 0, height - thickness / 2),
+        material=top_material,
+        friction=(0.8, 0.005, 0.0001),
+    )
+    top, bottom = height - thickness, leg_bottom
+    lx, ly = depth / 2 - leg, length / 2 - leg
+    for i, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))):
+        geom(
+            table,
+            f"{name}_leg{i}",
+            "box",
+            (leg / 2, leg / 2, (top - bottom) / 2),
+            pos=(sx * lx, sy * ly, (top + bottom) / 2),
+            material=leg_material,
+        )
+    return table
+
+
+# ----------------------------------------------------------------------------------- checks
+@dataclass
+class Carried:
+    """Per-episode memory of an object the robot carries: whether it was lifted, and where and when
+    the robot last let go of it (:meth:`update` once per control step, from the task's ``evaluate``).
+
+    ``released`` = lifted and no robot part touches it now; ``release_height`` = the object's height
+    at the last step the robot touched it, so a check can tell a put-down from a drop (the object
+    landing far below where it was let go) however short the fall was between two control steps.
+    """
+
+    lifted: bool = False
+    touched: bool = False
+    release_step: int | None = None
+    release_height: float = math.nan
+    _height_while_touched: float = math.nan
+
+    def update(self, step: int, lifted_now: bool, touched: bool, height: float) -> None:
+        self.lifted = self.lifted or lifted_now
+        if touched:
+            self.release_step = None
+            self._height_while_touched = height
+        elif self.touched and self.lifted:
+            self.release_step, self.release_height = step, self._height_while_touched
+        self.touched = touched
+
+    @property
+    def released(self) -> bool:
+        return self.lifted and self.release_step is not None
+
+    def just_released(self, step: int) -> bool:
+        return self.release_step == step
+
+    def fall(self, height: float) -> float:
+        """How far (m) the object is below where it was let go (0 while held / before a release)."""
+        return max(0.0, self.release_height - height) if self.released else 0.0
 
 
 @dataclass
@@ -126,13 +238,17 @@ class Task(abc.ABC):
 
     def held(self, pairs: set[tuple[int, int]], geoms: frozenset[int]) -> bool:
         """Whether both pads of at least one gripper touch ``geoms`` (``pairs`` from ``contact_pairs``)."""
-        touch = Simulation.touching
-        return any(touch(pairs, geoms, a) and touch(pairs, geoms, b) for a, b in self.pads.values())
+        return any(self.gripped(pairs, geoms, side) for side in self.pads)
+
+    def gripped(self, pairs: set[tuple[int, int]], geoms: frozenset[int], side: str) -> bool:
+        """Whether both pads of the ``side`` gripper touch ``geoms``."""
+        a, b = self.pads[side]
+        return Simulation.touching(pairs, geoms, a) and Simulation.touching(pairs, geoms, b)
 
     def privileged(self, sim: Simulation) -> dict[str, Any]:
         """Ground-truth quantities an expert may plan with (object poses, goal positions)."""
         return {}
 
     @abc.abstractmethod
-    def make_expert(self, env: SimEnv, rng: np.random.Generator, **kwargs: Any) -> Expert:
+    def make_expert(self, env: Any, rng: np.random.Generator, **kwargs: Any) -> Expert:
         """The scripted expert for this task (acts only through the action vector)."""

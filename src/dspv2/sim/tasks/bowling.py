@@ -40,11 +40,19 @@ from typing import Any
 import numpy as np
 
 from dspv2 import geometry
-from dspv2.sim.expert import Expert, raised
-from dspv2.sim.mjcf import COLLIDE_WORLD, VISUAL, SceneBuilder, sub
-from dspv2.sim.simulation import Simulation
 from dspv2.sim.tasks import register_task
-from dspv2.sim.tasks.base import Task, TaskStatus
+from dspv2.sim.tasks.base import (
+    Carried,
+    Expert,
+    SceneBuilder,
+    Simulation,
+    Task,
+    TaskStatus,
+    geom,
+    raised,
+    static_body,
+    sub,
+)
 
 
 @dataclass(frozen=True)
@@ -97,6 +105,8 @@ class SideTableSpec:
 
 
 LANE_WIDTH = 0.7
+PIN_MOVED = 0.005  # m: a pin that has moved this far was hit
+BALL_NEAR_PIN = 0.35  # m: the ball is at most this far from a pin it has just hit (radii + a step of roll)
 DOWN_TILT = math.radians(45.0)
 
 
@@ -132,165 +142,133 @@ class Bowling(Task):
         pin_red = scene.material("pin_red", (0.80, 0.10, 0.10, 1))
         ball_mat = scene.material("bowling_ball", (0.15, 0.25, 0.75, 1))
         h = t.top_height
-        table = sub(scene.worldbody, "body", name="side_table", mocap="true", pos=(0, 0, 0))
-        sub(
+        table = static_body(scene, "side_table")
+        geom(
             table,
-            "geom",
-            name="side_table_top",
-            type="box",
-            size=(t.depth / 2, t.length / 2, t.thickness / 2),
+            "side_table_top",
+            "box",
+            (t.depth / 2, t.length / 2, t.thickness / 2),
             pos=(0, 0, h - t.thickness / 2),
             material=wood,
             friction=(0.8, 0.005, 0.0001),
-            **COLLIDE_WORLD,
         )
         # one central column on a thin round foot (a pedestal table): the chassis can roll partly
         # under the top from any side without meeting a corner leg
         col_h = (h - t.thickness) / 2
-        sub(
-            table,
-            "geom",
-            name="side_table_column",
-            type="cylinder",
-            size=(t.column_radius, col_h),
-            pos=(0, 0, col_h),
-            material=legs,
-            **COLLIDE_WORLD,
+        geom(
+            table, "side_table_column", "cylinder", (t.column_radius, col_h), pos=(0, 0, col_h), material=legs
         )
-        sub(
+        geom(
             table,
-            "geom",
-            name="side_table_foot",
-            type="cylinder",
-            size=(t.foot_radius, t.foot_height / 2),
+            "side_table_foot",
+            "cylinder",
+            (t.foot_radius, t.foot_height / 2),
             pos=(0, 0, t.foot_height / 2),
             material=legs,
-            **COLLIDE_WORLD,
         )
         # ring stand: 8 capsules on an octagon around the ball's spot (furniture, placed at reset)
-        stand = sub(scene.worldbody, "body", name="ball_stand", mocap="true", pos=(0, 0, h))
+        stand = static_body(scene, "ball_stand")
         n = 8
         chord = 2 * t.stand_radius * math.sin(math.pi / n)
         for i in range(n):
             a = 2 * math.pi * (i + 0.5) / n
             c = t.stand_radius * math.cos(math.pi / n)
-            sub(
+            geom(
                 stand,
-                "geom",
-                name=f"ball_stand{i}",
-                type="capsule",
-                size=(t.stand_tube, chord / 2),
+                f"ball_stand{i}",
+                "capsule",
+                (t.stand_tube, chord / 2),
                 pos=(c * math.cos(a), c * math.sin(a), t.stand_tube),
                 euler=(math.pi / 2, 0, a),
                 material=ring,
-                **COLLIDE_WORLD,
             )
-        # lane, foul line and pin spots: visual markings on the floor (one mocap body)
+        # lane, foul line and pin spots: visual markings on the floor (one static body)
         deck = pin_offsets(p)
         lane_len = 1.0 + float(deck[:, 0].max()) + 4.0
-        marks = sub(scene.worldbody, "body", name="lane", mocap="true", pos=(0, 0, 0))
-        sub(
+        marks = static_body(scene, "lane")
+        geom(
             marks,
-            "geom",
-            name="lane_strip",
-            type="box",
-            size=(lane_len / 2, LANE_WIDTH / 2, 0.0008),
+            "lane_strip",
+            "box",
+            (lane_len / 2, LANE_WIDTH / 2, 0.0008),
+            solid=False,
             pos=(lane_len / 2 - 1.0, 0, 0.0009),
             material=lane,
-            **VISUAL,
         )
-        sub(
+        geom(
             marks,
-            "geom",
-            name="foul_line",
-            type="box",
-            size=(0.015, LANE_WIDTH / 2 + 0.15, 0.001),
+            "foul_line",
+            "box",
+            (0.015, LANE_WIDTH / 2 + 0.15, 0.001),
+            solid=False,
             pos=(0, 0, 0.0012),
             rgba=(0.85, 0.1, 0.1, 1),
-            **VISUAL,
         )
         # pins: free bodies, origin at the bottom centre of the foot
         belly_z = p.foot_height + p.belly_radius * 0.85
         head_z = p.height - p.head_radius
+        neck = (0, 0, belly_z + p.belly_radius * 0.6, 0, 0, head_z - p.head_radius * 0.5)
         for i in range(p.count):
             body = sub(scene.worldbody, "body", name=f"pin{i}", pos=(0, 0, 0))
             sub(body, "freejoint", name=f"pin{i}")
             # plastic on plastic: a rolling ball's top-spin must not wedge the pin into the floor
             # (the floor's friction 1.0 wins against the pins' and the ball's 0.3: max rule)
-            friction = (0.3, 0.005, 0.0001)
-            sub(
+            plastic = {"friction": (0.3, 0.005, 0.0001)}
+            geom(
                 body,
-                "geom",
-                name=f"pin{i}_foot",
-                type="cylinder",
-                size=(p.foot_radius, p.foot_height / 2),
+                f"pin{i}_foot",
+                "cylinder",
+                (p.foot_radius, p.foot_height / 2),
                 pos=(0, 0, p.foot_height / 2),
                 mass=p.foot_mass,
                 material=pin_white,
-                friction=friction,
-                **COLLIDE_WORLD,
+                **plastic,
             )
-            sub(
+            geom(
                 body,
-                "geom",
-                name=f"pin{i}_belly",
-                type="sphere",
-                size=(p.belly_radius,),
+                f"pin{i}_belly",
+                "sphere",
+                (p.belly_radius,),
                 pos=(0, 0, belly_z),
                 mass=p.belly_mass,
                 material=pin_white,
-                friction=friction,
-                **COLLIDE_WORLD,
+                **plastic,
             )
-            sub(
+            geom(
                 body,
-                "geom",
-                name=f"pin{i}_neck",
-                type="capsule",
-                size=(p.neck_radius,),
-                fromto=(0, 0, belly_z + p.belly_radius * 0.6, 0, 0, head_z - p.head_radius * 0.5),
+                f"pin{i}_neck",
+                "capsule",
+                (p.neck_radius,),
+                fromto=neck,
                 mass=p.neck_mass,
                 material=pin_red,
-                friction=friction,
-                **COLLIDE_WORLD,
+                **plastic,
             )
-            sub(
+            geom(
                 body,
-                "geom",
-                name=f"pin{i}_head",
-                type="sphere",
-                size=(p.head_radius,),
+                f"pin{i}_head",
+                "sphere",
+                (p.head_radius,),
                 pos=(0, 0, head_z),
                 mass=p.head_mass,
                 material=pin_white,
-                friction=friction,
-                **COLLIDE_WORLD,
+                **plastic,
             )
         # the ball: a free sphere with a little rolling friction (condim 6; it stops after ~15 m)
         body = sub(scene.worldbody, "body", name="ball", pos=(0, 0, 0))
         sub(body, "freejoint", name="ball")
-        sub(
+        geom(
             body,
-            "geom",
-            name="ball",
-            type="sphere",
-            size=(b.radius,),
+            "ball",
+            "sphere",
+            (b.radius,),
             mass=b.mass,
             material=ball_mat,
             friction=(0.3, 0.005, 0.0002),
             condim="6",
-            **COLLIDE_WORLD,
         )
         # a visual band so the ball's spin is visible on camera
-        sub(
-            body,
-            "geom",
-            name="ball_band",
-            type="cylinder",
-            size=(b.radius * 1.003, 0.006),
-            rgba=(0.95, 0.85, 0.2, 1),
-            **VISUAL,
-        )
+        geom(body, "ball_band", "cylinder", (b.radius * 1.003, 0.006), solid=False, rgba=(0.95, 0.85, 0.2, 1))
 
     def bind(self, sim: Simulation) -> None:
         self.bind_common(sim)
@@ -333,7 +311,10 @@ class Bowling(Task):
         self.foul_xy, self.lane_yaw, self.head_xy = foul, lane_yaw, head
         self.lane_u, self.lane_v = u, v
         self.deck_depth = float(pin_offsets(p)[:, 0].max())
-        self._grasped = False
+        self.carry = Carried()
+        self.release: dict[str, float] | None = None  # when / where the robot let go of the ball
+        self.pins_hit: dict[str, Any] | None = None  # the first time a pin moved, and by what
+        self._pins_start: np.ndarray | None = None
         self._still = 0  # control steps the released ball has been at rest
 
     def privileged(self, sim: Simulation) -> dict[str, Any]:
@@ -366,25 +347,49 @@ class Bowling(Task):
             and not on_floor
             and pos[2] - self.ball.radius > self.table.top_height + 0.03
         )
-        self._grasped = self._grasped or grasp
-        robot_on_pin = touch(self.robot_geoms, self.pin_geoms)
-        down = any(self.pins_down(sim))
-        hit = self._grasped and down and not by_robot and not robot_on_pin
-        failure = None
+        step = sim.step_count
+        self.carry.update(step, grasp, by_robot, float(pos[2]))
         base = sim.base_world()
-        past_line = float(np.dot(base[:2] - self.foul_xy, self.lane_u)) > -sim.controller.kin.chassis_radius
         # the chassis footprint across the line, only where the lane is (the table is elsewhere)
+        chassis_front = (
+            float(np.dot(base[:2] - self.foul_xy, self.lane_u)) + sim.controller.kin.chassis_radius
+        )
         in_lane_band = abs(float(np.dot(base[:2] - self.foul_xy, self.lane_v))) < LANE_WIDTH / 2 + 0.5
+        past_line = chassis_front > 0 and in_lane_band
         rel = pos[:2] - self.foul_xy
         along, across = float(np.dot(rel, self.lane_u)), float(np.dot(rel, self.lane_v))
+        if self.carry.just_released(step):
+            self.release = {"step": step, "ball_along": along, "chassis_front": chassis_front}
+        # the first time a pin moves (pins stand still until something hits them; a contact lasts
+        # less than a control step, a moved pin does not): was it the released ball, next to it?
+        pins_xy = sim.data.xpos[self.pin_body_ids][:, :2]
+        if self._pins_start is None:
+            self._pins_start = pins_xy.copy()
+        if self.pins_hit is None:
+            moved = np.linalg.norm(pins_xy - self._pins_start, axis=1) > PIN_MOVED
+            if moved.any():
+                near = float(np.linalg.norm(pins_xy[moved] - pos[:2], axis=1).min()) < BALL_NEAR_PIN
+                self.pins_hit = {"step": step, "by_free_ball": self.carry.released and not by_robot and near}
+        robot_on_pin = touch(self.robot_geoms, self.pin_geoms)
+        down = any(self.pins_down(sim))
+        hit = (
+            down
+            and self.pins_hit is not None
+            and self.pins_hit["by_free_ball"]
+            and not by_robot
+            and not robot_on_pin
+        )
+        failure = None
         head_along = float(np.dot(self.head_xy - self.foul_xy, self.lane_u))
-        if on_floor and not self._grasped:
+        if on_floor and not self.carry.lifted:
             failure = "ball fell to the floor before it was grasped"
         elif robot_on_pin:
             failure = "the robot touched a pin"
-        elif self._grasped and not by_robot and past_line and in_lane_band:
+        elif self.carry.lifted and past_line:
             failure = "the chassis crossed the foul line"
-        elif self._grasped and not down and not by_robot and on_floor:
+        elif self.pins_hit is not None and not self.pins_hit["by_free_ball"]:
+            failure = "the pins were hit by something other than the released ball (held ball or robot)"
+        elif self.carry.released and not down and on_floor:
             speed = float(np.linalg.norm(sim.body_velocity("ball")[:3]))
             self._still = self._still + 1 if speed < 0.02 else 0
             # past the deck, off to the side, or at rest for 2 s (pins take a moment to fall)
@@ -415,8 +420,8 @@ class BowlingExpert(Expert):
         aim_offset: float = 0.0,
         release: bool = True,
     ) -> None:
-        super().__init__(env, rng, noise)
-        u = (lambda lo, hi: float(rng.uniform(lo, hi))) if jitter else (lambda lo, hi: (lo + hi) / 2)
+        super().__init__(env, rng, noise, jitter)
+        u = self.draw
         self.standoff = u(0.46, 0.52)  # ball ahead of the base when grasping
         self.hand_y = -u(0.10, 0.14)  # ball to the right of the base centre (right hand)
         self.tilt = u(0.50, 0.65)  # approach tilt from vertical (rad)
@@ -453,6 +458,12 @@ class BowlingExpert(Expert):
 
     # ------------------------------------------------------------------------------- script
     def script(self) -> Iterator[None]:
+        yield from self.grasp_ball()
+        yield from self.go_to_release_spot()
+        yield from self.bowl()
+
+    def grasp_ball(self) -> Iterator[None]:
+        """Drive up to the ball, pinch it from above with the right gripper and lift it."""
         info = self.task.privileged(self.sim)
         ball_w = info["ball"][:3, 3]
         self.look_at(ball_w)
@@ -482,7 +493,10 @@ class BowlingExpert(Expert):
         yield from self.wait(0.3)
         lifted = raised(grasp, self.lift)
         yield from self.move(1.0, right=lifted, torso=self.torso_pose(lean=0.1))
-        # 3. back away, drive to the release spot facing down the lane, ball hand on the centre line
+
+    def go_to_release_spot(self) -> Iterator[None]:
+        """Back away, drive to the release spot behind the foul line facing down the lane."""
+        info = self.task.privileged(self.sim)
         self.look_at(None)
         here = self.sim.base_world()
         yield from self.drive_to(
@@ -498,7 +512,19 @@ class BowlingExpert(Expert):
         base_xy = line_point - self.behind_line * u - self.hand_y * v
         heading = lane_yaw + self.aim_offset
         self.look_at(np.array([head[0], head[1], 0.1]))
+        # never over the foul line: first back off along the lane until the chassis is behind it
+        here = self.sim.base_world()
+        along = float(np.dot(here[:2] - info["foul_xy"], u))
+        behind = -(self.kin.chassis_radius + 0.25)
+        if along > behind:
+            via = here[:2] + (behind - along) * u
+            yield from self.drive_to(
+                np.array([via[0], via[1], heading]), max_speed=self.speed, tol=(0.05, 0.1)
+            )
         yield from self.drive_to(np.array([base_xy[0], base_xy[1], heading]), max_speed=self.speed)
+
+    def bowl(self) -> Iterator[None]:
+        """Crouch and lean, swing the ball forward along the lane, let go near the peak speed, watch."""
         # 4. crouch, lean and lower the ball to the back of the swing
         ball_r = self.task.ball.radius
         ball_z = -self.kin.base_height + ball_r + self.low_z  # ball centre in the base frame

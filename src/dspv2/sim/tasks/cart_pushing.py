@@ -50,11 +50,18 @@ from typing import Any
 import numpy as np
 
 from dspv2 import geometry
-from dspv2.sim.expert import Expert
-from dspv2.sim.mjcf import COLLIDE_WORLD, VISUAL, SceneBuilder, sub
-from dspv2.sim.simulation import Simulation
 from dspv2.sim.tasks import register_task
-from dspv2.sim.tasks.base import Task, TaskStatus
+from dspv2.sim.tasks.base import (
+    COLLIDE_WORLD,
+    Expert,
+    SceneBuilder,
+    Simulation,
+    Task,
+    TaskStatus,
+    geom,
+    static_body,
+    sub,
+)
 
 
 @dataclass(frozen=True)
@@ -93,6 +100,7 @@ BIN_RADIUS, BIN_HEIGHT = 0.2, 0.6
 CABINET = (0.5, 0.35, 0.45)
 CLEARANCE = 0.08  # obstacles keep this distance from the expert's nominal swept footprints
 ROBOT_RADIUS = 0.30
+HELD_FRACTION = 0.8  # share of the cart's path that must be pushed with both hands on the handle
 
 
 @register_task
@@ -134,61 +142,25 @@ class CartPushing(Task):
             ("cart_side_r", (bl / 2, wall / 2, hz), (0.0, -bw / 2 + wall / 2, bz0 + hz), 1.0),
         ]
         for name, size, pos, mass in parts:
-            sub(
-                cart,
-                "geom",
-                name=name,
-                type="box",
-                size=size,
-                pos=pos,
-                mass=mass,
-                material=metal,
-                **COLLIDE_WORLD,
-            )
+            geom(cart, name, "box", size, pos=pos, mass=mass, material=metal)
         # legs from the rails to the basket corners, and the handle posts
         for i, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))):
-            sub(
-                cart,
-                "geom",
-                name=f"cart_leg{i}",
-                type="capsule",
-                size=(0.012,),
-                fromto=(sx * 0.36, sy * c.wheel_y, 0.12, sx * (bl / 2 - 0.02), sy * (bw / 2 - 0.02), bz0),
-                mass=0.25,
-                material=metal,
-                **COLLIDE_WORLD,
-            )
+            leg = (sx * 0.36, sy * c.wheel_y, 0.12, sx * (bl / 2 - 0.02), sy * (bw / 2 - 0.02), bz0)
+            geom(cart, f"cart_leg{i}", "capsule", (0.012,), fromto=leg, mass=0.25, material=metal)
         hy = c.handle_width / 2
         for i, sy in enumerate((1, -1)):
-            sub(
-                cart,
-                "geom",
-                name=f"cart_post{i}",
-                type="capsule",
-                size=(0.012,),
-                fromto=(
-                    -bl / 2 + 0.01,
-                    sy * (bw / 2 - 0.01),
-                    bz1 - 0.05,
-                    c.handle_x,
-                    sy * hy,
-                    c.handle_height,
-                ),
-                mass=0.3,
-                material=metal,
-                **COLLIDE_WORLD,
-            )
-        sub(
+            post = (-bl / 2 + 0.01, sy * (bw / 2 - 0.01), bz1 - 0.05, c.handle_x, sy * hy, c.handle_height)
+            geom(cart, f"cart_post{i}", "capsule", (0.012,), fromto=post, mass=0.3, material=metal)
+        bar = (c.handle_x, -hy, c.handle_height, c.handle_x, hy, c.handle_height)
+        geom(
             cart,
-            "geom",
-            name="cart_handle",
-            type="capsule",
-            size=(c.handle_radius,),
-            fromto=(c.handle_x, -hy, c.handle_height, c.handle_x, hy, c.handle_height),
+            "cart_handle",
+            "capsule",
+            (c.handle_radius,),
+            fromto=bar,
             mass=0.4,
             material=plastic,
             friction=(1.0, 0.01, 0.001),
-            **COLLIDE_WORLD,
         )
         # wheels: fixed rear axles, front swivel castors with trail
         r = c.wheel_radius
@@ -222,16 +194,15 @@ class CartPushing(Task):
                 damping=0.01,
                 armature=0.002,
             )
-            sub(
+            geom(
                 fork,
-                "geom",
-                name=f"cart_fork_f{side}",
-                type="box",
-                size=(c.castor_trail / 2 + 0.01, 0.012, 0.01),
+                f"cart_fork_f{side}",
+                "box",
+                (c.castor_trail / 2 + 0.01, 0.012, 0.01),
+                solid=False,
                 pos=(-c.castor_trail / 2, 0, r + 0.005),
                 mass=0.1,
                 material=metal,
-                **VISUAL,
             )
             w = sub(fork, "body", name=f"cart_wheel_f{side}", pos=(-c.castor_trail, 0, 0))
             sub(
@@ -248,18 +219,17 @@ class CartPushing(Task):
         for side in ("l", "r"):
             for wheel in (f"cart_wheel_r{side}", f"cart_wheel_f{side}", f"cart_castor_f{side}"):
                 scene.exclude("cart", wheel)
-        # ---- goal area: a marked rectangle (visual) on a mocap body
+        # ---- goal area: a marked rectangle (visual) on a static body
         g = self.goal
-        goal = sub(scene.worldbody, "body", name="cart_goal", mocap="true", pos=(0, 0, 0))
-        sub(
+        goal = static_body(scene, "cart_goal")
+        geom(
             goal,
-            "geom",
-            name="cart_goal",
-            type="box",
-            size=(g.length / 2, g.width / 2, 0.0008),
+            "cart_goal",
+            "box",
+            (g.length / 2, g.width / 2, 0.0008),
+            solid=False,
             pos=(0, 0, 0.0009),
             material=goal_mat,
-            **VISUAL,
         )
         t = 0.025
         for name, size, pos in (
@@ -268,8 +238,8 @@ class CartPushing(Task):
             ("cart_goal_edge2", (t / 2, g.width / 2, 0.001), (g.length / 2 - t / 2, 0, 0.0012)),
             ("cart_goal_edge3", (t / 2, g.width / 2, 0.001), (-g.length / 2 + t / 2, 0, 0.0012)),
         ):
-            sub(goal, "geom", name=name, type="box", size=size, pos=pos, rgba=(0.95, 0.95, 0.95, 1), **VISUAL)
-        # ---- obstacles: static (mocap) bodies, placed at reset
+            geom(goal, name, "box", size, solid=False, pos=pos, rgba=(0.95, 0.95, 0.95, 1))
+        # ---- obstacles: static bodies, placed at reset
         self.obstacle_names: list[str] = []
         if self.variant == "scene":
             side_wall = scene.material("corridor_wall", (0.36, 0.48, 0.62, 1))
@@ -286,18 +256,9 @@ class CartPushing(Task):
     def _obstacle(
         self, scene: SceneBuilder, name: str, kind: str, size: tuple[float, ...], material: str
     ) -> None:
-        body = sub(scene.worldbody, "body", name=name, mocap="true", pos=(0, 0, 0))
+        body = static_body(scene, name)
         half_h = size[-1] if kind == "box" else size[1]
-        sub(
-            body,
-            "geom",
-            name=name,
-            type=kind,
-            size=size,
-            pos=(0, 0, half_h),
-            material=material,
-            **COLLIDE_WORLD,
-        )
+        geom(body, name, kind, size, pos=(0, 0, half_h), material=material)
         self.obstacle_names.append(name)
 
     @staticmethod
@@ -326,9 +287,9 @@ class CartPushing(Task):
             ("wall_e", (0, d + t, h), (d, t, h)),
             ("wall_w", (0, -d - t, h), (d, t, h)),
         ):
-            geom = scene.worldbody.find(f"geom[@name='{name}']")
-            if geom is not None:
-                geom.attrib.update({"pos": " ".join(map(str, pos)), "size": " ".join(map(str, size))})
+            wall = scene.worldbody.find(f"geom[@name='{name}']")
+            if wall is not None:
+                wall.attrib.update({"pos": " ".join(map(str, pos)), "size": " ".join(map(str, size))})
 
     def bind(self, sim: Simulation) -> None:
         self.bind_common(sim)
@@ -337,7 +298,7 @@ class CartPushing(Task):
         self.obstacle_geoms = sim.geoms_of(*self.obstacle_names)
         self.mover_geoms = self.cart_geoms | self.robot_geoms
         self.cart_body = m.body("cart").id
-        self.handle_geom = m.geom("cart_handle").id
+        self.handle_geoms = frozenset({m.geom("cart_handle").id})
 
     # ------------------------------------------------------------------------------- episode
     def reset(self, sim: Simulation, rng: np.random.Generator) -> None:
@@ -368,6 +329,8 @@ class CartPushing(Task):
             self.place_static(sim, name, w[:2], w[2])
         self._collided = False
         self._collision: str | None = None
+        self._last_xy: np.ndarray | None = None
+        self.path = self.path_held = 0.0  # metres the cart moved, and with both hands on the handle
 
     # ---- layout
     def nominal_path(self, goal_local: np.ndarray, n: int = 60, k: float = 1.0) -> np.ndarray:
@@ -498,6 +461,14 @@ class CartPushing(Task):
                     )
                     break
         T = sim.body_pose("cart")
+        # the push must be made holding the handle: the cart's path counts as held while both pads
+        # of both grippers touch the handle bar
+        xy = T[:2, 3].copy()
+        moved = 0.0 if self._last_xy is None else float(np.linalg.norm(xy - self._last_xy))
+        self._last_xy = xy
+        both_hands = all(self.gripped(pairs, self.handle_geoms, side) for side in ("left", "right"))
+        self.path += moved
+        self.path_held += moved if both_hands else 0.0
         upright = T[2, 2]
         speed = float(np.linalg.norm(sim.body_velocity("cart")[:3]))
         success = (
@@ -505,6 +476,7 @@ class CartPushing(Task):
             and upright > math.cos(math.radians(10))
             and speed < 0.05
             and self.in_goal(sim)
+            and self.held_fraction >= HELD_FRACTION
         )
         failure = None
         if self._collided:
@@ -512,6 +484,11 @@ class CartPushing(Task):
         elif upright < math.cos(math.radians(30)):
             failure = "the cart tipped over"
         return TaskStatus({"success": success}, failure)
+
+    @property
+    def held_fraction(self) -> float:
+        """Share of the cart's path so far travelled with both hands gripping the handle."""
+        return self.path_held / self.path if self.path > 0 else 0.0
 
     @property
     def collided(self) -> bool:
@@ -563,8 +540,8 @@ class CartPushingExpert(Expert):
         stop_short: float = 0.0,
         straight: bool = False,
     ) -> None:
-        super().__init__(env, rng, noise)
-        u = (lambda lo, hi: float(rng.uniform(lo, hi))) if jitter else (lambda lo, hi: (lo + hi) / 2)
+        super().__init__(env, rng, noise, jitter)
+        u = self.draw
         self.hand_y = u(0.15, 0.19)  # grasp points on the bar, either side of the centre
         self.speed = u(0.35, 0.45)
         self.push_speed = u(0.28, 0.36)

@@ -45,11 +45,23 @@ from typing import Any
 import numpy as np
 
 from dspv2 import geometry
-from dspv2.sim.expert import Expert, frame_from_x, planar_frame, raised, rot2d
-from dspv2.sim.mjcf import COLLIDE_WORLD, VISUAL, SceneBuilder, sub
-from dspv2.sim.simulation import Simulation
 from dspv2.sim.tasks import register_task
-from dspv2.sim.tasks.base import Task, TaskStatus
+from dspv2.sim.tasks.base import (
+    Carried,
+    Expert,
+    SceneBuilder,
+    Simulation,
+    Task,
+    TaskStatus,
+    add_table,
+    frame_from_x,
+    geom,
+    planar_frame,
+    raised,
+    rot2d,
+    static_body,
+    sub,
+)
 
 
 @dataclass(frozen=True)
@@ -104,6 +116,7 @@ BOTTLE_COLORS: dict[str, dict[str, tuple[float, float, float, float]]] = {
 TARGET_RADIUS = 0.08  # bottle axis within this distance of the mat centre
 MAT_RADIUS = 0.08
 UPRIGHT_DEG = 15.0
+DROP_HEIGHT = 0.03  # landing this far below where the robot let go = dropped, not put down
 TIPPED_DEG = 45.0
 
 
@@ -129,73 +142,56 @@ class Deliver(Task):
         cabinet = scene.material("counter_cabinet", (0.85, 0.84, 0.80, 1))
         worktop = scene.material("counter_top", (0.35, 0.36, 0.38, 1))
         mat = scene.material("deliver_mat", (0.90, 0.75, 0.25, 1))
-        # furniture are mocap bodies (static, placed and raised/lowered at reset); the reference
+        # furniture are static bodies (placed and raised/lowered at reset); the reference
         # heights below are the lowest ones, so the legs / cabinet always reach the floor
         h0 = f.table_height[0]
-        table = sub(scene.worldbody, "body", name="low_table", mocap="true", pos=(0, 0, 0))
-        sub(
-            table,
-            "geom",
-            name="low_table_top",
-            type="box",
-            size=(f.table_depth / 2, f.table_length / 2, f.table_thickness / 2),
-            pos=(0, 0, h0 - f.table_thickness / 2),
-            material=wood,
-            friction=(0.8, 0.005, 0.0001),
-            **COLLIDE_WORLD,
+        add_table(
+            scene,
+            "low_table",
+            f.table_depth,
+            f.table_length,
+            h0,
+            f.table_thickness,
+            f.table_leg,
+            wood,
+            legs,
+            leg_bottom=-f.below_floor,
         )
-        leg_top, leg_bot = h0 - f.table_thickness, -f.below_floor
-        lx, ly = f.table_depth / 2 - f.table_leg, f.table_length / 2 - f.table_leg
-        for i, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))):
-            sub(
-                table,
-                "geom",
-                name=f"low_table_leg{i}",
-                type="box",
-                size=(f.table_leg / 2, f.table_leg / 2, (leg_top - leg_bot) / 2),
-                pos=(sx * lx, sy * ly, (leg_top + leg_bot) / 2),
-                material=legs,
-                **COLLIDE_WORLD,
-            )
         c0 = f.counter_height[0]
-        counter = sub(scene.worldbody, "body", name="counter", mocap="true", pos=(0, 0, 0))
-        top_z = c0 - f.counter_slab / 2
-        sub(
+        counter = static_body(scene, "counter")
+        slab = (f.counter_depth / 2, f.counter_length / 2, f.counter_slab / 2)
+        geom(
             counter,
-            "geom",
-            name="counter_top",
-            type="box",
-            size=(f.counter_depth / 2, f.counter_length / 2, f.counter_slab / 2),
-            pos=(0, 0, top_z),
+            "counter_top",
+            "box",
+            slab,
+            pos=(0, 0, c0 - f.counter_slab / 2),
             material=worktop,
             friction=(0.8, 0.005, 0.0001),
-            **COLLIDE_WORLD,
         )
         cab_top, cab_bot = c0 - f.counter_slab, -f.below_floor
-        sub(
+        cab = (
+            (f.counter_depth - f.counter_overhang) / 2,
+            f.counter_length / 2 - 0.01,
+            (cab_top - cab_bot) / 2,
+        )
+        geom(
             counter,
-            "geom",
-            name="counter_cabinet",
-            type="box",
-            size=(
-                (f.counter_depth - f.counter_overhang) / 2,
-                f.counter_length / 2 - 0.01,
-                (cab_top - cab_bot) / 2,
-            ),
+            "counter_cabinet",
+            "box",
+            cab,
             pos=(f.counter_overhang / 2, 0, (cab_top + cab_bot) / 2),
             material=cabinet,
-            **COLLIDE_WORLD,
         )
-        target = sub(scene.worldbody, "body", name="deliver_target", mocap="true", pos=(0, 0, 0))
-        sub(
+        target = static_body(scene, "deliver_target")
+        geom(
             target,
-            "geom",
-            name="deliver_mat",
-            type="cylinder",
-            size=(MAT_RADIUS, 0.0006),
+            "deliver_mat",
+            "cylinder",
+            (MAT_RADIUS, 0.0006),
+            solid=False,
             pos=(0, 0, 0.0008),
             material=mat,
-            **VISUAL,
         )
         # the bottle: a free body (body cylinder, shoulder, cap); most of the mass is the water
         col = self.colors
@@ -205,51 +201,31 @@ class Deliver(Task):
         bottle = sub(scene.worldbody, "body", name="bottle", pos=(0, 0, 0))
         sub(bottle, "freejoint", name="bottle")
         friction = (1.0, 0.005, 0.0001)
-        sub(
+        z_shoulder, z_cap = b.body_height, b.body_height + b.shoulder_height
+        for name, radius, z0, height, mass, material in (
+            ("bottle_body", b.radius, 0.0, b.body_height, b.mass - 0.04, body_mat),
+            ("bottle_shoulder", b.shoulder_radius, z_shoulder, b.shoulder_height, 0.03, body_mat),
+            ("bottle_cap", b.neck_radius, z_cap, b.neck_height, 0.01, cap_mat),
+        ):
+            geom(
+                bottle,
+                name,
+                "cylinder",
+                (radius, height / 2),
+                pos=(0, 0, z0 + height / 2),
+                mass=mass,
+                material=material,
+                friction=friction,
+            )
+        label = (b.radius + 0.0008, (b.label_high - b.label_low) / 2)
+        geom(
             bottle,
-            "geom",
-            name="bottle_body",
-            type="cylinder",
-            size=(b.radius, b.body_height / 2),
-            pos=(0, 0, b.body_height / 2),
-            mass=b.mass - 0.04,
-            material=body_mat,
-            friction=friction,
-            **COLLIDE_WORLD,
-        )
-        sub(
-            bottle,
-            "geom",
-            name="bottle_shoulder",
-            type="cylinder",
-            size=(b.shoulder_radius, b.shoulder_height / 2),
-            pos=(0, 0, b.body_height + b.shoulder_height / 2),
-            mass=0.03,
-            material=body_mat,
-            friction=friction,
-            **COLLIDE_WORLD,
-        )
-        sub(
-            bottle,
-            "geom",
-            name="bottle_cap",
-            type="cylinder",
-            size=(b.neck_radius, b.neck_height / 2),
-            pos=(0, 0, b.body_height + b.shoulder_height + b.neck_height / 2),
-            mass=0.01,
-            material=cap_mat,
-            friction=friction,
-            **COLLIDE_WORLD,
-        )
-        sub(
-            bottle,
-            "geom",
-            name="bottle_label",
-            type="cylinder",
-            size=(b.radius + 0.0008, (b.label_high - b.label_low) / 2),
+            "bottle_label",
+            "cylinder",
+            label,
+            solid=False,
             pos=(0, 0, (b.label_high + b.label_low) / 2),
             material=label_mat,
-            **VISUAL,
         )
 
     def bind(self, sim: Simulation) -> None:
@@ -292,7 +268,7 @@ class Deliver(Task):
         )
         self.table_pose = np.array([table_xy[0], table_xy[1], table_yaw])
         self.counter_pose = np.array([counter_xy[0], counter_xy[1], counter_yaw])
-        self._lifted = False
+        self.carry = Carried()
 
     def privileged(self, sim: Simulation) -> dict[str, Any]:
         return {
@@ -321,13 +297,14 @@ class Deliver(Task):
         vel = sim.body_velocity("bottle")[:3]
         held = self.held(pairs, self.bottle_geoms)
         bottom = float(T[2, 3])
-        if held and not on_table and bottom > self.table_height + 0.02:
-            self._lifted = True
+        self.carry.update(
+            sim.step_count, held and not on_table and bottom > self.table_height + 0.02, by_robot, bottom
+        )
         in_target = float(np.linalg.norm(T[:2, 3] - self.target_xy)) <= TARGET_RADIUS
         success = (
-            on_counter
+            self.carry.released  # grasped, lifted off the table and let go
+            and on_counter
             and not on_floor
-            and not by_robot
             and upright > math.cos(math.radians(UPRIGHT_DEG))
             and bottom > self.counter_height - 0.01
             and in_target
@@ -338,7 +315,10 @@ class Deliver(Task):
             failure = "bottle fell to the floor"
         elif upright < math.cos(math.radians(TIPPED_DEG)):
             failure = "bottle tipped over"
-        elif self._lifted and not (on_table or on_counter or by_robot) and vel[2] < -0.5:
+        elif self.carry.released and (
+            (not (on_table or on_counter) and vel[2] < -0.5)
+            or (on_counter and self.carry.fall(bottom) > DROP_HEIGHT)
+        ):
             failure = "bottle dropped (released in mid-air)"
         return TaskStatus({"success": success}, failure)
 
@@ -372,8 +352,8 @@ class DeliverExpert(Expert):
         place_offset: tuple[float, float] = (0.0, 0.0),
         release_height: float = 0.004,
     ) -> None:
-        super().__init__(env, rng, noise)
-        u = (lambda lo, hi: float(rng.uniform(lo, hi))) if jitter else (lambda lo, hi: (lo + hi) / 2)
+        super().__init__(env, rng, noise, jitter)
+        u = self.draw
         self.edge_standoff = u(0.38, 0.42)  # base centre to the table's near edge when grasping
         self.lateral = u(-0.21, -0.17)  # bottle y in the base frame (in front of the right shoulder)
         self.pitch = u(0.21, 0.35)  # approach pitched down from horizontal (rad)

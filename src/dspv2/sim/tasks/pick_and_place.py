@@ -38,11 +38,21 @@ from typing import Any
 import numpy as np
 
 from dspv2 import geometry
-from dspv2.sim.expert import Expert, planar_frame, raised
-from dspv2.sim.mjcf import COLLIDE_WORLD, VISUAL, SceneBuilder, sub
-from dspv2.sim.simulation import Simulation
 from dspv2.sim.tasks import register_task
-from dspv2.sim.tasks.base import Task, TaskStatus
+from dspv2.sim.tasks.base import (
+    Carried,
+    Expert,
+    SceneBuilder,
+    Simulation,
+    Task,
+    TaskStatus,
+    add_table,
+    geom,
+    planar_frame,
+    raised,
+    static_body,
+    sub,
+)
 
 
 @dataclass(frozen=True)
@@ -68,6 +78,7 @@ class TableSpec:
 
 
 GOAL_RADIUS = 0.30  # basket centre within this distance of the mat centre
+DROP_HEIGHT = 0.05  # landing this far below where the robot let go = dropped, not put down
 MAT_RADIUS = 0.45
 
 
@@ -93,53 +104,18 @@ class PickAndPlace(Task):
         weave = scene.material("basket_weave", (0.80, 0.66, 0.45, 1))
         rim = scene.material("basket_rim", (0.55, 0.42, 0.28, 1))
         mat = scene.material("goal_mat", (0.25, 0.55, 0.35, 1))
-        h = self.table_height
-        # furniture and the mat are mocap bodies: static during the episode, placed at reset
-        table = sub(scene.worldbody, "body", name="table", mocap="true", pos=(0, 0, 0))
-        sub(
-            table,
-            "geom",
-            name="table_top",
-            type="box",
-            size=(t.depth / 2, t.length / 2, t.thickness / 2),
-            pos=(0, 0, h - t.thickness / 2),
-            material=wood,
-            friction=(0.8, 0.005, 0.0001),
-            **COLLIDE_WORLD,
-        )
-        lx, ly = t.depth / 2 - t.leg, t.length / 2 - t.leg
-        leg_h = (h - t.thickness) / 2
-        for i, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))):
-            sub(
-                table,
-                "geom",
-                name=f"table_leg{i}",
-                type="box",
-                size=(t.leg / 2, t.leg / 2, leg_h),
-                pos=(sx * lx, sy * ly, leg_h),
-                material=legs,
-                **COLLIDE_WORLD,
-            )
-        goal = sub(scene.worldbody, "body", name="goal_mat", mocap="true", pos=(0, 0, 0))
-        sub(
+        # furniture and the mat are static bodies, placed at reset
+        add_table(scene, "table", t.depth, t.length, self.table_height, t.thickness, t.leg, wood, legs)
+        goal = static_body(scene, "goal_mat")
+        geom(goal, "goal_mat", "cylinder", (MAT_RADIUS, 0.001), solid=False, pos=(0, 0, 0.0012), material=mat)
+        geom(
             goal,
-            "geom",
-            name="goal_mat",
-            type="cylinder",
-            size=(MAT_RADIUS, 0.001),
-            pos=(0, 0, 0.0012),
-            material=mat,
-            **VISUAL,
-        )
-        sub(
-            goal,
-            "geom",
-            name="goal_ring",
-            type="cylinder",
-            size=(GOAL_RADIUS, 0.0012),
+            "goal_ring",
+            "cylinder",
+            (GOAL_RADIUS, 0.0012),
+            solid=False,
             pos=(0, 0, 0.0016),
             rgba=(0.85, 0.85, 0.3, 1),
-            **VISUAL,
         )
         # the basket: a free body, 4 thin walls + bottom; origin at the bottom centre
         body = sub(scene.worldbody, "body", name="basket", pos=(0, 0, 0))
@@ -147,67 +123,55 @@ class PickAndPlace(Task):
         wall_area = 2 * (b.length + b.depth) * b.height
         bottom_area = b.length * b.depth
         density = b.mass / (wall_area + bottom_area)
-        friction = (1.0, 0.005, 0.0001)
-        sub(
+        w, d, L, H = b.wall, b.depth, b.length, b.height
+        solid = {"material": weave, "friction": (1.0, 0.005, 0.0001)}
+        geom(
             body,
-            "geom",
-            name="basket_bottom",
-            type="box",
-            size=(b.depth / 2 - b.wall, b.length / 2 - b.wall, b.bottom / 2),
+            "basket_bottom",
+            "box",
+            (d / 2 - w, L / 2 - w, b.bottom / 2),
             pos=(0, 0, b.bottom / 2),
             mass=density * bottom_area,
-            material=weave,
-            friction=friction,
-            **COLLIDE_WORLD,
+            **solid,
         )
-        for sx in (1, -1):
-            sub(
+        for k in (1, -1):
+            sign = "+" if k > 0 else "-"
+            geom(
                 body,
-                "geom",
-                name=f"basket_side{'+' if sx > 0 else '-'}",
-                type="box",
-                size=(b.wall / 2, b.length / 2, b.height / 2),
-                pos=(sx * (b.depth - b.wall) / 2, 0, b.height / 2),
-                mass=density * b.length * b.height,
-                material=weave,
-                friction=friction,
-                **COLLIDE_WORLD,
+                f"basket_side{sign}",
+                "box",
+                (w / 2, L / 2, H / 2),
+                pos=(k * (d - w) / 2, 0, H / 2),
+                mass=density * L * H,
+                **solid,
             )
-        for sy in (1, -1):
-            sub(
+            geom(
                 body,
-                "geom",
-                name=f"basket_end{'+' if sy > 0 else '-'}",
-                type="box",
-                size=(b.depth / 2 - b.wall, b.wall / 2, b.height / 2),
-                pos=(0, sy * (b.length - b.wall) / 2, b.height / 2),
-                mass=density * b.depth * b.height,
-                material=weave,
-                friction=friction,
-                **COLLIDE_WORLD,
+                f"basket_end{sign}",
+                "box",
+                (d / 2 - w, w / 2, H / 2),
+                pos=(0, k * (L - w) / 2, H / 2),
+                mass=density * d * H,
+                **solid,
             )
-        # darker rim band (visual) so the graspable edge is visible to the cameras
-        for sx in (1, -1):
-            sub(
+            # darker rim band (visual) so the graspable edge is visible to the cameras
+            geom(
                 body,
-                "geom",
-                name=f"basket_rim_side{'+' if sx > 0 else '-'}",
-                type="box",
-                size=(b.wall / 2 + 0.001, b.length / 2 + 0.001, 0.012),
-                pos=(sx * (b.depth - b.wall) / 2, 0, b.height - 0.012),
+                f"basket_rim_side{sign}",
+                "box",
+                (w / 2 + 0.001, L / 2 + 0.001, 0.012),
+                solid=False,
+                pos=(k * (d - w) / 2, 0, H - 0.012),
                 material=rim,
-                **VISUAL,
             )
-        for sy in (1, -1):
-            sub(
+            geom(
                 body,
-                "geom",
-                name=f"basket_rim_end{'+' if sy > 0 else '-'}",
-                type="box",
-                size=(b.depth / 2 + 0.001, b.wall / 2 + 0.001, 0.012),
-                pos=(0, sy * (b.length - b.wall) / 2, b.height - 0.012),
+                f"basket_rim_end{sign}",
+                "box",
+                (d / 2 + 0.001, w / 2 + 0.001, 0.012),
+                solid=False,
+                pos=(0, k * (L - w) / 2, H - 0.012),
                 material=rim,
-                **VISUAL,
             )
 
     def bind(self, sim: Simulation) -> None:
@@ -238,7 +202,7 @@ class PickAndPlace(Task):
         goal_xy = start[:2] + g_ahead * np.array([c, s]) + g_side * np.array([-s, c])
         self.place_static(sim, "goal_mat", goal_xy, 0.0)
         self.goal_xy = goal_xy
-        self._picked = False
+        self.carry = Carried()
 
     def privileged(self, sim: Simulation) -> dict[str, Any]:
         return {
@@ -261,11 +225,11 @@ class PickAndPlace(Task):
         upright = T[2, 2]
         held = self.held(pairs, self.basket_geoms)
         pick = held and not on_table and not on_floor and lowest > self.table_height + 0.03
-        self._picked = self._picked or pick
+        self.carry.update(sim.step_count, pick, by_robot, lowest)
         speed = float(np.linalg.norm(sim.body_velocity("basket")[:3]))
         in_goal = float(np.linalg.norm(T[:2, 3] - self.goal_xy)) <= GOAL_RADIUS
         place = (
-            self._picked
+            self.carry.lifted
             and on_floor
             and not on_table
             and not by_robot
@@ -273,10 +237,13 @@ class PickAndPlace(Task):
             and in_goal
             and speed < 0.05
         )
+        in_mid_air = self.carry.lifted and not (on_table or on_floor or by_robot) and lowest > 0.03
         failure = None
-        if on_floor and not self._picked:
+        if on_floor and not self.carry.lifted:
             failure = "basket fell to the floor before it was picked"
-        elif self._picked and not (on_table or on_floor or by_robot) and lowest > 0.03:
+        elif self.carry.lifted and on_floor and not in_goal:
+            failure = "basket put down (or dragged) on the floor outside the goal area"
+        elif in_mid_air or (on_floor and self.carry.fall(lowest) > DROP_HEIGHT):
             failure = "basket dropped (released in mid-air)"
         elif upright < math.cos(math.radians(45)):
             failure = "basket tipped over"
@@ -319,8 +286,8 @@ class PickAndPlaceExpert(Expert):
         place_offset: tuple[float, float] = (0.0, 0.0),
         release_height: float = 0.01,
     ) -> None:
-        super().__init__(env, rng, noise)
-        u = (lambda lo, hi: float(rng.uniform(lo, hi))) if jitter else (lambda lo, hi: (lo + hi) / 2)
+        super().__init__(env, rng, noise, jitter)
+        u = self.draw
         self.standoff = u(0.50, 0.55)  # basket centre ahead of the base when grasping
         self.tilt = u(0.55, 0.70)  # approach tilt from vertical (rad)
         self.depth = u(0.020, 0.030)  # pad centre below the rim top
@@ -357,12 +324,19 @@ class PickAndPlaceExpert(Expert):
 
     # ------------------------------------------------------------------------------- script
     def script(self) -> Iterator[None]:
+        yield from self.pick()
+        yield from self.carry_to(self.task.privileged(self.sim)["goal_xy"] + self.place_offset)
+        yield from self.put_down()
+        yield from self.wait(1.0)
+
+    def pick(self) -> Iterator[None]:
+        """Drive up to the basket, grasp both end walls, lift it and hold it out."""
         info = self.task.privileged(self.sim)
         T_wb = info["basket"]
         yaw_b = math.atan2(T_wb[1, 0], T_wb[0, 0])
         centre = T_wb[:3, 3] + T_wb[:3, :3] @ np.array([0, 0, self.task.basket.height / 2])
         self.look_at(centre)
-        # 1. arms to the pre-grasp posture relative to where the base will stop, then drive there
+        # arms to the pre-grasp posture relative to where the base will stop, then drive there
         goal = np.array(
             [
                 T_wb[0, 3] - self.standoff * math.cos(yaw_b),
@@ -376,25 +350,26 @@ class PickAndPlaceExpert(Expert):
         yield from self.wait(0.5)
         yield from self.drive_to(goal, max_speed=self.speed)
         yield from self.wait_motions()
-        # 2. re-plan from the measured base pose: pre-grasp, descend, close
+        # re-plan from the measured base pose: pre-grasp, descend, close
         pre = self._grasp_poses(self._basket_base(), back=0.10, up=0.06)
         yield from self.move(0.8, left=pre["left"], right=pre["right"])
         grasp = self._grasp_poses(self._basket_base())
         yield from self.move(1.2, left=grasp["left"], right=grasp["right"])
         yield from self.move(0.8, left_gripper=0.0, right_gripper=0.0)
         yield from self.wait(0.4)
-        # 3. lift, then hold the basket a little further out (clear of the knee when crouching)
+        # lift, then hold the basket a little further out (clear of the knee when crouching)
         lifted = {s: raised(T, self.lift) for s, T in grasp.items()}
         yield from self.move(1.2, left=lifted["left"], right=lifted["right"], torso=self.torso_pose(lean=0.1))
         forward = self.carry_reach - self._basket_base()[0, 3]
         carried = {s: _shifted(T, forward) for s, T in lifted.items()}
         yield from self.move(0.8, left=carried["left"], right=carried["right"])
-        # 4. back away from the table, turn towards the mat, drive up to it
+
+    def carry_to(self, goal_xy: np.ndarray) -> Iterator[None]:
+        """Back away from the table, turn towards ``goal_xy`` and drive so the basket hangs over it."""
         self.look_at(None)
         here = self.sim.base_world()
         back = _compose(here, (-self.backoff, 0.0, 0.0))
         yield from self.drive_to(back, max_speed=0.35)
-        goal_xy = info["goal_xy"] + self.place_offset
         self.look_at(np.array([goal_xy[0], goal_xy[1], 0.0]))
         here = self.sim.base_world()
         heading = math.atan2(goal_xy[1] - here[1], goal_xy[0] - here[0])
@@ -404,7 +379,10 @@ class PickAndPlaceExpert(Expert):
         c, s = math.cos(heading), math.sin(heading)
         place_base = np.array([goal_xy[0] - (c * bx - s * by), goal_xy[1] - (s * bx + c * by), heading])
         yield from self.drive_to(place_base, max_speed=self.speed)
-        # 5. crouch and lean, lowering the basket straight down until its bottom is just above the floor
+
+    def put_down(self, release: bool = True) -> Iterator[None]:
+        """Crouch and lean, lowering the basket straight down until its bottom is just above the
+        floor; then (``release``) open, withdraw along the approach and stand up."""
         T_bb = self._basket_base()
         floor_z = -self.kin.base_height
         drop = (T_bb[2, 3] - floor_z) - self.release_height
@@ -412,7 +390,8 @@ class PickAndPlaceExpert(Expert):
         torso = self.torso_pose(crouch=self.place_crouch, lean=self.place_lean)
         yield from self.move(3.5, left=lowered["left"], right=lowered["right"], torso=torso)
         yield from self.wait(0.4)
-        # 6. release, withdraw along the approach, stand up
+        if not release:
+            return
         yield from self.move(0.8, left_gripper=1.0, right_gripper=1.0)
         yield from self.wait(0.3)
         away = {}
@@ -422,7 +401,6 @@ class PickAndPlaceExpert(Expert):
             T[2, 3] += 0.08
             away[side] = T
         yield from self.move(1.0, left=away["left"], right=away["right"])
-        yield from self.wait(1.0)
 
 
 def _compose(pose: np.ndarray, delta: tuple[float, float, float]) -> np.ndarray:

@@ -59,11 +59,19 @@ from typing import Any
 import numpy as np
 
 from dspv2 import geometry
-from dspv2.sim.expert import Expert, planar_frame, raised, rot2d
-from dspv2.sim.mjcf import COLLIDE_WORLD, SceneBuilder, sub
-from dspv2.sim.simulation import Simulation
 from dspv2.sim.tasks import register_task
-from dspv2.sim.tasks.base import Task, TaskStatus
+from dspv2.sim.tasks.base import (
+    Expert,
+    SceneBuilder,
+    Simulation,
+    Task,
+    TaskStatus,
+    geom,
+    planar_frame,
+    raised,
+    rot2d,
+    sub,
+)
 
 
 @dataclass(frozen=True)
@@ -157,18 +165,16 @@ def add_tub(scene: SceneBuilder, spec: TubSpec, friction: tuple[float, float, fl
     wall_area = n * width * slant
     bottom_area = math.pi * bottom_r**2
     density = spec.mass / (wall_area + bottom_area)
-    sub(
+    solid = {"friction": friction, "solref": TUB_SOLREF}
+    geom(
         body,
-        "geom",
-        name=f"{spec.name}_bottom",
-        type="cylinder",
-        size=(bottom_r, spec.bottom / 2),
+        f"{spec.name}_bottom",
+        "cylinder",
+        (bottom_r, spec.bottom / 2),
         pos=(0, 0, spec.bottom / 2),
         mass=density * bottom_area,
         material=mats[1],
-        friction=friction,
-        solref=TUB_SOLREF,
-        **COLLIDE_WORLD,
+        **solid,
     )
     for k in range(n):
         phi = 2 * math.pi * k / n
@@ -176,19 +182,16 @@ def add_tub(scene: SceneBuilder, spec: TubSpec, friction: tuple[float, float, fl
         v = np.array([-math.sin(phi), math.cos(phi), 0.0])  # tangential
         normal = math.cos(alpha) * u - math.sin(alpha) * np.array([0, 0, 1.0])
         centre = (a0 + a1) / 2 * u + np.array([0, 0, h / 2])
-        sub(
+        geom(
             body,
-            "geom",
-            name=f"{spec.name}_wall{k}",
-            type="box",
-            size=(width / 2, t / 2, slant / 2),
+            f"{spec.name}_wall{k}",
+            "box",
+            (width / 2, t / 2, slant / 2),
             pos=centre,
             xyaxes=(*v, *normal),
             mass=density * width * slant,
             material=mats[k % 2],
-            friction=friction,
-            solref=TUB_SOLREF,
-            **COLLIDE_WORLD,
+            **solid,
         )
 
 
@@ -236,6 +239,7 @@ class Sort(Task):
             xy = start[:2] + R0 @ p
             sim.set_free_body_pose(name, (xy[0], xy[1], 0.0005), rng.uniform(-math.pi, math.pi))
         self._lifted = {"bucket_1": False, "bucket_2": False}
+        self._stacked_1 = False
 
     def privileged(self, sim: Simulation) -> dict[str, Any]:
         out: dict[str, Any] = {name: sim.body_pose(name) for name in self.specs}
@@ -275,6 +279,9 @@ class Sort(Task):
         stack_1 = tube_ok and resting_inside("bucket_1", "tube")
         stack_2 = stack_1 and resting_inside("bucket_2", "bucket_1")
         failure = None
+        if self.inside(sim, "bucket_2", "bucket_1") and not (self._stacked_1 or stack_1):
+            failure = "bucket_2 put into bucket_1 before bucket_1 was in the tube (Stack-I comes first)"
+        self._stacked_1 = self._stacked_1 or stack_1
         for name in ("bucket_1", "bucket_2"):
             g = self.geoms[name]
             held = self.held(pairs, g)
@@ -282,9 +289,9 @@ class Sort(Task):
             if held and not on_floor and sim.body_pose(name)[2, 3] > 0.03:
                 self._lifted[name] = True
             if on_floor and self._lifted[name] and not self.inside(sim, name, "tube"):
-                failure = f"{name} dropped or put down outside the tube"
+                failure = failure or f"{name} dropped or put down outside the tube"
             elif on_floor and up[name] < math.cos(math.radians(TIPPED_DEG)):
-                failure = f"{name} tipped over"
+                failure = failure or f"{name} tipped over"
         if up["tube"] < math.cos(math.radians(TIPPED_DEG)):
             failure = "tube tipped over"
         return TaskStatus({"stack_1": stack_1, "stack_2": stack_2}, failure)
@@ -323,8 +330,8 @@ class SortExpert(Expert):
         place_offset: tuple[float, float] = (0.0, 0.0),
         only_first: bool = False,
     ) -> None:
-        super().__init__(env, rng, noise)
-        u = (lambda lo, hi: float(rng.uniform(lo, hi))) if jitter else (lambda lo, hi: (lo + hi) / 2)
+        super().__init__(env, rng, noise, jitter)
+        u = self.draw
         self.reach = u(0.50, 0.54)  # pad ahead of the base when grasping / placing
         self.side_offset = u(0.17, 0.20)  # pad beside the base centre line (towards the hand)
         self.tilt = u(0.55, 0.68)  # approach tilt from vertical, forward (rad)
@@ -526,11 +533,12 @@ class SortExpert(Expert):
         T[:3, :3] = self.R_hold
         return T
 
-    def _place(self, name: str, side: str) -> Iterator[None]:
+    def _place(self, name: str, side: str, into: str = "tube") -> Iterator[None]:
+        """Carry the held bucket over the tub ``into``, lower it to just above the rim, let go."""
         arm, grip = f"{side}_arm", f"{side}_gripper"
         tube = self.task.tube
         info = self.task.privileged(self.sim)
-        target = info["tube"][:2, 3] + self.place_offset
+        target = info[into][:2, 3] + self.place_offset
         self.look_at(np.array([target[0], target[1], tube.height]))
         # where the bucket hangs in the base frame now -> base poses that put it over the tube
         T_bb = self._body_base(name)
@@ -543,17 +551,21 @@ class SortExpert(Expert):
             candidates.append((heading, target - rot2d(heading) @ held))
         heading, xy, vias = self._route(candidates, self._obstacles((name,)))
         yield from self._drive_route(heading, xy, vias)
-        # centre the bucket over the tube (measured poses), then lower it until the fingers are
-        # just above the tube rim
+        # centre the bucket over the tub (measured poses), then lower it until the fingers are
+        # just above the highest rim there (the tube's, when the tub is already inside it)
         info = self.task.privileged(self.sim)
-        target_base = self.world_to_base(info["tube"])[:3, 3] + self._world_vec_to_base(self.place_offset)
-        floor_z = -self.kin.base_height
+        target_base = self.world_to_base(info[into])[:3, 3] + self._world_vec_to_base(self.place_offset)
+        rim = max(
+            self.world_to_base(info[tub])[2, 3] + spec.height
+            for tub, spec in info["specs"].items()
+            if tub != name and np.linalg.norm(info[tub][:2, 3] - info[into][:2, 3]) < 0.1
+        )
         T_bb = self._body_base(name)
         T_bb[:2, 3] = target_base[:2]
         yield from self.move(0.8, **{arm: self._tool_for(T_bb)})
         lowest_pad = self._lowest_pad_z(arm)
         drop = self.cmd[arm][2, 3] - lowest_pad  # tool point above the lowest pad point
-        tool_z = floor_z + tube.height + self.release_gap + drop
+        tool_z = rim + self.release_gap + drop
         T = self.cmd[arm].copy()
         T[2, 3] = tool_z
         torso = self.torso_pose(crouch=0.6, lean=0.85)
