@@ -242,16 +242,27 @@ def test_reachable_keeps_reachable_targets_and_predicts_where_the_robot_settles(
     for targets in _random_reachable_targets(rng, 2):
         _reset(sim)
         T = {name: G.pose_to_matrix(pose) for name, pose in targets.items()}
-        got = sim.controller.reachable(T["torso"], {"left": T["left_arm"], "right": T["right_arm"]})
+        got = sim.controller.reachable(
+            T["torso"], {"left": T["left_arm"], "right": T["right_arm"]}, settle_steps=60
+        )
         for name in T:
-            assert np.linalg.norm(got[name][:3, 3] - T[name][:3, 3]) < 1e-3, name
-    # an arm target out of reach: the torso leans towards it; the robot settles where predicted
+            assert np.linalg.norm(got[-1][name][:3, 3] - T[name][:3, 3]) < 2e-3, name
+    # an arm target out of reach: the torso leans towards it; the robot passes through the predicted
+    # poses step by step and settles where predicted
     state = _reset(sim)
     action = state.copy()
     action[sl["left_arm"]][:3] = [1.1, 0.3, 0.6]
     T = {name: G.pose_to_matrix(action[sl[name]]) for name in ("torso", "left_arm", "right_arm")}
-    got = sim.controller.reachable(T["torso"], {"left": T["left_arm"], "right": T["right_arm"]})
-    assert np.linalg.norm(got["left_arm"][:3, 3] - T["left_arm"][:3, 3]) > 0.05  # not reachable
-    final = _run(sim, action, 40)
-    for name in T:
-        assert np.linalg.norm(final[sl[name]][:3] - got[name][:3, 3]) < 0.01, name
+    got = sim.controller.reachable(
+        T["torso"], {"left": T["left_arm"], "right": T["right_arm"]}, settle_steps=40
+    )
+    assert np.linalg.norm(got[-1]["left_arm"][:3, 3] - T["left_arm"][:3, 3]) > 0.05  # not reachable
+    ik = sim.controller.ik_config
+    sites = {"torso": R.TORSO_SITE, "left_arm": R.TOOL_SITES["left"], "right_arm": R.TOOL_SITES["right"]}
+    for k in range(40):
+        state = _run(sim, action, 1)
+        expect = got[min(k, len(got) - 1)]
+        for name, site in sites.items():  # the controller's own IK takes the predicted steps
+            assert np.linalg.norm(ik.data.site(site).xpos - expect[name][:3, 3]) < 2e-3, (k, name)
+    for name in T:  # and the robot settles there
+        assert np.linalg.norm(state[sl[name]][:3] - got[-1][name][:3, 3]) < 0.005, name

@@ -11,6 +11,7 @@ import pytest
 import dspv2.sim  # noqa: F401
 from dspv2 import geometry
 from dspv2.sim.env import make_env
+from dspv2.sim.tasks.base import Carried
 from dspv2.sim.tasks.deliver import BOTTLE_COLORS, TARGET_RADIUS
 from sim_helpers import env_fixture, hold, rollout
 
@@ -116,6 +117,9 @@ def _place_bottle(env, seed, lying: bool):
 
 def test_detector_on_constructed_states(env):
     upright = _place_bottle(env, 105, lying=False)
+    assert not upright.stages["success"]  # a bottle that appears on the mat was not delivered ...
+    env.task.carry = Carried(lifted=True, release_step=0, release_height=env.task.counter_height + 0.002)
+    upright = env.task.evaluate(env.sim)  # ... one carried there and let go just above it was
     assert upright.stages["success"] and upright.failure is None  # the detector can say yes ...
     lying = _place_bottle(env, 105, lying=True)
     assert not lying.stages["success"]  # ... and says no for a bottle on its side on the mat

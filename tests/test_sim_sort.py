@@ -90,6 +90,9 @@ def test_knocking_the_tube_over_undoes_the_stack(env):
         action = action.copy()
         action[sl["left_arm"]] = geometry.matrix_to_pose(T)
         action[sl["left_gripper"]] = 0.0
+        action[sl["torso"]] = geometry.matrix_to_pose(
+            expert.torso_pose(crouch=0.6, lean=0.85)
+        )  # lean to reach
         return action
 
     info, _ = rollout(env, 104, expert_kwargs={"only_first": True}, edit=edit, max_steps=400)

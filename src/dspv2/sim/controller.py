@@ -101,10 +101,11 @@ class ControllerConfig:
             raise ValueError("controller speed limits must be > 0")
 
 
-SETTLE_STEP = 0.15  # rad per iteration of WholeBodyController.reachable
-
 # nominal posture: torso upright, elbows bent, forearms forward and a little down
 NOMINAL_ARM = (-0.45, 0.0, 0.0, 1.5, 0.0, 0.0, 0.0)
+# an idle arm's posture: upper arm along the torso and a little out, forearm folded up; it stays
+# >= 4 cm clear of the body (knee, thighs, chest) in every crouch and lean the experts use
+TUCKED_ARM = (0.0, -0.3, 0.0, 2.0, 0.0, 0.0, 0.0)
 
 
 def nominal_joints() -> dict[str, float]:
@@ -112,6 +113,10 @@ def nominal_joints() -> dict[str, float]:
     for side in R.ARMS:
         q.update(dict(zip(R.arm_joints(side), NOMINAL_ARM)))
     return q
+
+
+SETTLED = 5e-4  # m per control step: reachable() stops holding the targets below this motion
+IK_SITES = {"torso": R.TORSO_SITE, "left_arm": R.TOOL_SITES["left"], "right_arm": R.TOOL_SITES["right"]}
 
 
 def self_collision_groups(ik_model: mujoco.MjModel) -> list[tuple[list[int], list[int]]]:
@@ -387,21 +392,35 @@ class WholeBodyController:
             opening = float(np.clip(a[s[f"{side}_gripper"]][0], 0.0, 1.0))
             self.finger_goal[side] = opening * self.kin.finger_travel
 
+    def tool_in_torso(self, side: str, arm_joints: tuple[float, ...]) -> np.ndarray:
+        """4x4 pose of a tool point in the torso frame for these arm joint values (torso-independent)."""
+        data = mujoco.MjData(self.ik_model)
+        for name, value in zip(R.arm_joints(side), arm_joints):
+            data.qpos[self.ik_model.jnt_qposadr[self.ik_model.joint(name).id]] = value
+        mujoco.mj_kinematics(self.ik_model, data)
+        T_torso = _site_T(data, self.ik_model.site(R.TORSO_SITE).id)
+        return geometry.invert_transform(T_torso) @ _site_T(data, self.ik_model.site(R.TOOL_SITES[side]).id)
+
     def reachable(
         self,
         torso: np.ndarray,
         arms: dict[str, np.ndarray],
         parked: dict[str, np.ndarray] | None = None,
-        iterations: int = 200,
-    ) -> dict[str, np.ndarray]:
-        """Where the robot settles (base-frame 4x4 of ``torso``, ``left_arm``, ``right_arm``) if these
-        targets are held: the same IK (weights, joint limits, self-collision margins) iterated to
-        convergence from the current joint targets, without the per-step velocity limits.
+        path: list[tuple[np.ndarray, dict[str, np.ndarray]]] | None = None,
+        settle_steps: int = 15,
+    ) -> list[dict[str, np.ndarray]]:
+        """The poses the robot passes through (base-frame 4x4 of ``torso``, ``left_arm``, ``right_arm``,
+        one dict per control step) when it is commanded along ``path`` (one ``(torso, arms)`` target
+        per control step) and then holds these targets until it settles (at most ``settle_steps``
+        more steps): the online IK itself (weights, joint and velocity limits, self-collision
+        margins) run kinematically from the current joint targets, one solve per control step.
 
         ``arms`` maps ``"left"`` / ``"right"`` to tool targets; an arm in ``parked`` (a pose in the
-        torso frame) follows the torso instead. Reachable targets come back unchanged (to < 1 mm);
-        for the others the torso yields first, as on the robot. Scripted experts use this to command
-        only poses the robot really reaches.
+        torso frame) holds that pose relative to the torso instead. Reachable targets are met (to
+        ~1 mm); for the others the torso yields first, as on the robot. Commanding the returned
+        poses step by step is commanding a motion the robot really makes, in the branch it really
+        takes (a far unreachable goal reached in one jump can settle elsewhere, e.g. with a
+        straight elbow). Scripted experts use this so that their commands are reachable.
         """
         if self._settle is None:
             cfg = self.cfg
@@ -422,32 +441,61 @@ class WholeBodyController:
                 )
                 for side in R.ARMS
             }
-            # a trust region: at most this much joint motion per iteration (full Gauss-Newton steps
-            # across a large change of posture overshoot and can settle in another branch)
-            step = mink.VelocityLimit(self.ik_model, dict.fromkeys(self.ik_joints, SETTLE_STEP))
-            limits = [lim for lim in self.limits if not isinstance(lim, mink.VelocityLimit)] + [step]
-            self._settle = (mink.Configuration(self.ik_model), torso_task, arm_tasks, limits)
-        config, torso_task, arm_tasks, limits = self._settle
+            # a parked arm holds its pose in the torso frame (its error does not pull the torso)
+            parked_tasks = {
+                side: mink.RelativeFrameTask(
+                    R.TOOL_SITES[side],
+                    "site",
+                    R.TORSO_SITE,
+                    "site",
+                    cfg.arm_position_cost,
+                    cfg.arm_orientation_cost,
+                    lm_damping=cfg.lm_damping,
+                )
+                for side in R.ARMS
+            }
+            self._settle = (mink.Configuration(self.ik_model), torso_task, arm_tasks, parked_tasks)
+        config, torso_task, arm_tasks, parked_tasks = self._settle
         config.update(self.ik_config.q.copy())
         parked = parked or {}
-        torso_task.set_target(mink.SE3.from_matrix(project_torso_pose(torso)))
-        for side, T in arms.items():
-            arm_tasks[side].set_target(mink.SE3.from_matrix(T))
-        tasks = [torso_task, *(arm_tasks[s] for s in R.ARMS if s in arms or s in parked), self.posture_task]
-        torso_site = self.ik_model.site(R.TORSO_SITE).id
-        for _ in range(iterations):
-            T_torso = _site_T(config.data, torso_site)
-            for side, rel in parked.items():
-                arm_tasks[side].set_target(mink.SE3.from_matrix(T_torso @ rel))
-            try:
-                v = mink.solve_ik(config, tasks, 1.0, "daqp", damping=1e-6, limits=limits)
-            except mink.NoSolutionFound:
+        for side, rel in parked.items():
+            parked_tasks[side].set_target(mink.SE3.from_matrix(rel))
+        tasks = [
+            torso_task,
+            *(arm_tasks[s] for s in R.ARMS if s in arms),
+            *(parked_tasks[s] for s in R.ARMS if s in parked),
+            self.posture_task,
+        ]
+        dt = self.control_dt / self.cfg.ik_iterations
+
+        def solve(T_torso: np.ndarray, T_arms: dict[str, np.ndarray]) -> None:
+            """One control step of the online IK (``ik_iterations`` sub-steps)."""
+            torso_task.set_target(mink.SE3.from_matrix(project_torso_pose(T_torso)))
+            for side, T in T_arms.items():
+                arm_tasks[side].set_target(mink.SE3.from_matrix(T))
+            for _ in range(self.cfg.ik_iterations):
+                try:
+                    v = mink.solve_ik(config, tasks, dt, "daqp", damping=1e-6, limits=self.limits)
+                except mink.NoSolutionFound:
+                    return
+                config.integrate_inplace(v, dt)
+
+        sites = {name: self.ik_model.site(site).id for name, site in IK_SITES.items()}
+
+        def poses() -> dict[str, np.ndarray]:
+            return {name: _site_T(config.data, i) for name, i in sites.items()}
+
+        out = []
+        for T_torso, T_arms in path or []:
+            solve(T_torso, T_arms)
+            out.append(poses())
+        for _ in range(settle_steps):
+            before = out[-1] if out else poses()
+            solve(torso, arms)
+            out.append(poses())
+            if max(np.linalg.norm(out[-1][n][:3, 3] - before[n][:3, 3]) for n in sites) < SETTLED:
                 break
-            config.integrate_inplace(v, 1.0)
-            if float(np.abs(v).max()) < 1e-5:
-                break
-        sites = {"torso": R.TORSO_SITE, "left_arm": R.TOOL_SITES["left"], "right_arm": R.TOOL_SITES["right"]}
-        return {name: _site_T(config.data, self.ik_model.site(site).id) for name, site in sites.items()}
+        return out
 
     def _pose_ik_head_and_fingers(self) -> None:
         """Copy the head angles and finger travel into the IK model's rigid head and finger bodies."""

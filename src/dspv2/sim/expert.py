@@ -14,8 +14,9 @@ Commands persist between steps (``self.cmd``), component motions run concurrentl
 continues while the chassis drives), and ``look_at`` keeps the head pointed at a world point.
 An arm the script is not using is *parked*: its command follows the commanded torso at a fixed pose
 in the torso frame (its joints stay still), so a crouch or lean never leaves it commanded to a
-base-frame pose the robot cannot reach. Both arms start parked at the start posture; ``plan`` with an
-arm target unparks it, ``park`` parks it again (``park(arm, 1.5, self.home[arm])`` brings it back).
+base-frame pose the robot cannot reach. Idle arms fold into ``self.tucked`` (clear of the knees and
+chest in every crouch) in the first 1.5 s; ``plan`` with an arm target unparks it, ``park`` parks it
+again (``park(arm, 1.5, self.tucked[arm])``; ``self.home`` is the start posture).
 Diversity comes from the caller's RNG (task-specific parameter jitter) and optional smooth action
 noise (``noise`` = scale of an AR(1) perturbation on the chassis and tool-point commands).
 """
@@ -32,6 +33,7 @@ import numpy as np
 
 from dspv2 import geometry
 from dspv2.sim import robot as R
+from dspv2.sim.controller import TUCKED_ARM
 
 POSE_COMPONENTS = ("torso", "left_arm", "right_arm", "head")
 ARM_COMPONENTS = ("left_arm", "right_arm")
@@ -93,10 +95,12 @@ def rot2d(yaw: float) -> np.ndarray:
     return np.array([[c, -s], [s, c]])
 
 
-def _angle(A: np.ndarray, B: np.ndarray) -> float:
-    """Rotation angle (rad) between the orientations of two 4x4 poses."""
+def _close(A: np.ndarray, B: np.ndarray, position: float = 2e-3, angle: float = 0.02) -> bool:
+    """Whether two 4x4 poses agree within ``position`` metres and ``angle`` radians."""
     c = (float(np.trace(A[:3, :3].T @ B[:3, :3])) - 1.0) / 2.0
-    return math.acos(min(max(c, -1.0), 1.0))
+    return bool(
+        np.linalg.norm(A[:3, 3] - B[:3, 3]) <= position and math.acos(min(max(c, -1.0), 1.0)) <= angle
+    )
 
 
 @dataclass
@@ -105,6 +109,7 @@ class _Motion:
     goal: np.ndarray | float
     t0: int
     steps: int
+    poses: list[np.ndarray] | None = None  # the command per step (1 .. steps), if not min-jerk
 
 
 class Expert(abc.ABC):
@@ -150,7 +155,12 @@ class Expert(abc.ABC):
         self._motions: dict[str, _Motion] = {}
         torso_inv = geometry.invert_transform(self.cmd["torso"])
         self.home = {arm: torso_inv @ self.cmd[arm] for arm in ARM_COMPONENTS}  # start posture, torso frame
-        self._parked: dict[str, np.ndarray | _Motion] = dict(self.home)
+        ctrl = self.sim.controller
+        self.tucked = {arm: ctrl.tool_in_torso(arm.split("_")[0], TUCKED_ARM) for arm in ARM_COMPONENTS}
+        steps = round(1.5 / self.dt)
+        self._parked: dict[str, np.ndarray | _Motion] = {
+            arm: _Motion(self.home[arm], self.tucked[arm], 0, steps) for arm in ARM_COMPONENTS
+        }
         self._step = 0
         self._noise_chassis = np.zeros(3)
         self._noise_arms = {"left_arm": np.zeros(3), "right_arm": np.zeros(3)}
@@ -190,24 +200,37 @@ class Expert(abc.ABC):
             self._make_reachable(steps)
 
     def _make_reachable(self, steps: int) -> None:
-        """Replace the torso and arm goals by the poses the robot settles at for them (see
-        :meth:`~dspv2.sim.controller.WholeBodyController.reachable`): every stationary command is then
-        one the robot really reaches, and a component that must yield (the torso bending further so
-        a hand reaches the floor) moves there in the same time."""
-        goal = {c: self._motions[c].goal if c in self._motions else self.cmd[c] for c in BODY_COMPONENTS}
+        """Replace the planned torso and arm motions by the motion the robot really makes for them
+        (:meth:`~dspv2.sim.controller.WholeBodyController.reachable`): step by step, the poses the
+        whole-body IK reaches following these commands, until it settles. Every command is then one
+        the robot reaches, and a component that must yield (the torso bending further so a hand
+        reaches the floor) moves there in the same time."""
         parked = {a: p.goal if isinstance(p, _Motion) else p for a, p in self._parked.items()}
-        arms = {a.split("_")[0]: goal[a] for a in ARM_COMPONENTS if a not in parked}
-        got = self.sim.controller.reachable(
-            goal["torso"], arms, {a.split("_")[0]: p for a, p in parked.items()}
-        )
-        for c in BODY_COMPONENTS:
-            if c in self._parked:
-                continue
-            T = got[c]
-            if c in self._motions:
-                self._motions[c].goal = T
-            elif np.linalg.norm(T[:3, 3] - self.cmd[c][:3, 3]) > 1e-3 or _angle(T, self.cmd[c]) > 0.01:
-                self._motions[c] = _Motion(self.cmd[c].copy(), T, self._step, steps)
+        active = [a for a in ARM_COMPONENTS if a not in parked]
+        goal = {c: self._motions[c].goal if c in self._motions else self.cmd[c] for c in ("torso", *active)}
+        path = []
+        for k in range(1, max(m.steps for c, m in self._motions.items() if c in BODY_COMPONENTS) + 1):
+            now = {c: self._motion_pose(c, self._step + k) for c in ("torso", *active)}
+            path.append((now["torso"], {a.split("_")[0]: now[a] for a in active}))
+        arms = {a.split("_")[0]: goal[a] for a in active}
+        parked_sides = {a.split("_")[0]: p for a, p in parked.items()}
+        trajectory = self.sim.controller.reachable(goal["torso"], arms, parked_sides, path)
+        final = trajectory[-1]
+        if all(_close(final[c], goal[c]) for c in ("torso", *active)):
+            return  # reachable: the smooth planned motion stands
+        for c in ("torso", *active):
+            poses = [step[c] for step in trajectory]
+            self._motions[c] = _Motion(self.cmd[c].copy(), poses[-1], self._step, len(poses), poses)
+
+    def _motion_pose(self, name: str, step: int) -> np.ndarray:
+        """The command of a pose component at control step ``step`` (its motion's, or the current)."""
+        m = self._motions.get(name)
+        if m is None:
+            return self.cmd[name]
+        k = step - m.t0
+        if m.poses is not None:
+            return m.poses[min(max(k, 1), len(m.poses)) - 1]
+        return interpolate_pose(m.start, m.goal, min_jerk(k / m.steps))  # type: ignore[arg-type]
 
     def park(self, arm: str, duration: float = 0.0, pose_in_torso: np.ndarray | None = None) -> None:
         """Hold ``arm`` at a fixed pose in the torso frame from now on (default: where it is now),
@@ -284,7 +307,7 @@ class Expert(abc.ABC):
             m = self._motions[name]
             s = min_jerk((self._step + 1 - m.t0) / m.steps)
             if isinstance(m.goal, np.ndarray):
-                self.cmd[name] = interpolate_pose(m.start, m.goal, s)  # type: ignore[arg-type]
+                self.cmd[name] = self._motion_pose(name, self._step + 1)
             else:
                 self.cmd[name] = float(m.start + s * (m.goal - m.start))  # type: ignore[operator]
             if self._step + 1 - m.t0 >= m.steps:

@@ -498,7 +498,7 @@ class SortExpert(Expert):
         high = self._tool_pose(T_goal_frame, spec, side, back=0.08, up=self.travel_height)
         other = "right_arm" if side == "left" else "left_arm"
         self.plan(1.5, **{arm: high, grip: 1.0, "torso": self.torso_pose(0.3, 0.4)})
-        self.park(other, 1.5, self.home[other])
+        self.park(other, 1.5, self.tucked[other])
         yield from self.wait(0.8)
         yield from self._drive_route(heading, xy, vias)
         yield from self.wait_motions()
@@ -577,7 +577,7 @@ class SortExpert(Expert):
         away[:3, 3] -= 0.10 * away[:3, 0]
         away[2, 3] += 0.10
         yield from self.move(1.0, **{arm: away})
-        self.park(arm, 1.5, self.home[arm])
+        self.park(arm, 1.5, self.tucked[arm])
         yield from self.move(1.5, torso=self.torso_pose(crouch=0.3, lean=0.4))
 
     def _lowest_pad_z(self, arm: str) -> float:
