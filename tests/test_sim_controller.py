@@ -66,7 +66,8 @@ def _random_reachable_targets(rng, n):
                 lim = kin.limits[j]
                 q[j] = float(np.clip(q[j] + rng.uniform(-0.5, 0.5), lim.lo + 0.05, lim.hi - 0.05))
         for name, value in q.items():
-            data.qpos[ik.joint(name).qposadr[0]] = value
+            if name not in R.HEAD_JOINTS:  # the IK model's head is rigid
+                data.qpos[ik.joint(name).qposadr[0]] = value
         mujoco.mj_forward(ik, data)
         if _self_clearance(ik, data) < 0.02:
             continue

@@ -61,9 +61,11 @@ def test_observation_layout(env):
     assert obs["state"].shape == (33,) and obs["state"].dtype == np.float64
     assert obs["chassis_world"].shape == (3,) and obs["chassis_world"].dtype == np.float64
     assert env.observation_space.contains(obs)
-    # head camera at ~1.67 m, looking forward (OpenCV +z) when the robot stands upright
+    # head camera (1.67 m with a level head) tilted 0.5 rad down at reset: 1.61 m, looking forward-down
     T = obs["T_base_cam"]["head"]
-    assert abs(T[2, 3] + 0.095 - 1.667) < 0.01 and T[0, 2] > 0.9
+    tilt = 0.5
+    assert abs(T[2, 3] + 0.095 - (1.453 + 0.214 * np.cos(tilt) - 0.06 * np.sin(tilt))) < 0.01
+    assert abs(T[0, 2] - np.cos(tilt)) < 0.02 and abs(T[2, 2] + np.sin(tilt)) < 0.02
 
 
 def test_cameras_have_the_real_sensors_aspect_ratio_and_fields_of_view():
