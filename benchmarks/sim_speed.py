@@ -1,8 +1,13 @@
-"""Simulator speed on this machine, as JSON: physics steps/s, control steps/s (no rendering, and
-four cameras at the default size and at 224 px), whole-body IK time per control step.
+"""Simulator speed on this machine, as JSON: where a control step's time goes (expert, whole-body IK,
+physics substeps, task checks, rendering and pixel readback, state read-back), real-time factors
+with four cameras at a given width, the render cost of the light variant's shadows, the HDF5 write,
+and end-to-end demonstration collection with parallel workers.
 
-    python benchmarks/sim_speed.py [--task PickAndPlace] [--out benchmarks/results/sim_speed.json]
+    python benchmarks/sim_speed.py [--task PickAndPlace] [--image-size 128] [--steps 300]
+        [--collect-episodes 100 --workers 2] [--out benchmarks/results/sim_speed.json]
 
+Tiny check (seconds): ``--steps 20 --collect-episodes 2``. Timings mean something only on a quiet
+machine: the JSON records the load average at start and end.
 Control steps are driven by the task's expert (a realistic mix of driving, reaching and carrying),
 10 Hz control with 2 ms physics (50 substeps per control step).
 """
@@ -14,10 +19,10 @@ import datetime as dt
 import json
 import os
 import platform
+import tempfile
 import time
+from collections import defaultdict
 from pathlib import Path
-
-import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -33,7 +38,7 @@ def cpu_model() -> str:
 
 
 def physics_rate(env, seconds: float = 3.0) -> dict:
-    """Raw mj_step rate of the full scene (robot + furniture + basket), servos holding."""
+    """Raw mj_step rate of the full scene (robot + furniture + objects), servos holding."""
     import mujoco
 
     env.reset(seed=0)
@@ -47,18 +52,46 @@ def physics_rate(env, seconds: float = 3.0) -> dict:
     return {
         "steps_per_s": round(n / elapsed),
         "realtime_factor": round(n * m.opt.timestep / elapsed, 1),
-        "nq": int(m.nq),
         "nv": int(m.nv),
         "ngeom": int(m.ngeom),
     }
 
 
-def control_rate(env, steps: int) -> dict:
-    """Expert-driven ``env.step`` rate (including the env's own rendering when it is on)."""
+class _Timer:
+    """Wraps methods of objects so that their wall time accumulates under a label."""
+
+    def __init__(self) -> None:
+        self.ms: dict[str, float] = defaultdict(float)
+
+    def wrap(self, obj, name: str, label: str) -> None:
+        fn = getattr(obj, name)
+
+        def timed(*args, **kwargs):
+            t = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.ms[label] += (time.perf_counter() - t) * 1e3
+
+        setattr(obj, name, timed)
+
+
+def step_profile(env, steps: int) -> dict:
+    """Expert-driven control steps, with the time of each part per step (ms)."""
+    timer = _Timer()
+    sim = env.sim
+    timer.wrap(sim, "step", "sim_step")  # the IK (set_action) + the physics substeps
+    timer.wrap(sim.controller, "set_action", "ik_and_command")
+    timer.wrap(env.task, "evaluate", "task_checks")
+    timer.wrap(sim.controller, "read_state", "state_readback")
+    renderer = env._get_renderer() if env.config.render else None
+    if renderer is not None:
+        timer.wrap(renderer, "render", "render_and_readback")
     obs, _ = env.reset(seed=1)
     expert = env.make_expert()
     expert.reset(obs)
-    env.sim.controller.ik_time_ms.clear()
+    timer.wrap(expert, "act", "expert")
+    timer.ms.clear()
     episodes = 0
     t0 = time.perf_counter()
     for _ in range(steps):
@@ -68,31 +101,115 @@ def control_rate(env, steps: int) -> dict:
             obs, _ = env.reset(seed=1 + episodes)
             expert = env.make_expert()
             expert.reset(obs)
+            timer.wrap(expert, "act", "expert")
     elapsed = time.perf_counter() - t0
-    ik = np.array(env.sim.controller.ik_time_ms)
+    parts = {k: round(v / steps, 3) for k, v in timer.ms.items()}
+    parts["physics_substeps"] = round(parts.pop("sim_step") - parts["ik_and_command"], 3)
+    parts["other"] = round(elapsed * 1e3 / steps - sum(parts.values()), 3)
     out = {
         "control_steps_per_s": round(steps / elapsed, 1),
         "realtime_factor": round(steps / env.config.control_hz / elapsed, 2),
-        "ik_ms_mean": round(float(ik.mean()), 3),
-        "ik_ms_p95": round(float(np.percentile(ik, 95)), 3),
-        "ik_iterations_per_step": env.config.controller.ik_iterations,
+        "ms_per_step": parts,
     }
-    if env.config.render:  # the four cameras alone, RGB + head depth in one pass each
-        renderer = env._get_renderer()
-        times = []
-        for _ in range(30):
-            t = time.perf_counter()
-            renderer.render(env.sim.data)
-            times.append((time.perf_counter() - t) * 1e3)
-        out["render_4_cameras_ms_mean"] = round(float(np.mean(times)), 2)
-        out["render_4_cameras_ms_p95"] = round(float(np.percentile(times, 95)), 2)
+    if renderer is not None:
+        out["render_breakdown_ms"] = render_breakdown(renderer, env.sim.data)
     return out
+
+
+def render_breakdown(renderer, data, repeats: int = 30) -> dict:
+    """The four cameras' render passes alone vs with the pixel reads (one RGB-D read per camera)."""
+    import mujoco
+
+    r = renderer
+
+    def passes() -> None:
+        r._gl.make_current()
+        for cam in r.cameras:
+            r._cam.fixedcamid = r._cam_ids[cam]
+            mujoco.mjv_updateScene(r.model, data, r._opt, None, r._cam, mujoco.mjtCatBit.mjCAT_ALL, r._scene)
+            mujoco.mjr_render(r._rect, r._scene, r._ctx)
+        mujoco.mjr_finish()
+
+    out = {}
+    for label, fn in (("render_passes", passes), ("render_with_readback", lambda: r.render(data))):
+        fn()
+        t = time.perf_counter()
+        for _ in range(repeats):
+            fn()
+        out[label] = round((time.perf_counter() - t) / repeats * 1e3, 2)
+    out["readback_and_conversion"] = round(out["render_with_readback"] - out["render_passes"], 2)
+    return out
+
+
+def shadow_cost(task: str, image_size: int, repeats: int = 30) -> dict:
+    """Four-camera render time without shadows (the original lights) and with the light variant's lamp."""
+    from dspv2.sim.env import make_env
+
+    out = {}
+    for label, variant in (("no_shadows", None), ("light_variant_shadows", "light")):
+        env = make_env(task, variant, image_size=image_size, render=True)
+        obs, _ = env.reset(seed=0)
+        renderer = env._get_renderer()
+        renderer.render(env.sim.data)
+        t = time.perf_counter()
+        for _ in range(repeats):
+            renderer.render(env.sim.data)
+        out[label + "_ms"] = round((time.perf_counter() - t) / repeats * 1e3, 2)
+        if variant:
+            out["shadow_map_px"] = int(env.sim.model.vis.quality.shadowsize)
+        env.close()
+    out["factor"] = round(out["light_variant_shadows_ms"] / out["no_shadows_ms"], 2)
+    return out
+
+
+def hdf5_write(task: str, image_size: int) -> dict:
+    """Record one episode and time writing its file (what the collector does per demonstration)."""
+    from dspv2.data.episode import write_episode
+    from dspv2.sim.collect import record_episode
+    from dspv2.sim.env import make_env
+
+    env = make_env(task, image_size=image_size, render=True)
+    episode = record_episode(env, seed=0)
+    env.close()
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "episode_000000.hdf5"
+        t = time.perf_counter()
+        write_episode(path, episode)
+        elapsed = time.perf_counter() - t
+        size = path.stat().st_size
+    return {
+        "frames": episode.num_frames,
+        "write_s": round(elapsed, 3),
+        "ms_per_frame": round(elapsed / episode.num_frames * 1e3, 3),
+        "file_mb": round(size / 2**20, 2),
+    }
+
+
+def collection(task: str, episodes: int, workers: int, image_size: int) -> dict:
+    """``dspv2 collect`` end to end (expert, physics, four cameras, HDF5) into a temporary folder."""
+    from dspv2.sim.collect import collect
+
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        summary = collect(task, episodes, tmp, image_size=image_size, workers=workers, progress=False)
+        elapsed = time.perf_counter() - t
+    return {
+        "episodes": episodes,
+        "workers": workers,
+        "image_size": image_size,
+        "written": summary["written"],
+        "wall_s": round(elapsed, 1),
+        "demos_per_min": round(episodes / elapsed * 60, 1),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--task", default="PickAndPlace")
+    parser.add_argument("--image-size", type=int, default=128, help="camera width (16:9 images)")
     parser.add_argument("--steps", type=int, default=300, help="control steps per measurement")
+    parser.add_argument("--collect-episodes", type=int, default=100, help="0 = skip the collection run")
+    parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
 
@@ -101,7 +218,6 @@ def main(argv: list[str] | None = None) -> int:
     import dspv2.sim  # noqa: F401
     from dspv2.sim.env import EnvConfig, make_env
 
-    default_size = EnvConfig().image_size
     report = {
         "date": dt.datetime.now().isoformat(timespec="seconds"),
         "machine": {
@@ -110,21 +226,24 @@ def main(argv: list[str] | None = None) -> int:
             "python": platform.python_version(),
             "mujoco": mujoco.__version__,
             "gl": os.environ.get("MUJOCO_GL"),
-            "note": "shared 2-core development machine; other jobs may load the cores",
             "load_average_1min_at_start": round(os.getloadavg()[0], 2),
         },
         "task": args.task,
         "physics_dt": EnvConfig().physics_dt,
         "control_hz": EnvConfig().control_hz,
+        "image_shape": list(EnvConfig(image_size=args.image_size).image_shape),
     }
     env = make_env(args.task, render=False)
     report["physics"] = physics_rate(env)
-    report["control_no_render"] = control_rate(env, args.steps)
+    report["control_no_render"] = step_profile(env, args.steps)
     env.close()
-    for size in (default_size, 224):
-        env = make_env(args.task, render=True, image_size=size)
-        report[f"control_render_{size}px"] = control_rate(env, max(60, args.steps // 3))
-        env.close()
+    env = make_env(args.task, render=True, image_size=args.image_size)
+    report[f"control_4_cameras_{args.image_size}px"] = step_profile(env, args.steps)
+    env.close()
+    report["shadows"] = shadow_cost("PickAndPlace", args.image_size)
+    report["hdf5_write"] = hdf5_write(args.task, args.image_size)
+    if args.collect_episodes > 0:
+        report["collect"] = collection(args.task, args.collect_episodes, args.workers, args.image_size)
     report["machine"]["load_average_1min_at_end"] = round(os.getloadavg()[0], 2)
     text = json.dumps(report, indent=2)
     print(text)

@@ -101,3 +101,17 @@ def test_se2_delta_is_body_frame():
     assert np.allclose(g.se2_compose(prev, g.se2_inverse(prev)), 0, atol=1e-12)
     m = g.se2_to_matrix(prev)
     assert np.allclose(m[:3, :3], Rotation.from_euler("z", math.pi / 2).as_matrix())
+
+
+def test_single_pose_fast_paths_match_the_batched_conversions():
+    """One numpy quaternion / matrix goes through plain float math; it must agree with the batch path."""
+    rng = np.random.default_rng(4)
+    q = g.quat_standardize(rng.normal(size=(200, 4)))
+    q[:4] = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]  # 180-degree turns and identity
+    mats = g.quat_to_matrix(q)
+    for i in range(len(q)):
+        np.testing.assert_allclose(g.quat_to_matrix(q[i]), mats[i], atol=1e-12)
+        batched = g.matrix_to_quat(mats[i : i + 1])[0]
+        np.testing.assert_allclose(g.matrix_to_quat(mats[i]), batched, atol=1e-12)
+    np.testing.assert_allclose(g.quat_to_matrix(np.zeros(4)), np.eye(3))
+    np.testing.assert_allclose(g.quat_to_matrix(2 * q[10]), mats[10], atol=1e-12)  # normalizes

@@ -126,8 +126,48 @@ def quat_conjugate(q: Array) -> Array:
     return _stack([-q[..., 0], -q[..., 1], -q[..., 2], q[..., 3]])
 
 
+def _quat_to_matrix_one(q: np.ndarray) -> np.ndarray:
+    """:func:`quat_to_matrix` of one numpy quaternion in plain float math (the simulator's hot path)."""
+    x, y, z, w = (float(v) for v in q)
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
+    if norm > 1e-12:
+        x, y, z, w = x / norm, y / norm, z / norm, w / norm
+    else:
+        x, y, z, w = 0.0, 0.0, 0.0, 1.0
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _matrix_to_quat_one(m: np.ndarray) -> np.ndarray:
+    """:func:`matrix_to_quat` of one numpy matrix in plain float math (the same Shepperd choice)."""
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m.tolist()
+    traces = (1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22)
+    best = max(range(4), key=traces.__getitem__)
+    d = 2 * math.sqrt(max(traces[best], 1e-12))
+    if best == 0:
+        q = ((m21 - m12) / d, (m02 - m20) / d, (m10 - m01) / d, traces[0] / d)
+    elif best == 1:
+        q = (traces[1] / d, (m01 + m10) / d, (m02 + m20) / d, (m21 - m12) / d)
+    elif best == 2:
+        q = ((m01 + m10) / d, traces[2] / d, (m12 + m21) / d, (m02 - m20) / d)
+    else:
+        q = ((m02 + m20) / d, (m12 + m21) / d, traces[3] / d, (m10 - m01) / d)
+    norm = math.sqrt(sum(v * v for v in q))
+    sign = -1.0 if q[3] < 0 else 1.0
+    if norm <= 1e-12:
+        return np.array([0.0, 0.0, 0.0, 1.0])
+    return np.array([sign * v / norm for v in q])
+
+
 def quat_to_matrix(q: Array) -> Array:
     """(..., 4) xyzw -> (..., 3, 3) rotation matrices (normalizes first)."""
+    if isinstance(q, np.ndarray) and q.shape == (4,):
+        return _quat_to_matrix_one(q)
     q = quat_normalize(q)
     x, y, z, w = (q[..., i] for i in range(4))
     rows = [
@@ -140,6 +180,8 @@ def quat_to_matrix(q: Array) -> Array:
 
 def matrix_to_quat(m: Array) -> Array:
     """(..., 3, 3) rotation matrices -> (..., 4) xyzw with w >= 0 (Shepperd's method, branch-free)."""
+    if isinstance(m, np.ndarray) and m.shape == (3, 3):
+        return _matrix_to_quat_one(m)
     m = _asarray(m)
     m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
     # four candidate solutions; pick the numerically best per element

@@ -72,7 +72,7 @@ class LightVariation:
     kelvin: tuple[float, float] = (2700.0, 6500.0)
     main_diffuse: tuple[float, float] = (0.35, 1.0)
     fill: tuple[float, float] = (0.08, 0.3)
-    shadow_size: int = 1024
+    shadow_size: int = 512
     cutoff_deg: float = 60.0
 
     def sample(self, rng: np.random.Generator) -> Lighting:
