@@ -337,3 +337,43 @@ def test_preprocess_leaves_the_callers_thread_count_alone(tmp_path):
         )
     )
     assert torch.get_num_threads() == threads
+
+
+def test_simulated_episodes_and_caches_from_the_old_cameras_are_refused(tmp_path):
+    """Episodes the simulator recorded with its old square cameras (no camera_model), and caches built
+    before caches recorded the camera model, are refused with the reason; current ones are kept."""
+    from dataclasses import replace
+
+    from dspv2.constants import SIM_CAMERA_MODEL
+    from dspv2.data.dataset import CacheIndex
+
+    eps = tmp_path / "episodes"
+    eps.mkdir()
+    old = replace(
+        make_synthetic_episode(num_frames=6, seed=0, image_size=IMG), source="sim", task="PickAndPlace"
+    )
+    new = replace(old, seed=1, metadata={"camera_model": SIM_CAMERA_MODEL})
+    write_episode(eps / "episode_000000.hdf5", old)
+    write_episode(eps / "episode_000001.hdf5", new)
+    cfg = PreprocessConfig(
+        episodes=str(eps),
+        out=str(tmp_path / "cache"),
+        image_size=IMG,
+        pointcloud=PC,
+        workers=1,
+        progress=False,
+    )
+    meta = preprocess(cfg)
+    assert list(meta["episodes"]) == ["episode_000001"]
+    why = meta["errors"]["episode_000000"]
+    assert "old square cameras" in why and "16:9" in why and "dspv2 collect" in why
+    assert meta["episodes"]["episode_000001"]["camera_model"] == SIM_CAMERA_MODEL
+    CacheIndex(tmp_path / "cache")  # today's cache opens
+    # a cache written before caches recorded camera models
+    legacy = json.loads((tmp_path / "cache" / "meta.json").read_text())
+    legacy["version"] = 1
+    for entry in legacy["episodes"].values():
+        entry.pop("camera_model"), entry.pop("recorded_by")
+    (tmp_path / "cache" / "meta.json").write_text(json.dumps(legacy))
+    with pytest.raises(ConfigError, match="did not record camera models.*16:9"):
+        CacheIndex(tmp_path / "cache")
