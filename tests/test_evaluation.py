@@ -109,3 +109,16 @@ def test_ensemble_with_observation_history_runs_past_one_chunk(tmp_path):
     # changing a setting that changes outcomes starts the campaign afresh instead of mixing results
     again = evaluate(EvalConfig(**{**cfg.__dict__, "n_action_steps": 2, "execution": "open_loop"}))
     assert again["config"]["execution"] == "open_loop" and len(again["episodes"]) == 1
+
+
+def test_simulator_render_width_for_any_policy_input_size():
+    """Evaluation renders 16:9 frames: the training frames' size, else the smallest covering the input;
+    frames of the old square cameras cannot be reproduced and are refused with the reason."""
+    from dspv2.evaluation.rollout import sim_render_width
+    from dspv2.observation import ObservationSpec
+
+    assert sim_render_width(ObservationSpec(image_size=(84, 84), render_size=(72, 128))) == 128
+    assert sim_render_width(ObservationSpec(image_size=(84, 84))) == 150  # 150 x 84
+    assert sim_render_width(ObservationSpec(image_size=(180, 320))) == 320
+    with pytest.raises(ValueError, match="old square cameras"):
+        sim_render_width(ObservationSpec(image_size=(84, 84), render_size=(96, 96)))

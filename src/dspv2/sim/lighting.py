@@ -73,7 +73,7 @@ class LightVariation:
     main_diffuse: tuple[float, float] = (0.35, 1.0)
     fill: tuple[float, float] = (0.08, 0.3)
     shadow_size: int = 512
-    cutoff_deg: float = 60.0
+    cutoff_deg: float = 35.0
 
     def sample(self, rng: np.random.Generator) -> Lighting:
         """One seed's lighting condition."""

@@ -5,6 +5,7 @@ Command line (``dspv2 render``)::
 
     dspv2 render --episode data/episode_000000.hdf5 --out out/
     dspv2 render --task PickAndPlace --seed 0 --out out/ [--variant light] [--image-size 128]
+    dspv2 render --task PickAndPlace --settings --out docs/sheets/   # original vs every variant
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ __all__ = [
     "contact_sheet",
     "episode_frames",
     "rollout_frames",
+    "settings_sheet",
     "tile_frame",
     "write_video",
 ]
@@ -158,6 +160,55 @@ def rollout_frames(
     return frames, stages, info
 
 
+def settings_sheet(task: str, seed: int, path: str | Path, image_size: int = 224, noise: float = 0.5) -> Path:
+    """PNG of a task in its original setting and every variant (same seed), all four cameras.
+
+    One row per setting and moment (the first frame, the step the first stage is done, the last
+    step), the robot's cameras side by side, labelled with the setting, step and stage flags.
+    """
+    import imageio.v2 as imageio
+
+    from dspv2.sim import robot as R
+    from dspv2.sim.cameras import CameraRenderer
+    from dspv2.sim.env import make_env
+    from dspv2.sim.tasks import get_task
+
+    rows = []
+    for variant in (None, *get_task(task).variants):
+        env = make_env(task, variant, image_size=image_size, render=False)
+        h, w = env.config.image_shape
+        renderer = CameraRenderer(env.sim.model, R.CAMERAS, w, h, ())
+        try:
+            obs, info = env.reset(seed=seed)
+            expert = env.make_expert(noise=noise)
+            expert.reset(obs)
+            shots = [(0, renderer.render(env.sim.data)[0], info["stages"])]
+            first_stage = env.task.stages[0]
+            for _ in range(env.max_steps):
+                obs, _, terminated, truncated, info = env.step(expert.act(obs))
+                if info["stages"][first_stage] and len(shots) == 1:
+                    shots.append((info["step"], renderer.render(env.sim.data)[0], info["stages"]))
+                if terminated or truncated:
+                    break
+            shots.append((info["step"], renderer.render(env.sim.data)[0], info["stages"]))
+        finally:
+            renderer.close()
+            env.close()
+        for step, rgb, stages in shots:
+            strip = np.concatenate([rgb[c] for c in R.CAMERAS], axis=1)
+            flags = " ".join(f"{k}:{'Y' if v else '-'}" for k, v in stages.items())
+            rows.append(annotate(strip, [f"{task} / {variant or 'original'}  step {step}  {flags}"]))
+    header = np.full((18, rows[0].shape[1], 3), 255, np.uint8)
+    header = annotate(header, ["   |   ".join(f"{c} ({w}x{h})" for c in R.CAMERAS)])
+    sheet = np.concatenate(
+        [header, *[np.pad(r, ((0, 3), (0, 0), (0, 0)), constant_values=255) for r in rows]]
+    )
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    imageio.imwrite(path, sheet)
+    return path
+
+
 def episode_frames(
     path: str | Path,
 ) -> tuple[list[dict[str, np.ndarray]], list[dict[str, bool]] | None, float]:
@@ -187,7 +238,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument("--frames", type=int, default=8, help="frames on the contact sheet")
     parser.add_argument("--no-video", action="store_true", help="contact sheet only")
+    parser.add_argument(
+        "--settings", action="store_true", help="with --task: one sheet of the original and every variant"
+    )
     args = parser.parse_args(argv)
+    if args.settings:
+        if args.task is None:
+            parser.error("--settings needs --task")
+        sheet = settings_sheet(args.task, args.seed, args.out / f"{args.task}_settings.png", args.image_size)
+        print(f"wrote {sheet}")
+        return 0
 
     if args.episode is not None:
         frames, stages, fps = episode_frames(args.episode)
