@@ -223,23 +223,7 @@ class WholeBodyController:
         self.ik_act = np.array([model.actuator(f"act_{j}").id for j in self.ik_joints])
         self.ik_config = mink.Configuration(self.ik_model)
         cfg = self.cfg
-        self.torso_task = mink.FrameTask(
-            R.TORSO_SITE,
-            "site",
-            cfg.torso_position_cost,
-            cfg.torso_orientation_cost,
-            lm_damping=cfg.lm_damping,
-        )
-        self.arm_tasks = {
-            side: mink.FrameTask(
-                R.TOOL_SITES[side],
-                "site",
-                cfg.arm_position_cost,
-                cfg.arm_orientation_cost,
-                lm_damping=cfg.lm_damping,
-            )
-            for side in R.ARMS
-        }
+        self.torso_task, self.arm_tasks = self._frame_tasks()
         self.posture_task = mink.PostureTask(self.ik_model, cost=cfg.posture_cost)
         nominal = nominal_joints()
         q_nom = np.zeros(self.ik_model.nq)
@@ -397,6 +381,28 @@ class WholeBodyController:
             opening = float(np.clip(a[s[f"{side}_gripper"]][0], 0.0, 1.0))
             self.finger_goal[side] = opening * self.kin.finger_travel
 
+    def _frame_tasks(self) -> tuple[mink.FrameTask, dict[str, mink.FrameTask]]:
+        """The IK's frame tasks: the torso frame and both tool points, with the configured weights."""
+        cfg = self.cfg
+        torso = mink.FrameTask(
+            R.TORSO_SITE,
+            "site",
+            cfg.torso_position_cost,
+            cfg.torso_orientation_cost,
+            lm_damping=cfg.lm_damping,
+        )
+        arms = {
+            side: mink.FrameTask(
+                R.TOOL_SITES[side],
+                "site",
+                cfg.arm_position_cost,
+                cfg.arm_orientation_cost,
+                lm_damping=cfg.lm_damping,
+            )
+            for side in R.ARMS
+        }
+        return torso, arms
+
     def tool_in_torso(self, side: str, arm_joints: tuple[float, ...]) -> np.ndarray:
         """4x4 pose of a tool point in the torso frame for these arm joint values (torso-independent)."""
         data = mujoco.MjData(self.ik_model)
@@ -429,23 +435,7 @@ class WholeBodyController:
         """
         if self._settle is None:
             cfg = self.cfg
-            torso_task = mink.FrameTask(
-                R.TORSO_SITE,
-                "site",
-                cfg.torso_position_cost,
-                cfg.torso_orientation_cost,
-                lm_damping=cfg.lm_damping,
-            )
-            arm_tasks = {
-                side: mink.FrameTask(
-                    R.TOOL_SITES[side],
-                    "site",
-                    cfg.arm_position_cost,
-                    cfg.arm_orientation_cost,
-                    lm_damping=cfg.lm_damping,
-                )
-                for side in R.ARMS
-            }
+            torso_task, arm_tasks = self._frame_tasks()
             # a parked arm holds its pose in the torso frame (its error does not pull the torso)
             parked_tasks = {
                 side: mink.RelativeFrameTask(
