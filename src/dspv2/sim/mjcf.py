@@ -42,6 +42,7 @@ COLLIDE_BODY = {
 }
 VISUAL = {"contype": "0", "conaffinity": "0", "group": "1", "density": "0"}
 FLOOR_SOLREF = (0.005, 1.0)  # time constant (s), damping ratio
+FLOOR_GRID, LAMP_FLOOR_GRID = 0.5, 0.1  # floor render quads (m): plain lights / a spot light
 FLOOR_SOLIMP = (0.95, 0.99, 0.001)
 
 
@@ -105,6 +106,7 @@ class SceneBuilder:
         self.sensor = sub(self.root, "sensor")
         self.keyframe: ET.Element | None = None
         self._materials: set[str] = set()
+        self.floor_grid = FLOOR_GRID  # render quad size of the floor (m); finer under a lamp
 
     # -- helpers -----------------------------------------------------------------------------
     def material(self, name: str, rgba: Iterable[float], **attrs: object) -> str:
@@ -145,6 +147,11 @@ class SceneBuilder:
             return
         variation = variation or LightVariation()
         self.root.find("visual/quality").set("shadowsize", str(variation.shadow_size))
+        self.floor_grid = LAMP_FLOOR_GRID
+        floor = self.worldbody.find("geom[@name='floor']")
+        if floor is not None:
+            size = floor.get("size", "").split()
+            floor.set("size", fmt((float(size[0]), float(size[1]), self.floor_grid)))
         sub(
             self.worldbody,
             "light",
@@ -188,7 +195,10 @@ class SceneBuilder:
             "geom",
             name="floor",
             type="plane",
-            size=(floor_half_size, floor_half_size, 0.05),
+            # the third size is the plane's render grid: MuJoCo draws it as quads of that side, and at
+            # 5 cm the 16 x 16 m floor took two thirds of a four-camera render; coarse quads only
+            # matter for a spot light's falloff on the floor (the light variant's lamp)
+            size=(floor_half_size, floor_half_size, self.floor_grid),
             material="floor_mat",
             friction=(1.0, 0.005, 0.0001),
             # a hard floor: MuJoCo's default contact (solref 0.02 s) let a dropped 0.5 kg bottle sink
