@@ -1,0 +1,50 @@
+"""The experts' demonstrations are physically faithful: the robot never goes into itself, and where a
+command is stationary the robot has reached it (one seed per task; the 50-seed figures are in
+benchmarks/results/expert_success_<Task>.json)."""
+
+import pytest
+
+import dspv2.sim  # noqa: F401
+from dspv2.sim.env import make_env
+from dspv2.sim.metrics import FidelityMonitor
+
+
+@pytest.mark.parametrize("task", ["PickAndPlace", "Deliver", "Sort", "Bowling", "CartPushing"])
+def test_expert_demonstration_has_no_self_penetration_and_reachable_commands(task):
+    env = make_env(task, render=False)
+    obs, info = env.reset(seed=7)
+    expert = env.make_expert()
+    expert.reset(obs)
+    monitor = FidelityMonitor(env.sim)
+    for _ in range(env.max_steps):
+        action = expert.act(obs)
+        obs, _, terminated, truncated, info = env.step(action)
+        monitor.update(action, obs["state"])
+        if terminated or truncated:
+            break
+    env.close()
+    summary = monitor.summary()
+    assert info["success"], info
+    assert summary["robot_robot_mm"] < 5.0, summary
+    for part, limit in (("torso", 30.0), ("left_arm", 20.0), ("right_arm", 20.0)):
+        track = summary["tracking"][part]
+        assert track["n"] > 20 and track["position_mm_p95"] < limit, (part, track)
+
+
+def test_monitor_sees_a_hand_pushed_into_the_chest():
+    """With the IK's self-collision limits off, a hand sent into the chest penetrates it; the monitor
+    reports the contact (and the stationary command is far from what the robot reached)."""
+    env = make_env("PickAndPlace", render=False, controller={"avoid_self_collisions": False})
+    obs, _ = env.reset(seed=0)
+    monitor = FidelityMonitor(env.sim)
+    action = obs["state"].copy()
+    action[:3] = 0.0
+    sl = env.sim.controller.slices
+    action[sl["left_arm"]][:3] = [0.0, 0.0, 1.1]  # the chest
+    for _ in range(25):
+        obs, *_ = env.step(action)
+        monitor.update(action, obs["state"])
+    env.close()
+    summary = monitor.summary()
+    assert summary["robot_robot_mm"] > 0.5 and "chest" in summary["robot_robot_pair"], summary
+    assert summary["tracking"]["left_arm"]["position_mm_p95"] > 50, summary
