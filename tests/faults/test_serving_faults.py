@@ -253,13 +253,13 @@ def test_cameras_of_different_resolutions(runtime, fault_observed):
     expected="an error naming depth/intrinsics/T_base_cam of the camera and both sizes",
 )
 def test_mismatched_image_depth_intrinsics_are_refused(runtime, sim_obs, fault_observed):
-    """fault: depth (7, 9) with a 28x28 rgb; 1280x720 intrinsics with a 640x360 frame; non-rigid T.
+    """fault: depth (7, 9) with a 28x16 rgb; 1280x720 intrinsics with a 640x360 frame; non-rigid T.
     expected: ObservationError naming the field (before: accepted, a cloud from the wrong pixels).
     observed: the message quoted in the row."""
     obs = copy_obs(sim_obs)
     obs["depth"]["head"] = np.ones((7, 9), np.float32)
     with pytest.raises(
-        ValueError, match=r"observation depth\['head'\]: is 9x7 but rgb\['head'\] is 28x28"
+        ValueError, match=r"observation depth\['head'\]: is 9x7 but rgb\['head'\] is 28x16"
     ) as err:
         runtime.infer(obs)
     half = native_obs(np.random.default_rng(0))
