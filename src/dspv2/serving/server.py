@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from dspv2.serving.protocol import TOKEN_ENV, pack, unpack
+from dspv2.threads import add_threads_argument, configure_threads
 
 log = logging.getLogger(__name__)
 
@@ -282,6 +283,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-camera-resolution", type=_resolution, help="WIDTHxHEIGHT of the largest frame accepted"
     )
     p.add_argument("--precision", choices=["fp32", "bf16"], default="fp32", help="inference precision")
+    add_threads_argument(p)
     return p
 
 
@@ -292,6 +294,7 @@ def main(argv: list[str]) -> int:
     if args.max_queue < 1:
         p.error(f"--max-queue must be >= 1, got {args.max_queue}")
     device = args.device or ("cuda" if _cuda() else "cpu")
+    configure_threads(args.threads, device)
     runtime = PolicyRuntime(
         args.checkpoint,
         device=device,

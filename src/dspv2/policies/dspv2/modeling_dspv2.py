@@ -17,11 +17,10 @@ condition-slot positions in the head; plain transformer layers (no unused BERT e
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor, nn
-from transformers import Dinov2Config
 
 from dspv2.constants import ACTION, ACTION_IS_PAD, OBS_IMAGES, OBS_STATE, OBS_VOXEL_COORDS, OBS_VOXEL_FEATS
 from dspv2.models.dense_head import DenseHead
@@ -33,6 +32,9 @@ from dspv2.models.vision import VisionEncoder
 from dspv2.normalization import NormalizationStats
 from dspv2.policies.base import Policy
 from dspv2.policies.dspv2.configuration_dspv2 import DSPv2Config
+
+if TYPE_CHECKING:  # transformers takes seconds to import: only when a model is built
+    from transformers import Dinov2Config
 
 
 class DSPv2Encoder(nn.Module):
@@ -107,7 +109,7 @@ class DSPv2Model(DSPv2Encoder):
 
 
 class DSPv2Policy(Policy):
-    """DSPv2 behind the common policy API (DESIGN §4)."""
+    """DSPv2 behind the common policy API (:mod:`dspv2.policies.base`)."""
 
     name = "dspv2"
     config_class = DSPv2Config
@@ -125,9 +127,12 @@ class DSPv2Policy(Policy):
         config = self.config  # the policy's own copy
         backbone = None
         if restore and config.vision_backbone is not None:
+            from transformers import Dinov2Config
+
             backbone = Dinov2Config(**config.vision_backbone)
         self.model = self.model_class(config, len(names), feats.dim, names, backbone)
-        config.vision_backbone = self.model.vision_encoder.backbone.config.to_dict()
+        if config.vision.backbone == "dinov2":
+            config.vision_backbone = self.model.vision_encoder.backbone.config.to_dict()
 
     @classmethod
     def build_for_loading(cls, config: DSPv2Config, stats: NormalizationStats) -> DSPv2Policy:
