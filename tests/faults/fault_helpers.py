@@ -30,8 +30,9 @@ def cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "dspv2.cli", *args]
 
 
-def run(cmd: list[str], timeout: float = 120, **kw) -> subprocess.CompletedProcess:
-    """Run to completion; a hang fails the test (the fault being tested is often a hang)."""
+def run(cmd: list[str], timeout: float = 300, **kw) -> subprocess.CompletedProcess:
+    """Run to completion; a hang fails the test (the fault being tested is often a hang). The limit
+    leaves room for a loaded 2-core machine: a real hang never finishes."""
     try:
         return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env(), **kw)
     except subprocess.TimeoutExpired as err:
@@ -67,7 +68,7 @@ def small_disks_available() -> bool:
     return probe.returncode == 0
 
 
-def on_small_disk(mountpoint: Path, size_kib: int, cmd: list[str], timeout: float = 120, readonly=False):
+def on_small_disk(mountpoint: Path, size_kib: int, cmd: list[str], timeout: float = 300, readonly=False):
     """Run ``cmd`` with a private ``size_kib`` tmpfs (or a read-only one) mounted at ``mountpoint``.
 
     The mount lives in the command's own mount namespace: it vanishes with the command, and what
