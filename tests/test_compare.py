@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -40,6 +41,8 @@ def test_compare_two_methods_writes_the_paper_table(tmp_path):
         eval_episodes=1,
         eval_max_steps=6,
         videos=0,
+        train_minutes=0.02,  # the same (tiny) training time for both methods, not the same steps
+        calibration_steps=4,
     )
     results = run_compare(cfg)
     md = (tmp_path / "cmp" / "comparison.md").read_text()
@@ -50,3 +53,11 @@ def test_compare_two_methods_writes_the_paper_table(tmp_path):
     assert set(runs) == {"dspv2", "dp"} and runs["dp"]["cache"] != runs["dspv2"]["cache"]
     assert set(runs["dspv2"]["evals"]) == {"original", "light"}
     assert results["tasks"]["PickAndPlace"]["dp"]["evals"]["light"]["stages"]["pick"]["trials"] == 1
+    for name, run in runs.items():  # each method got the steps its measured step time allows
+        budget = run["budget"]
+        assert budget["step_s"] > 0 and run["steps"] == budget["steps"] == max(1, int(1.2 / budget["step_s"]))
+        state = json.loads(
+            (Path(run["run"]) / "checkpoints" / "last" / "training_state" / "state.json").read_text()
+        )
+        assert state["step"] == run["steps"], name
+        assert run["execution"] == "ensemble"

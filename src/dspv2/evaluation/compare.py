@@ -15,6 +15,7 @@ numbers came from.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import importlib
 import json
@@ -49,6 +50,10 @@ class CompareConfig:
         eval_max_steps: cut evaluation episodes short (default: each task's time limit).
         image_size: width of the recorded 16:9 camera frames (default: the smallest that covers
             every policy's input size; each policy resizes down to its own).
+        train_minutes: give every method the same training time instead of the same ``steps``: each
+            method's step time is measured over ``calibration_steps`` steps on its cache, and its
+            run gets ``train_minutes / step time`` steps (saved, so a resumed campaign keeps them).
+        execution: how every method's chunks are executed in evaluation (recorded in each result).
     """
 
     tasks: list[str] = field(default_factory=lambda: ["PickAndPlace"])
@@ -67,8 +72,15 @@ class CompareConfig:
     eval_max_steps: int | None = None
     videos: int = 1
     seed: int = 233
+    train_minutes: float | None = None
+    calibration_steps: int = 12
+    execution: Literal["ensemble", "open_loop", "async"] = "ensemble"
 
     def __post_init__(self) -> None:
+        if self.train_minutes is not None and not self.train_minutes > 0:
+            raise ValueError(f"train_minutes must be > 0, got {self.train_minutes}")
+        if self.calibration_steps < 4:
+            raise ValueError(f"calibration_steps must be >= 4, got {self.calibration_steps}")
         if not self.tasks or not self.policies:
             raise ValueError("compare needs at least one task and one policy")
         unknown = sorted(set(self.policy_overrides) - set(self.policies))
@@ -108,6 +120,43 @@ def cache_settings(policy_cfg: Any) -> dict[str, Any]:
 
 def _key(settings: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:10]
+
+
+def budget_steps(tcfg: Any, minutes: float, calibration_steps: int, record: Path) -> dict[str, Any]:
+    """Steps that fit ``minutes`` of training for this run's method, cache and machine.
+
+    The step time is measured by training ``calibration_steps`` steps in a scratch run (the second
+    half timed, after warm-up) and written to ``record``; an existing record is reused, so that the
+    campaign's runs keep their length when it is resumed (possibly on another machine).
+    """
+    import shutil
+
+    from dspv2.training.trainer import train
+
+    if record.is_file():
+        return json.loads(record.read_text())
+    scratch = record.parent / f".{record.stem}-scratch"
+    shutil.rmtree(scratch, ignore_errors=True)
+    half = calibration_steps // 2
+    probe = dataclasses.replace(
+        tcfg,
+        output_dir=str(scratch),
+        run_name="run",
+        steps=calibration_steps,
+        log_freq=half,
+        save_freq=calibration_steps,
+        val_freq=calibration_steps,
+        val_batches=0,
+        progress=False,
+    )
+    train(probe)
+    rows = [json.loads(line) for line in (scratch / "run" / "train_history.jsonl").read_text().splitlines()]
+    sps = [r["samples_per_s"] for r in rows if "samples_per_s" in r][-1]  # the second, warmed-up half
+    step_s = tcfg.batch_size / sps
+    out = {"step_s": step_s, "steps": max(1, int(minutes * 60 / step_s)), "train_minutes": minutes}
+    shutil.rmtree(scratch, ignore_errors=True)
+    record.write_text(json.dumps(out, indent=1))
+    return out
 
 
 def run_compare(cfg: CompareConfig) -> dict[str, Any]:
@@ -165,15 +214,24 @@ def run_compare(cfg: CompareConfig) -> dict[str, Any]:
                 val_freq=max(100, cfg.steps // 5),
                 val_batches=5,
             )
+            budget = None
+            if cfg.train_minutes is not None:  # same training time for every method
+                budget = budget_steps(
+                    tcfg, cfg.train_minutes, cfg.calibration_steps, out / task / f"{run_name}-budget.json"
+                )
+                steps = budget["steps"]
+                tcfg = dataclasses.replace(
+                    tcfg, steps=steps, save_freq=max(100, steps // 5), val_freq=max(100, steps // 5)
+                )
             ckpt = last_checkpoint(run_dir)
             if ckpt is not None:
                 check_same_run(run_dir, tcfg)  # reuse a run only if it was trained with these settings
             finished = (
                 ckpt is not None
-                and json.loads((ckpt / "training_state" / "state.json").read_text())["step"] >= cfg.steps
+                and json.loads((ckpt / "training_state" / "state.json").read_text())["step"] >= tcfg.steps
             )
             if not finished:
-                print(f"== {task}: training {name} ({cfg.size}) for {cfg.steps} steps -> {run_dir}")
+                print(f"== {task}: training {name} ({cfg.size}) for {tcfg.steps} steps -> {run_dir}")
                 train(tcfg, resume=ckpt is not None)
             evals = {}
             for variant in [None, *cfg.variants_of(task)]:
@@ -186,11 +244,22 @@ def run_compare(cfg: CompareConfig) -> dict[str, Any]:
                         episodes=cfg.eval_episodes,
                         max_steps=cfg.eval_max_steps,
                         videos=cfg.videos,
+                        execution=cfg.execution,
                         out=str(run_dir / "eval" / label),
                     )
                 )
                 evals[label] = {"stages": summary["stages"], "out": summary["out"]}
-            task_result[name] = {"run": str(run_dir), "cache": str(cache), "evals": evals}
+                results["tasks"].setdefault(task, task_result)
+                task_result[name] = {"run": str(run_dir), "cache": str(cache), "evals": dict(evals)}
+                write_json(results, out / "comparison.json")  # every finished cell is on disk at once
+            task_result[name] = {
+                "run": str(run_dir),
+                "cache": str(cache),
+                "steps": tcfg.steps,
+                "budget": budget,
+                "execution": cfg.execution,
+                "evals": evals,
+            }
         results["tasks"][task] = task_result
     write_json(results, out / "comparison.json")
     (out / "comparison.md").write_text(comparison_markdown(results))
