@@ -109,6 +109,19 @@ def test_ensemble_with_observation_history_runs_past_one_chunk(tmp_path):
     assert again["config"]["execution"] == "open_loop" and len(again["episodes"]) == 1
 
 
+def test_simulator_render_width_for_any_policy_input_size():
+    """Evaluation renders 16:9 frames: the training frames' size, else the smallest covering the input;
+    frames of the old square cameras cannot be reproduced and are refused with the reason."""
+    from dspv2.evaluation.rollout import sim_render_width
+    from dspv2.observation import ObservationSpec
+
+    assert sim_render_width(ObservationSpec(image_size=(84, 84), render_size=(72, 128))) == 128
+    assert sim_render_width(ObservationSpec(image_size=(84, 84))) == 150  # 150 x 84
+    assert sim_render_width(ObservationSpec(image_size=(180, 320))) == 320
+    with pytest.raises(ValueError, match="old square cameras"):
+        sim_render_width(ObservationSpec(image_size=(84, 84), render_size=(96, 96)))
+
+
 def test_eval_executors_with_simulated_latency(tmp_path):
     """``dspv2 eval --executor X --latency-ms N``: the robot holds while a synchronous chunk is
     computed, the async executor keeps moving; seams and holds are recorded per episode."""

@@ -34,6 +34,7 @@ from dspv2.data.episode import (
 )
 from dspv2.pointcloud import quantize_depth
 from dspv2.safe_io import remove_stale_temporaries
+from dspv2.sim import robot as R
 from dspv2.workers import parallel_map
 
 
@@ -101,6 +102,7 @@ def record_episode(
         metadata={
             "failure": info["failure"] or "",
             "image_size": int(env.config.image_size),
+            "camera_model": R.CAMERA_MODEL,
             "expert": type(expert).__name__,
             "expert_kwargs": json.dumps(expert_kwargs or {}),
             "labels": "clean" if clean_labels else "executed",

@@ -73,6 +73,10 @@ class ControllerConfig:
         chassis_resync: (m, rad) drift between target and measured chassis pose beyond which the
             chassis target restarts from the measured pose.
         finger_speed: finger travel speed (m/s; one finger; 0.047 m = full stroke).
+        avoid_self_collisions: the IK keeps the arms off the body (chassis, torso, head) and off
+            each other (mink collision-avoidance limits on those geom pairs).
+        self_collision_margin: smallest distance (m) the IK leaves between such geoms.
+        self_collision_detection: distance (m) below which a pair is constrained at all.
     """
 
     ik_iterations: int = 4
@@ -86,6 +90,9 @@ class ControllerConfig:
     chassis_feedback: float = 20.0
     chassis_resync: tuple[float, float] = (0.05, 0.1)
     finger_speed: float = 0.12
+    avoid_self_collisions: bool = True
+    self_collision_margin: float = 0.015
+    self_collision_detection: float = 0.06
 
     def __post_init__(self) -> None:
         if self.ik_iterations < 1:
@@ -96,6 +103,9 @@ class ControllerConfig:
 
 # nominal posture: torso upright, elbows bent, forearms forward and a little down
 NOMINAL_ARM = (-0.45, 0.0, 0.0, 1.5, 0.0, 0.0, 0.0)
+# an idle arm's posture: upper arm along the torso and a little out, forearm folded up; it stays
+# >= 4 cm clear of the body (knee, thighs, chest) in every crouch and lean the experts use
+TUCKED_ARM = (0.0, -0.3, 0.0, 2.0, 0.0, 0.0, 0.0)
 # head tilted 0.5 rad down at reset: a level head sees nothing inside the policies' crop box on the
 # first frame in 4 of 5 tasks (0-220 points at 84 px); tilted, it sees 1.5-3k points of the workspace
 NOMINAL_HEAD = {"head_j1": 0.0, "head_j2": 0.5}
@@ -108,6 +118,23 @@ def nominal_joints() -> dict[str, float]:
     for side in R.ARMS:
         q.update(dict(zip(R.arm_joints(side), NOMINAL_ARM)))
     return q
+
+
+SETTLED = 5e-4  # m per control step: reachable() stops holding the targets below this motion
+IK_SITES = {"torso": R.TORSO_SITE, "left_arm": R.TOOL_SITES["left"], "right_arm": R.TOOL_SITES["right"]}
+
+
+def self_collision_groups(ik_model: mujoco.MjModel) -> list[tuple[list[int], list[int]]]:
+    """Geom groups whose pairs the IK keeps apart: each arm vs the body, and arm vs arm.
+
+    Groups follow the collision bits of :mod:`dspv2.sim.mjcf` (an arm's geoms sit on bodies named
+    ``<side>_...``); mink drops parent-child and same-body pairs itself.
+    """
+    solid = [g for g in range(ik_model.ngeom) if ik_model.geom_contype[g]]
+    name = lambda g: ik_model.body(int(ik_model.geom_bodyid[g])).name  # noqa: E731
+    arm = {s: [g for g in solid if name(g).startswith(f"{s}_")] for s in R.ARMS}
+    body = [g for g in solid if not any(g in a for a in arm.values())]
+    return [(arm["left"], body), (arm["right"], body), (arm["left"], arm["right"])]
 
 
 def project_torso_pose(T: np.ndarray) -> np.ndarray:
@@ -196,23 +223,7 @@ class WholeBodyController:
         self.ik_act = np.array([model.actuator(f"act_{j}").id for j in self.ik_joints])
         self.ik_config = mink.Configuration(self.ik_model)
         cfg = self.cfg
-        self.torso_task = mink.FrameTask(
-            R.TORSO_SITE,
-            "site",
-            cfg.torso_position_cost,
-            cfg.torso_orientation_cost,
-            lm_damping=cfg.lm_damping,
-        )
-        self.arm_tasks = {
-            side: mink.FrameTask(
-                R.TOOL_SITES[side],
-                "site",
-                cfg.arm_position_cost,
-                cfg.arm_orientation_cost,
-                lm_damping=cfg.lm_damping,
-            )
-            for side in R.ARMS
-        }
+        self.torso_task, self.arm_tasks = self._frame_tasks()
         self.posture_task = mink.PostureTask(self.ik_model, cost=cfg.posture_cost)
         nominal = nominal_joints()
         q_nom = np.zeros(self.ik_model.nq)
@@ -224,7 +235,25 @@ class WholeBodyController:
             mink.ConfigurationLimit(self.ik_model, gain=0.95),
             mink.VelocityLimit(self.ik_model, {j: self.kin.limits[j].vmax for j in self.ik_joints}),
         ]
+        if cfg.avoid_self_collisions:
+            self.limits.append(
+                mink.CollisionAvoidanceLimit(
+                    self.ik_model,
+                    self_collision_groups(self.ik_model),
+                    minimum_distance_from_collisions=cfg.self_collision_margin,
+                    collision_detection_distance=cfg.self_collision_detection,
+                )
+            )
+        # the IK model's head and fingers have no joints; they are posed each step like the robot's
+        # (head pan/tilt, finger travel) so that the collision limits see where they really are
+        ik = self.ik_model
+        self.ik_head_bodies = (ik.body("head_pan").id, ik.body("head_tilt").id)
+        self.ik_fingers = {
+            s: [(ik.body(f"{s}_finger_{x}").id, sign) for x, sign in (("a", 1.0), ("b", -1.0))]
+            for s in R.ARMS
+        }
         self.ik_top_body = self.ik_model.body("torso_link4").id
+        self._settle: tuple | None = None  # lazily built solver state of reachable()
         self.ik_time_ms: deque[float] = deque(maxlen=5000)  # recent IK times per control step
         self.reset()
 
@@ -325,6 +354,7 @@ class WholeBodyController:
                 mink.SE3.from_matrix(geometry.pose_to_matrix(a[s[f"{side}_arm"]]))
             )
         self.q_prev = self.q_goal.copy()
+        self._pose_ik_head_and_fingers()
         sub_dt = dt / cfg.ik_iterations
         t0 = time.perf_counter()
         for _ in range(cfg.ik_iterations):
@@ -350,6 +380,129 @@ class WholeBodyController:
         for side in R.ARMS:
             opening = float(np.clip(a[s[f"{side}_gripper"]][0], 0.0, 1.0))
             self.finger_goal[side] = opening * self.kin.finger_travel
+
+    def _frame_tasks(self) -> tuple[mink.FrameTask, dict[str, mink.FrameTask]]:
+        """The IK's frame tasks: the torso frame and both tool points, with the configured weights."""
+        cfg = self.cfg
+        torso = mink.FrameTask(
+            R.TORSO_SITE,
+            "site",
+            cfg.torso_position_cost,
+            cfg.torso_orientation_cost,
+            lm_damping=cfg.lm_damping,
+        )
+        arms = {
+            side: mink.FrameTask(
+                R.TOOL_SITES[side],
+                "site",
+                cfg.arm_position_cost,
+                cfg.arm_orientation_cost,
+                lm_damping=cfg.lm_damping,
+            )
+            for side in R.ARMS
+        }
+        return torso, arms
+
+    def tool_in_torso(self, side: str, arm_joints: tuple[float, ...]) -> np.ndarray:
+        """4x4 pose of a tool point in the torso frame for these arm joint values (torso-independent)."""
+        data = mujoco.MjData(self.ik_model)
+        for name, value in zip(R.arm_joints(side), arm_joints):
+            data.qpos[self.ik_model.jnt_qposadr[self.ik_model.joint(name).id]] = value
+        mujoco.mj_kinematics(self.ik_model, data)
+        T_torso = _site_T(data, self.ik_model.site(R.TORSO_SITE).id)
+        return geometry.invert_transform(T_torso) @ _site_T(data, self.ik_model.site(R.TOOL_SITES[side]).id)
+
+    def reachable(
+        self,
+        torso: np.ndarray,
+        arms: dict[str, np.ndarray],
+        parked: dict[str, np.ndarray] | None = None,
+        path: list[tuple[np.ndarray, dict[str, np.ndarray]]] | None = None,
+        settle_steps: int = 15,
+    ) -> list[dict[str, np.ndarray]]:
+        """The poses the robot passes through (base-frame 4x4 of ``torso``, ``left_arm``, ``right_arm``,
+        one dict per control step) when it is commanded along ``path`` (one ``(torso, arms)`` target
+        per control step) and then holds these targets until it settles (at most ``settle_steps``
+        more steps): the online IK itself (weights, joint and velocity limits, self-collision
+        margins) run kinematically from the current joint targets, one solve per control step.
+
+        ``arms`` maps ``"left"`` / ``"right"`` to tool targets; an arm in ``parked`` (a pose in the
+        torso frame) holds that pose relative to the torso instead. Reachable targets are met (to
+        ~1 mm); for the others the torso yields first, as on the robot. Commanding the returned
+        poses step by step is commanding a motion the robot really makes, in the branch it really
+        takes (a far unreachable goal reached in one jump can settle elsewhere, e.g. with a
+        straight elbow). Scripted experts use this so that their commands are reachable.
+        """
+        if self._settle is None:
+            cfg = self.cfg
+            torso_task, arm_tasks = self._frame_tasks()
+            # a parked arm holds its pose in the torso frame (its error does not pull the torso)
+            parked_tasks = {
+                side: mink.RelativeFrameTask(
+                    R.TOOL_SITES[side],
+                    "site",
+                    R.TORSO_SITE,
+                    "site",
+                    cfg.arm_position_cost,
+                    cfg.arm_orientation_cost,
+                    lm_damping=cfg.lm_damping,
+                )
+                for side in R.ARMS
+            }
+            self._settle = (mink.Configuration(self.ik_model), torso_task, arm_tasks, parked_tasks)
+        config, torso_task, arm_tasks, parked_tasks = self._settle
+        config.update(self.ik_config.q.copy())
+        parked = parked or {}
+        for side, rel in parked.items():
+            parked_tasks[side].set_target(mink.SE3.from_matrix(rel))
+        tasks = [
+            torso_task,
+            *(arm_tasks[s] for s in R.ARMS if s in arms),
+            *(parked_tasks[s] for s in R.ARMS if s in parked),
+            self.posture_task,
+        ]
+        dt = self.control_dt / self.cfg.ik_iterations
+
+        def solve(T_torso: np.ndarray, T_arms: dict[str, np.ndarray]) -> None:
+            """One control step of the online IK (``ik_iterations`` sub-steps)."""
+            torso_task.set_target(mink.SE3.from_matrix(project_torso_pose(T_torso)))
+            for side, T in T_arms.items():
+                arm_tasks[side].set_target(mink.SE3.from_matrix(T))
+            for _ in range(self.cfg.ik_iterations):
+                try:
+                    v = mink.solve_ik(config, tasks, dt, "daqp", damping=1e-6, limits=self.limits)
+                except mink.NoSolutionFound:
+                    return
+                config.integrate_inplace(v, dt)
+
+        sites = {name: self.ik_model.site(site).id for name, site in IK_SITES.items()}
+
+        def poses() -> dict[str, np.ndarray]:
+            return {name: _site_T(config.data, i) for name, i in sites.items()}
+
+        out = []
+        for T_torso, T_arms in path or []:
+            solve(T_torso, T_arms)
+            out.append(poses())
+        for _ in range(settle_steps):
+            before = out[-1] if out else poses()
+            solve(torso, arms)
+            out.append(poses())
+            if max(np.linalg.norm(out[-1][n][:3, 3] - before[n][:3, 3]) for n in sites) < SETTLED:
+                break
+        return out
+
+    def _pose_ik_head_and_fingers(self) -> None:
+        """Copy the head angles and finger travel into the IK model's rigid head and finger bodies."""
+        ik = self.ik_model
+        pan, tilt = self.head_goal
+        ik.body_quat[self.ik_head_bodies[0]] = (math.cos(pan / 2), 0.0, 0.0, math.sin(pan / 2))
+        ik.body_quat[self.ik_head_bodies[1]] = (math.cos(tilt / 2), 0.0, math.sin(tilt / 2), 0.0)
+        for side, fingers in self.ik_fingers.items():
+            travel = float(self.data.qpos[self.finger_qadr[side]].mean())
+            for body, sign in fingers:
+                ik.body_pos[body, 1] = sign * travel
+        self.ik_config.update()
 
     def apply_substep(self, frac: float, sub_dt: float) -> None:
         """Actuator commands at fraction ``frac`` in (0, 1] of the control step (hot path: scalar math)."""

@@ -12,6 +12,11 @@ generator that sets commands and ``yield``s once per control step::
 
 Commands persist between steps (``self.cmd``), component motions run concurrently (a ``plan``
 continues while the chassis drives), and ``look_at`` keeps the head pointed at a world point.
+An arm the script is not using is *parked*: its command follows the commanded torso at a fixed pose
+in the torso frame (its joints stay still), so a crouch or lean never leaves it commanded to a
+base-frame pose the robot cannot reach. Idle arms fold into ``self.tucked`` (clear of the knees and
+chest in every crouch) in the first 1.5 s; ``plan`` with an arm target unparks it, ``park`` parks it
+again (``park(arm, 1.5, self.tucked[arm])``; ``self.home`` is the start posture).
 Diversity comes from the caller's RNG (task-specific parameter jitter) and optional smooth action
 noise (``noise`` = scale of an AR(1) perturbation on the chassis and tool-point commands). The
 noise-free command of every step is kept in ``clean_action``: recording it as the label while the
@@ -25,17 +30,17 @@ import abc
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from dspv2 import geometry
 from dspv2.sim import robot as R
-
-if TYPE_CHECKING:
-    from dspv2.sim.env import SimEnv
+from dspv2.sim.controller import TUCKED_ARM
 
 POSE_COMPONENTS = ("torso", "left_arm", "right_arm", "head")
+ARM_COMPONENTS = ("left_arm", "right_arm")
+BODY_COMPONENTS = ("torso", "left_arm", "right_arm")  # the IK's targets
 GRIPPERS = ("left_gripper", "right_gripper")
 
 
@@ -93,25 +98,36 @@ def rot2d(yaw: float) -> np.ndarray:
     return np.array([[c, -s], [s, c]])
 
 
+def _close(A: np.ndarray, B: np.ndarray, position: float = 2e-3, angle: float = 0.02) -> bool:
+    """Whether two 4x4 poses agree within ``position`` metres and ``angle`` radians."""
+    c = (float(np.trace(A[:3, :3].T @ B[:3, :3])) - 1.0) / 2.0
+    return bool(
+        np.linalg.norm(A[:3, 3] - B[:3, 3]) <= position and math.acos(min(max(c, -1.0), 1.0)) <= angle
+    )
+
+
 @dataclass
 class _Motion:
     start: np.ndarray | float
     goal: np.ndarray | float
     t0: int
     steps: int
+    poses: list[np.ndarray] | None = None  # the command per step (1 .. steps), if not min-jerk
 
 
 class Expert(abc.ABC):
     """Base class of the scripted experts (see the module docstring).
 
     Args:
-        env: the environment (possibly wrapped); the expert steps nothing itself.
+        env: the environment (a :class:`~dspv2.sim.env.SimEnv`, possibly wrapped); the expert steps
+            nothing itself.
         rng: randomness for the task's plan jitter and the action noise.
         noise: scale of the smooth action noise (0 = none; 1 = ~3 mm / 0.005 rad per step on the
             chassis and ~3 mm on the tool points).
+        jitter: draw the task's plan parameters at random (:meth:`draw`); off = their midpoints.
     """
 
-    def __init__(self, env: SimEnv, rng: np.random.Generator, noise: float = 0.0) -> None:
+    def __init__(self, env: Any, rng: np.random.Generator, noise: float = 0.0, jitter: bool = True) -> None:
         self.env = env.unwrapped  # type: ignore[assignment]
         self.sim = self.env.sim
         self.task = self.env.task
@@ -120,7 +136,12 @@ class Expert(abc.ABC):
         self.noise = float(noise)
         self.dt = self.sim.cfg.control_dt
         self.slices = self.sim.controller.slices
+        self.jitter = bool(jitter)
         self.done = False
+
+    def draw(self, lo: float, hi: float) -> float:
+        """A plan parameter: uniform in [lo, hi] with ``jitter``, else the midpoint."""
+        return float(self.rng.uniform(lo, hi)) if self.jitter else (lo + hi) / 2
 
     # ------------------------------------------------------------------------------- driver
     def reset(self, obs: dict[str, Any]) -> None:
@@ -135,6 +156,14 @@ class Expert(abc.ABC):
         self.chassis_cmd = np.zeros(3)
         self.gaze: np.ndarray | None = None
         self._motions: dict[str, _Motion] = {}
+        torso_inv = geometry.invert_transform(self.cmd["torso"])
+        self.home = {arm: torso_inv @ self.cmd[arm] for arm in ARM_COMPONENTS}  # start posture, torso frame
+        ctrl = self.sim.controller
+        self.tucked = {arm: ctrl.tool_in_torso(arm.split("_")[0], TUCKED_ARM) for arm in ARM_COMPONENTS}
+        steps = round(1.5 / self.dt)
+        self._parked: dict[str, np.ndarray | _Motion] = {
+            arm: _Motion(self.home[arm], self.tucked[arm], 0, steps) for arm in ARM_COMPONENTS
+        }
         self._step = 0
         self._noise_chassis = np.zeros(3)
         self._noise_arms = {"left_arm": np.zeros(3), "right_arm": np.zeros(3)}
@@ -169,6 +198,52 @@ class Expert(abc.ABC):
                 raise KeyError(f"unknown component {name!r}; known: {sorted(self.cmd)}")
             start = self.cmd[name].copy() if isinstance(self.cmd[name], np.ndarray) else self.cmd[name]
             self._motions[name] = _Motion(start, goal, self._step, steps)
+            self._parked.pop(name, None)
+        if any(c in self._motions for c in BODY_COMPONENTS):
+            self._make_reachable(steps)
+
+    def _make_reachable(self, steps: int) -> None:
+        """Replace the planned torso and arm motions by the motion the robot really makes for them
+        (:meth:`~dspv2.sim.controller.WholeBodyController.reachable`): step by step, the poses the
+        whole-body IK reaches following these commands, until it settles. Every command is then one
+        the robot reaches, and a component that must yield (the torso bending further so a hand
+        reaches the floor) moves there in the same time."""
+        parked = {a: p.goal if isinstance(p, _Motion) else p for a, p in self._parked.items()}
+        active = [a for a in ARM_COMPONENTS if a not in parked]
+        goal = {c: self._motions[c].goal if c in self._motions else self.cmd[c] for c in ("torso", *active)}
+        path = []
+        for k in range(1, max(m.steps for c, m in self._motions.items() if c in BODY_COMPONENTS) + 1):
+            now = {c: self._motion_pose(c, self._step + k) for c in ("torso", *active)}
+            path.append((now["torso"], {a.split("_")[0]: now[a] for a in active}))
+        arms = {a.split("_")[0]: goal[a] for a in active}
+        parked_sides = {a.split("_")[0]: p for a, p in parked.items()}
+        trajectory = self.sim.controller.reachable(goal["torso"], arms, parked_sides, path)
+        final = trajectory[-1]
+        if all(_close(final[c], goal[c]) for c in ("torso", *active)):
+            return  # reachable: the smooth planned motion stands
+        for c in ("torso", *active):
+            poses = [step[c] for step in trajectory]
+            self._motions[c] = _Motion(self.cmd[c].copy(), poses[-1], self._step, len(poses), poses)
+
+    def _motion_pose(self, name: str, step: int) -> np.ndarray:
+        """The command of a pose component at control step ``step`` (its motion's, or the current)."""
+        m = self._motions.get(name)
+        if m is None:
+            return self.cmd[name]
+        k = step - m.t0
+        if m.poses is not None:
+            return m.poses[min(max(k, 1), len(m.poses)) - 1]
+        return interpolate_pose(m.start, m.goal, min_jerk(k / m.steps))  # type: ignore[arg-type]
+
+    def park(self, arm: str, duration: float = 0.0, pose_in_torso: np.ndarray | None = None) -> None:
+        """Hold ``arm`` at a fixed pose in the torso frame from now on (default: where it is now),
+        moving there smoothly in ``duration`` seconds; ``self.home[arm]`` is the start posture."""
+        arm = {"left": "left_arm", "right": "right_arm"}.get(arm, arm)
+        self._motions.pop(arm, None)
+        now = geometry.invert_transform(self.cmd["torso"]) @ self.cmd[arm]
+        goal = now if pose_in_torso is None else np.asarray(pose_in_torso, float)
+        steps = math.ceil(duration / self.dt - 1e-9)
+        self._parked[arm] = _Motion(now, goal, self._step, steps) if steps > 0 else goal
 
     def move(self, duration: float, **targets: Any) -> Iterator[None]:
         """:meth:`plan`, then wait until the motions are done."""
@@ -180,7 +255,7 @@ class Expert(abc.ABC):
             yield
 
     def wait_motions(self) -> Iterator[None]:
-        while self._motions:
+        while self._motions or any(isinstance(p, _Motion) for p in self._parked.values()):
             yield
 
     def look_at(self, point_world: np.ndarray | None) -> None:
@@ -235,11 +310,21 @@ class Expert(abc.ABC):
             m = self._motions[name]
             s = min_jerk((self._step + 1 - m.t0) / m.steps)
             if isinstance(m.goal, np.ndarray):
-                self.cmd[name] = interpolate_pose(m.start, m.goal, s)  # type: ignore[arg-type]
+                self.cmd[name] = self._motion_pose(name, self._step + 1)
             else:
                 self.cmd[name] = float(m.start + s * (m.goal - m.start))  # type: ignore[operator]
             if self._step + 1 - m.t0 >= m.steps:
                 del self._motions[name]
+        for arm, park in list(self._parked.items()):
+            if isinstance(park, _Motion):
+                rel = interpolate_pose(
+                    park.start, park.goal, min_jerk((self._step + 1 - park.t0) / park.steps)
+                )
+                if self._step + 1 - park.t0 >= park.steps:
+                    self._parked[arm] = park.goal
+            else:
+                rel = park
+            self.cmd[arm] = self.cmd["torso"] @ rel
         if self.gaze is not None:
             head = self.cmd["head"].copy()
             p_head = geometry.pose_to_matrix(self.obs["state"][self.slices["head"]])[:3, 3]

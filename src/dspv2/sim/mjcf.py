@@ -7,10 +7,14 @@ variant) is compiled from code and nothing is patched after the fact.
 
 Collision filtering (``contype`` / ``conaffinity`` bits) used throughout the project:
 
-- robot geoms: contype ``ROBOT`` (2), conaffinity ``WORLD`` (1): they touch the world and objects
-  but never each other (self-collision is excluded wholesale; the controller keeps the arms apart);
-- world and object geoms: contype ``WORLD`` (1), conaffinity ``WORLD | ROBOT`` (3);
-- visual-only geoms: 0 / 0.
+- world and object geoms: contype ``WORLD`` (1), conaffinity all bits: they touch everything;
+- robot body geoms (chassis, torso links, head): contype ``BODY`` (2), conaffinity ``WORLD | LEFT |
+  RIGHT``: they touch the world, objects and both arms, but not each other;
+- robot arm geoms (arm links, gripper): contype ``LEFT`` (4) or ``RIGHT`` (8), conaffinity ``WORLD |
+  BODY | <other arm>``: an arm touches the world, the body and the other arm, not itself (links of one
+  arm cannot meet within the joint ranges, except through the elbow's full flex, which the IK avoids);
+  MuJoCo also drops every parent-child pair (``filterparent``), so adjacent links never collide;
+- visual-only geoms: 0 / 0, and no mass (``density 0``) unless a mass is given explicitly.
 """
 
 from __future__ import annotations
@@ -18,19 +22,34 @@ from __future__ import annotations
 import copy
 import xml.etree.ElementTree as ET
 from collections.abc import Iterable
-from dataclasses import dataclass, fields
 
 import mujoco
 import numpy as np
 
+from dspv2.sim.lighting import MAIN_LIGHT, Lighting, LightVariation
+
 WORLD_BIT = 1
-ROBOT_BIT = 2
+BODY_BIT = 2
+ARM_BITS = {"left": 4, "right": 8}
+ALL_BITS = WORLD_BIT | BODY_BIT | ARM_BITS["left"] | ARM_BITS["right"]
 
 # geom "classes" as attribute dicts (explicit attributes instead of MJCF default classes, so a
 # fragment means the same wherever it is inserted)
-COLLIDE_WORLD = {"contype": str(WORLD_BIT), "conaffinity": str(WORLD_BIT | ROBOT_BIT)}
-COLLIDE_ROBOT = {"contype": str(ROBOT_BIT), "conaffinity": str(WORLD_BIT)}
-VISUAL = {"contype": "0", "conaffinity": "0", "group": "1"}
+COLLIDE_WORLD = {"contype": str(WORLD_BIT), "conaffinity": str(ALL_BITS)}
+COLLIDE_BODY = {
+    "contype": str(BODY_BIT),
+    "conaffinity": str(WORLD_BIT | ARM_BITS["left"] | ARM_BITS["right"]),
+}
+VISUAL = {"contype": "0", "conaffinity": "0", "group": "1", "density": "0"}
+FLOOR_SOLREF = (0.005, 1.0)  # time constant (s), damping ratio
+FLOOR_GRID, LAMP_FLOOR_GRID = 0.5, 0.1  # floor render quads (m): plain lights / a spot light
+FLOOR_SOLIMP = (0.95, 0.99, 0.001)
+
+
+def collide_arm(side: str) -> dict[str, str]:
+    """Collision bits of one arm's geoms: world, body and the other arm (see the module docstring)."""
+    other = "right" if side == "left" else "left"
+    return {"contype": str(ARM_BITS[side]), "conaffinity": str(WORLD_BIT | BODY_BIT | ARM_BITS[other])}
 
 
 def fmt(values: float | Iterable[float]) -> str:
@@ -49,19 +68,6 @@ def sub(parent: ET.Element, tag: str, **attrs: object) -> ET.Element:
         key = key.rstrip("_")  # class_ -> class
         out[key] = value if isinstance(value, str) else fmt(value)  # type: ignore[arg-type]
     return ET.SubElement(parent, tag, out)
-
-
-@dataclass
-class Lighting:
-    """Scene light levels; the ``light`` variant scales them down (DSPv2's "room lights off")."""
-
-    headlight_ambient: float = 0.35
-    headlight_diffuse: float = 0.45
-    ceiling_diffuse: float = 0.55
-    ceiling_ambient: float = 0.05
-
-    def scaled(self, factor: float) -> Lighting:
-        return Lighting(**{f.name: getattr(self, f.name) * factor for f in fields(self)})
 
 
 class SceneBuilder:
@@ -100,6 +106,7 @@ class SceneBuilder:
         self.sensor = sub(self.root, "sensor")
         self.keyframe: ET.Element | None = None
         self._materials: set[str] = set()
+        self.floor_grid = FLOOR_GRID  # render quad size of the floor (m); finer under a lamp
 
     # -- helpers -----------------------------------------------------------------------------
     def material(self, name: str, rgba: Iterable[float], **attrs: object) -> str:
@@ -109,29 +116,57 @@ class SceneBuilder:
             self._materials.add(name)
         return name
 
-    def set_lighting(self, lighting: Lighting) -> None:
-        """Headlight plus one ceiling light; no shadows (they cost ~80 ms a camera on llvmpipe)."""
-        h = lighting.headlight_ambient
-        d = lighting.headlight_diffuse
+    def set_lighting(self, lighting: Lighting, variation: LightVariation | None = None) -> None:
+        """Headlight plus the main light (see :mod:`dspv2.sim.lighting`): a directional ceiling light
+        without shadows, or, for ``lighting.is_lamp``, a shadow-casting spot light that follows the
+        robot (its position and colour are set per seed at reset)."""
+        c = np.asarray(lighting.colour)
         self.headlight.attrib.update(
-            {"ambient": fmt((h, h, h)), "diffuse": fmt((d, d, d)), "specular": fmt((0.05, 0.05, 0.05))}
+            {
+                "ambient": fmt(lighting.headlight_ambient * c),
+                "diffuse": fmt(lighting.headlight_diffuse * c),
+                "specular": fmt((0.05, 0.05, 0.05)),
+            }
         )
-        c, a = lighting.ceiling_diffuse, lighting.ceiling_ambient
+        common = {
+            "name": MAIN_LIGHT,
+            "diffuse": lighting.main_diffuse * c,
+            "ambient": lighting.main_ambient * c,
+            "specular": (0.1, 0.1, 0.1),
+            "castshadow": "true" if lighting.shadows else "false",
+        }
+        if not lighting.is_lamp:
+            sub(
+                self.worldbody,
+                "light",
+                pos=(0.0, 0.0, 4.0),
+                dir=(0.0, 0.0, -1.0),
+                directional="true",
+                **common,
+            )
+            return
+        variation = variation or LightVariation()
+        self.root.find("visual/quality").set("shadowsize", str(variation.shadow_size))
+        self.floor_grid = LAMP_FLOOR_GRID
+        floor = self.worldbody.find("geom[@name='floor']")
+        if floor is not None:
+            size = floor.get("size", "").split()
+            floor.set("size", fmt((float(size[0]), float(size[1]), self.floor_grid)))
         sub(
             self.worldbody,
             "light",
-            name="ceiling",
-            pos=(0.0, 0.0, 4.0),
+            pos=(0.0, 0.0, 3.0),
             dir=(0.0, 0.0, -1.0),
-            directional="true",
-            castshadow="false",
-            diffuse=(c, c, c),
-            ambient=(a, a, a),
-            specular=(0.1, 0.1, 0.1),
+            mode="targetbody",
+            target="torso_link3",  # the robot's hip: the lamp keeps the robot in its cone
+            cutoff=variation.cutoff_deg,
+            exponent=2,
+            attenuation=(1.0, 0.0, 0.0),
+            **common,
         )
 
     def add_room(self, floor_half_size: float = 8.0, wall_distance: float | None = 6.0) -> None:
-        """Floor (coarse checker: a fine grid costs ~3x render time) and, optionally, four walls."""
+        """Floor (coarse checker: a fine grid costs ~3x render time) and, optionally, four solid walls."""
         sub(
             self.asset,
             "texture",
@@ -160,9 +195,18 @@ class SceneBuilder:
             "geom",
             name="floor",
             type="plane",
-            size=(floor_half_size, floor_half_size, 0.05),
+            # the third size is the plane's render grid: MuJoCo draws it as quads of that side, and at
+            # 5 cm the 16 x 16 m floor took two thirds of a four-camera render; coarse quads only
+            # matter for a spot light's falloff on the floor (the light variant's lamp)
+            size=(floor_half_size, floor_half_size, self.floor_grid),
             material="floor_mat",
             friction=(1.0, 0.005, 0.0001),
+            # a hard floor: MuJoCo's default contact (solref 0.02 s) let a dropped 0.5 kg bottle sink
+            # 2.6 cm; the large solmix makes the floor's stiffness win in every contact (friction and
+            # condim still take the larger of the two geoms')
+            solref=FLOOR_SOLREF,
+            solimp=FLOOR_SOLIMP,
+            solmix=1000.0,
             **COLLIDE_WORLD,
         )
         if wall_distance is not None:
@@ -175,7 +219,14 @@ class SceneBuilder:
                 ("wall_w", (0, -d - t, h), (d, t, h)),
             ):
                 sub(
-                    self.worldbody, "geom", name=name, type="box", pos=pos, size=size, material=wall, **VISUAL
+                    self.worldbody,
+                    "geom",
+                    name=name,
+                    type="box",
+                    pos=pos,
+                    size=size,
+                    material=wall,
+                    **COLLIDE_WORLD,
                 )
 
     def add_overview_camera(self, target: str = "torso_link3") -> None:
