@@ -54,6 +54,20 @@ VARIANTS.update(
         "fast_drop50": [*FAST, "policy.state_encoder.dropout_prob=0.5"],
     }
 )
+# the simulator's scenes reach 2.7 m ahead (a basket at 2.5 m, a counter at 2.4 m, pins past 3 m): the
+# authors' 2 m crop hides the target at the start of 1 PickAndPlace episode in 6 and cuts it in 4 of 6
+CROP3 = [
+    "policy.observation.pointcloud.crop_low=[0.0,-1.0,-0.2]",
+    "policy.observation.pointcloud.crop_high=[3.0,1.0,1.5]",
+    "policy.observation.pointcloud.max_depth=3.5",
+]
+ALL_TOKENS = ["policy.readout.mode=all_tokens", "policy.readout.num_layers=0"]
+VARIANTS.update(
+    {
+        "c3_drop50": [*FAST, *CROP3, "policy.state_encoder.dropout_prob=0.5"],
+        "c3_drop50_all": [*FAST, *CROP3, "policy.state_encoder.dropout_prob=0.5", *ALL_TOKENS],
+    }
+)
 
 
 def parse_cell(text: str) -> tuple[str, int, int]:
