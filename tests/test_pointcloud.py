@@ -215,7 +215,7 @@ def test_random_sample_with_and_without_replacement():
 
 def test_point_cloud_config_validation():
     cfg = PointCloudConfig()
-    assert cfg.crop_low == (0.0, -0.8, -0.2) and cfg.crop_high == (2.0, 0.8, 1.5) and cfg.voxel_size == 0.005
+    assert cfg.crop_low == (0.0, -1.0, -0.2) and cfg.crop_high == (3.0, 1.0, 1.5) and cfg.voxel_size == 0.005
     for bad in (
         {"crop_low": (0.0, 0.0, 0.0), "crop_high": (1.0, 0.0, 1.0)},
         {"crop_low": (0.0, 0.0)},

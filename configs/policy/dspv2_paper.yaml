@@ -12,10 +12,10 @@ observation:
   views: [head, left_wrist, right_wrist, torso]
   image_size: [224, 224]
   pointcloud:
-    crop_low: [0.0, -0.8, -0.2]
-    crop_high: [2.0, 0.8, 1.5]
+    crop_low: [0.0, -1.0, -0.2]
+    crop_high: [3.0, 1.0, 1.5]
     voxel_size: 0.005
-    max_depth: 3.0
+    max_depth: 3.5
     depth_scale: 1000.0
     pixel_stride: 1
   depth_camera: head

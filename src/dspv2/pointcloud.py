@@ -415,16 +415,20 @@ def farthest_point_sample(
 
 @dataclass
 class PointCloudConfig:
-    """Depth-to-voxel settings (defaults: the authors' values, reference §1.2 / §12).
+    """Depth-to-voxel settings (voxel size and depth scale: the authors' values, reference §1.2 / §12).
 
     ``crop_low`` / ``crop_high`` bound the kept region in the base frame (metres, inclusive).
+    The box is the simulator's workspace, not the authors' (x <= 2 m, |y| <= 0.8 m, depth <= 3 m):
+    the scenes put their targets up to 2.7 m ahead (a basket 1.5-2.5 m, a counter 1.8-2.4 m), and the
+    authors' box hid the PickAndPlace basket on frame 0 in 1 episode in 6 and cut it in 4 of 6, so a
+    policy could not see how far to drive. Set it to your own workspace for real data.
     ``pixel_stride`` > 1 subsamples the depth image before unprojection (faster, sparser).
     """
 
-    crop_low: tuple[float, float, float] = (0.0, -0.8, -0.2)
-    crop_high: tuple[float, float, float] = (2.0, 0.8, 1.5)
+    crop_low: tuple[float, float, float] = (0.0, -1.0, -0.2)
+    crop_high: tuple[float, float, float] = (3.0, 1.0, 1.5)
     voxel_size: float = 0.005
-    max_depth: float = 3.0
+    max_depth: float = 3.5
     depth_scale: float = 1000.0
     pixel_stride: int = 1
 
