@@ -29,45 +29,29 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine  # noqa: E402
 
-# dotted overrides of the training config (policy.* = the policy); "base" is the quickstart's CPU config
+# Dotted overrides of the training config (policy.* = the policy), each an ablation of "base", the CPU
+# configuration the quickstart trains (dspv2 small_config + quickstart.cpu_dataset). The cells of the
+# study that chose it are in docs/dspv2.md, "The CPU configuration".
 VARIANTS: dict[str, list[str]] = {
     "base": [],
-    # every value inside [0, 1]: 5/95 % quantiles put rare grasp-time orientations at z = 30
-    "norm0100": ["policy.normalization_quantiles=[0,100]", "dataset.stats_range_floor=0.02"],
+    # the authors' readout: one learned query through a DETR encoder-decoder
+    "detr": ["policy.readout.mode=detr", "policy.readout.num_layers=1"],
+    # the paper's state masking (30 % of the entries) instead of whole-state dropout
+    "mask30": ["policy.state_encoder.dropout_prob=0.0", "policy.state_encoder.mask_prob=0.3"],
+    "no_state_dropout": ["policy.state_encoder.dropout_prob=0.0"],
+    # the authors' crop box (2 m ahead), which hides far targets
+    "crop2": [
+        "policy.observation.pointcloud.crop_low=[0.0,-0.8,-0.2]",
+        "policy.observation.pointcloud.crop_high=[2.0,0.8,1.5]",
+        "policy.observation.pointcloud.max_depth=3.0",
+    ],
+    # mean voxel colour as input features besides xyz (needs a cache built with voxel_colors=true)
+    "rgb": ["policy.observation.voxel_colors=true", "policy.sparse.in_channels=6"],
+    # the 5/95 % normalization quantiles of the paper configuration
+    "q595": ["policy.normalization_quantiles=[5,95]"],
+    # a convolutional patch encoder instead of the random-init ViT
+    "conv": ["policy.vision.backbone=conv"],
 }
-# 2 cm voxels and three stages: the same 32 cm token cells as 1 cm with four, from ~40 % of the voxels
-# (an 84 px head depth has ~2 cm pixels at the table, so 1 cm voxels merge almost nothing); no hue
-# jitter (a tenth of a CPU step, in kornia's HSV round trip)
-FAST = [
-    *VARIANTS["norm0100"],
-    "policy.observation.pointcloud.voxel_size=0.02",
-    "policy.sparse.planes=[16,32,64]",
-    "policy.sparse.blocks=[1,1,1]",
-    "policy.sparse.max_tokens=64",
-    "dataset.image_augmentation.hue=0.0",
-]
-VARIANTS.update(
-    {
-        "fast": FAST,
-        "fast_rgb": [*FAST, "policy.observation.voxel_colors=true", "policy.sparse.in_channels=6"],
-        "fast_mask30": [*FAST, "policy.state_encoder.mask_prob=0.3"],
-        "fast_drop50": [*FAST, "policy.state_encoder.dropout_prob=0.5"],
-    }
-)
-# the simulator's scenes reach 2.7 m ahead (a basket at 2.5 m, a counter at 2.4 m, pins past 3 m): the
-# authors' 2 m crop hides the target at the start of 1 PickAndPlace episode in 6 and cuts it in 4 of 6
-CROP3 = [
-    "policy.observation.pointcloud.crop_low=[0.0,-1.0,-0.2]",
-    "policy.observation.pointcloud.crop_high=[3.0,1.0,1.5]",
-    "policy.observation.pointcloud.max_depth=3.5",
-]
-ALL_TOKENS = ["policy.readout.mode=all_tokens", "policy.readout.num_layers=0"]
-VARIANTS.update(
-    {
-        "c3_drop50": [*FAST, *CROP3, "policy.state_encoder.dropout_prob=0.5"],
-        "c3_drop50_all": [*FAST, *CROP3, "policy.state_encoder.dropout_prob=0.5", *ALL_TOKENS],
-    }
-)
 
 
 def parse_cell(text: str) -> tuple[str, int, int]:
@@ -81,13 +65,13 @@ def parse_cell(text: str) -> tuple[str, int, int]:
 def train_config(variant: list[str], cache: str, demos: int, steps: int, run_dir: Path) -> Any:
     """The quickstart's training settings on ``demos`` episodes of ``cache``, then the variant's overrides."""
     from dspv2.configs import load_config, to_dict
-    from dspv2.quickstart import QuickstartConfig
+    from dspv2.quickstart import QuickstartConfig, cpu_dataset
     from dspv2.training.config import TrainConfig
 
     base = QuickstartConfig()
     data = {
         "policy": to_dict(base.policy),
-        "dataset": {"cache_dir": cache, "max_episodes": demos, "val_fraction": 0.1},
+        "dataset": {**to_dict(cpu_dataset(cache)), "max_episodes": demos},
         "output_dir": str(run_dir.parent),
         "run_name": run_dir.name,
         "steps": steps,

@@ -4,6 +4,7 @@ embodiment: s1
 chunk_size: 16
 n_action_steps: 16
 n_obs_steps: 1
+rotation: rot6d
 normalization: min_max_11
 normalization_quantiles: [0.0, 100.0]
 image_augmentation: true
@@ -13,7 +14,7 @@ observation:
   pointcloud:
     crop_low: [0.0, -1.0, -0.2]
     crop_high: [3.0, 1.0, 1.5]
-    voxel_size: 0.01
+    voxel_size: 0.02
     max_depth: 3.5
     depth_scale: 1000.0
     pixel_stride: 1
@@ -22,8 +23,9 @@ observation:
   use_voxels: true
   num_points: null
   point_sampling: fps
+  render_size: null
 optimizer:
-  lr: 0.0005
+  lr: 0.001
   betas: [0.95, 0.999]
   weight_decay: 1.0e-06
   warmup_steps: 100
@@ -32,6 +34,8 @@ optimizer:
   min_lr_ratio: 0.0
 dim_model: 128
 vision:
+  backbone: dinov2
+  conv_channels: [32, 64, 128]
   pretrained: null
   finetune: full
   num_views: 4
@@ -50,12 +54,12 @@ vision:
 sparse:
   in_channels: 3
   stem_channels: 16
-  planes: [16, 32, 64, 128]
-  blocks: [1, 1, 1, 1]
+  planes: [16, 32, 64]
+  blocks: [1, 1, 1]
   stem_bn_momentum: 0.02
   bn_momentum: 0.1
-  max_tokens: 96
-  voxel_size: 0.01
+  max_tokens: 64
+  voxel_size: 0.02
   pos_temperature: 10000.0
   pos_offset: 400
   pos_max: 800
@@ -68,7 +72,7 @@ qformer:
   activation: gelu
   norm_first: false
   layer_norm_eps: 1.0e-05
-  num_queries: 96
+  num_queries: 64
   query_init_std: 1.0
 readout:
   num_layers: 1
@@ -83,7 +87,8 @@ readout:
   num_readout_queries: 1
   all_tokens_add_pos: true
 state_encoder:
-  mask_prob: 0.3
+  mask_prob: 0.0
+  dropout_prob: 0.5
   hidden_dims: []
   activation: gelu
 head:
@@ -110,3 +115,4 @@ head:
     steps_offset: 0
     timestep_spacing: leading
     variance_type: fixed_small
+vision_backbone: null

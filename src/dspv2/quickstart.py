@@ -27,20 +27,22 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from dspv2.configs import ConfigError, load_config, to_dict
-from dspv2.data.dataset import DatasetConfig
+from dspv2.data.dataset import DatasetConfig, ImageAugmentationConfig
 from dspv2.policies.dspv2.configuration_dspv2 import DSPv2Config, small_config
 from dspv2.threads import add_threads_argument
 from dspv2.training.config import TrainConfig
 
 
-def _quickstart_policy() -> DSPv2Config:
-    """``small_config()`` tuned for a ~13-minute CPU run (measured on 24 PickAndPlace demos, 1500
-    steps): without state masking the held-out loss reached 0.0156 vs 0.0219 with the paper's 30 %
-    masking (a regularizer that pays off only in long runs), and lr 1e-3 trains faster than 5e-4."""
-    cfg = small_config()
-    cfg.state_encoder.mask_prob = 0.0
-    cfg.optimizer.lr = 1e-3
-    return cfg
+def cpu_dataset(cache_dir: str) -> DatasetConfig:
+    """The dataset side of the CPU recipe: a 2 cm floor on every normalization range (a dimension that
+    barely moves in the demos is not blown up to full scale) and no hue jitter (a tenth of a CPU step
+    in kornia's HSV round trip, for no measured gain)."""
+    return DatasetConfig(
+        cache_dir=cache_dir,
+        val_fraction=0.1,
+        stats_range_floor=0.02,
+        image_augmentation=ImageAugmentationConfig(hue=0.0),
+    )
 
 
 @dataclass
@@ -62,13 +64,13 @@ class QuickstartConfig:
 
     out: str = "runs/quickstart"
     task: str = "PickAndPlace"
-    episodes: int = 24
+    episodes: int = 100
     workers: int = 2
-    policy: DSPv2Config = field(default_factory=_quickstart_policy)
+    policy: DSPv2Config = field(default_factory=small_config)
     steps: int = 1500
     batch_size: int = 16
     num_workers: int = 1
-    eval_episodes: int = 10
+    eval_episodes: int = 20
     eval_max_steps: int | None = None
     videos: int = 2
     torch_threads: int | None = None
@@ -136,7 +138,7 @@ def _run(cfg: QuickstartConfig) -> dict:
     run_dir = out / "run"
     train_cfg = TrainConfig(
         policy=cfg.policy,
-        dataset=DatasetConfig(cache_dir=str(out / "cache"), val_fraction=0.1),
+        dataset=cpu_dataset(str(out / "cache")),
         output_dir=str(out),
         run_name="run",
         steps=cfg.steps,

@@ -89,23 +89,40 @@ def paper_config(**overrides) -> DSPv2Config:
 
 def small_config(**overrides) -> DSPv2Config:
     """A CPU-sized DSPv2 that trains in minutes on 2 cores: a tiny random-init ViT at 84 px, width 128,
-    1 cm voxels, 96 tokens, shallow fusion and head. Same architecture, fewer and narrower layers."""
+    2 cm voxels in three sparse stages, 64 tokens, shallow fusion and head.
+
+    Measured on PickAndPlace (100 demos, 3000 steps; ``benchmarks/learning_curve.py``, docs/dspv2.md
+    "The CPU configuration"), three choices differ from the paper's model:
+
+    - ``readout.mode = "all_tokens"``: the head attends to every fused voxel token. With the authors'
+      one-query DETR readout the trained policy's actions did not change when the scene did (the
+      basket 1.7, 1.9 or 2.0 m away, all images black: the same chunk to 3 decimals), so it drove a
+      fixed distance and grasped the air (0/20 pick).
+    - ``state_encoder.dropout_prob = 0.5`` and no per-entry masking: the whole state is hidden in half
+      the samples, so the policy cannot rely on proprioception alone.
+    - ``normalization_quantiles = (0, 100)``: with 5/95 % quantiles the rare grasp-time orientations
+      normalize to |z| of ~30.
+    """
     obs = ObservationSpec(
         views=["head", "left_wrist", "right_wrist", "torso"],
         image_size=(84, 84),
-        pointcloud=PointCloudConfig(voxel_size=0.01),
+        pointcloud=PointCloudConfig(voxel_size=0.02),
     )
     defaults = dict(
         dim_model=128,
         observation=obs,
+        normalization_quantiles=(0.0, 100.0),
         vision=VisionEncoderConfig(
             pretrained=None, finetune="full", hidden_size=96, num_layers=3, num_heads=3, patch_size=14
         ),
-        sparse=SparseEncoderConfig(stem_channels=16, planes=(16, 32, 64, 128), max_tokens=96),
+        # 2 cm voxels, stride 2 per stage: the same 32 cm token cells as 1 cm with four stages, from
+        # ~40 % of the voxels (84 px head depth has ~2 cm pixels at the table)
+        sparse=SparseEncoderConfig(stem_channels=16, planes=(16, 32, 64), blocks=(1, 1, 1), max_tokens=64),
         qformer=QFormerConfig(num_layers=1, num_heads=4),
-        readout=ReadoutConfig(num_layers=1, num_heads=4),
+        readout=ReadoutConfig(mode="all_tokens", num_layers=0, num_heads=4),
+        state_encoder=StateEncoderConfig(mask_prob=0.0, dropout_prob=0.5),
         head=DenseHeadConfig(num_layers=2, num_heads=4),
-        optimizer=OptimizerPreset(lr=5e-4, betas=(0.95, 0.999), weight_decay=1e-6, warmup_steps=100),
+        optimizer=OptimizerPreset(lr=1e-3, betas=(0.95, 0.999), weight_decay=1e-6, warmup_steps=100),
     )
     defaults.update(overrides)
     return DSPv2Config(**defaults)

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import ClassVar
 
 from dspv2.models.diffusion import DiffusionConfig, UNetConfig
+from dspv2.models.readout import ReadoutConfig
 from dspv2.normalization import NormMode
 from dspv2.policies.base import PolicyConfig
 from dspv2.policies.dspv2.configuration_dspv2 import DSPv2Config
@@ -81,12 +82,17 @@ def paper_config(**overrides) -> DSPv2DiffusionConfig:
 
 
 def small_config(**overrides) -> DSPv2DiffusionConfig:
-    """DSPv2's small encoder (from ``dspv2.small_config``) + UNet 64-128-256 with dsed 64 (baselines §4)."""
+    """DSPv2's small encoder (from ``dspv2.small_config``) + UNet 64-128-256 with dsed 64 (baselines §4).
+
+    The readout stays the DETR one (one layer, one query): the UNet's FiLM condition needs a fixed
+    number of tokens, which the small DSPv2's all-tokens readout does not give.
+    """
     base = dspv2_small_config()
     keep = {
         f.name: getattr(base, f.name)
         for f in dataclasses.fields(base)
-        if f.init and f.name not in ("head", "normalization", "normalization_quantiles")
+        if f.init and f.name not in ("head", "readout", "normalization", "normalization_quantiles")
     }
     head = DiffusionHeadConfig(unet=UNetConfig(down_dims=(64, 128, 256), diffusion_step_embed_dim=64))
-    return DSPv2DiffusionConfig(**{**keep, "head": head, **overrides})
+    readout = ReadoutConfig(num_layers=1, num_heads=4)
+    return DSPv2DiffusionConfig(**{**keep, "head": head, "readout": readout, **overrides})
