@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from dspv2 import geometry
+from dspv2.constants import OBS_IMAGES, OBS_VOXEL_COORDS, OBS_VOXEL_FEATS
 from dspv2.data.episode import write_episode
 from dspv2.data.synthetic import make_synthetic_episode
 from dspv2.embodiment import get_embodiment
@@ -17,6 +18,7 @@ from dspv2.evaluation.diagnose import (
     DiagnoseConfig,
     component_errors,
     diagnose,
+    format_report,
     grasp_frames,
     hold_chunk,
 )
@@ -77,3 +79,36 @@ def test_an_untrained_policy_is_flagged_and_the_report_is_written(tmp_path):
     assert (tmp_path / "d" / "diagnose.png").stat().st_size > 10_000
     with pytest.raises(FileNotFoundError, match="no episode files"):
         diagnose(DiagnoseConfig(checkpoint=str(ckpt), episodes=str(tmp_path / "d"), progress=False))
+
+
+def test_a_policy_blind_to_its_cameras_is_flagged_by_the_scene_effect(tmp_path, monkeypatch):
+    """The scene effect is measured on what the policy returns: one whose chunk follows the images is
+    not flagged, one that sees the same (empty) scene whatever the cameras show is."""
+    from dspv2.policies.dspv2.modeling_dspv2 import DSPv2Policy
+
+    ckpt = tiny_dspv2_policy(image=28).save_pretrained(tmp_path / "ckpt")
+    episodes = tmp_path / "episodes"
+    for i in range(3):
+        write_episode(episodes / f"episode_{i:06d}.hdf5", make_synthetic_episode(12, (28, 28), seed=i))
+    cfg = DiagnoseConfig(
+        checkpoint=str(ckpt), episodes=str(episodes), out=str(tmp_path / "d"), progress=False
+    )
+    original = DSPv2Policy.predict_action_features
+
+    def follows_images(self, batch):
+        return original(self, batch) + torch.sin(1000 * batch[OBS_IMAGES].float().mean())  # bounded
+
+    def from_state_only(self, batch):
+        fixed = dict(batch)
+        fixed[OBS_IMAGES] = torch.zeros_like(batch[OBS_IMAGES])
+        fixed[OBS_VOXEL_COORDS] = batch[OBS_VOXEL_COORDS][:0]
+        fixed[OBS_VOXEL_FEATS] = batch[OBS_VOXEL_FEATS][:0]
+        return original(self, fixed)
+
+    monkeypatch.setattr(DSPv2Policy, "predict_action_features", follows_images)
+    seeing = diagnose(cfg)
+    assert seeing["scene_effect_ratio"] > 0.1 and not seeing["ignores_scene"]
+    monkeypatch.setattr(DSPv2Policy, "predict_action_features", from_state_only)
+    blind = diagnose(cfg)
+    assert blind["scene_effect"] == 0 and blind["ignores_scene"] and blind["flagged"]
+    assert "barely change with the scene" in format_report(blind)

@@ -23,6 +23,11 @@ each recorded gripper closing), where a few cm decide success. Two references si
   objects are. A checkpoint whose normalized error is not below it has not learned to use its
   cameras, and is flagged.
 
+The **scene effect** asks the same question directly: each frame is predicted once more with the
+cameras of another held-out episode and this frame's state, and the mean squared change of the
+chunk (normalized features) is compared with the policy's own error. A policy whose chunk barely
+moves when the scene changes acts from its state alone, and is flagged too.
+
 Outputs ``diagnose.json`` and ``diagnose.png`` in ``--out`` (default ``<run>/diagnose``).
 """
 
@@ -33,6 +38,8 @@ import json
 import math
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -223,6 +230,22 @@ def _summarize(errors: dict[str, list[np.ndarray]]) -> dict[str, dict[str, float
     return out
 
 
+# below this share of its own error, a policy's chunk does not depend on what it sees (measured on
+# PickAndPlace: 0.8 with the DETR readout, 3.9 with the all-tokens one; a state-only policy has 0)
+SCENE_EFFECT_FLOOR = 0.1
+
+
+@contextmanager
+def _maybe_reader(files: dict[str, Path], name: str | None) -> Iterator[Any]:
+    from dspv2.data.episode import EpisodeReader
+
+    if name is None:
+        yield None
+        return
+    with EpisodeReader(files[name]) as reader:
+        yield reader
+
+
 def diagnose(cfg: DiagnoseConfig) -> dict[str, Any]:
     """Run the open-loop diagnosis; writes and returns the report (see the module docstring)."""
     import torch
@@ -272,9 +295,11 @@ def diagnose(cfg: DiagnoseConfig) -> dict[str, Any]:
     errors: dict[str, dict[str, dict[str, list[np.ndarray]]]] = {m: {"all": {}, "grasp": {}} for m in methods}
     norm_mse: dict[str, list[float]] = {m: [] for m in methods}
     frames_done = 0
+    scene_effect: list[float] = []
     bar = tqdm(held_out, desc="diagnose", unit="ep", disable=not cfg.progress)
-    for name in bar:
-        with EpisodeReader(files[name]) as reader:
+    for i, name in enumerate(bar):
+        other_name = held_out[(i + 1) % len(held_out)] if len(held_out) > 1 else None
+        with EpisodeReader(files[name]) as reader, _maybe_reader(files, other_name) as other:
             state, action = np.asarray(reader.state), np.asarray(reader.action)
             grasp = grasp_frames(action, emb, float(reader.fps))
             for t in range(len(state)):
@@ -291,6 +316,13 @@ def diagnose(cfg: DiagnoseConfig) -> dict[str, Any]:
                 }
                 if blind:
                     preds["blind"] = blind(state[t])
+                if other is not None:  # the same state in another episode's scene
+                    swapped = _frames(other, spec, min(t, len(other.state) - 1))
+                    swapped["state"] = state[t]
+                    f_other = policy.predict_action_features(processor(swapped))[
+                        0, policy.config.first_executed :
+                    ]
+                    scene_effect.append(float(((f_other.cpu() - feats)[valid] ** 2).mean()))
                 tgt_n = policy.normalize("action", torch.as_tensor(target[valid]))
                 for m, (p, p_n) in preds.items():
                     errs = component_errors(emb, p, target)
@@ -313,6 +345,12 @@ def diagnose(cfg: DiagnoseConfig) -> dict[str, Any]:
     ref = "blind" if blind else "hold"
     report["flagged"] = report["normalized_mse"]["policy"] >= report["normalized_mse"][ref]
     report["flag_reference"] = ref
+    # how much the chunk moves when only the scene changes, relative to the policy's own error
+    effect = float(np.mean(scene_effect)) if scene_effect else None
+    report["scene_effect"] = effect
+    report["scene_effect_ratio"] = effect / report["normalized_mse"]["policy"] if effect is not None else None
+    report["ignores_scene"] = bool(effect is not None and report["scene_effect_ratio"] < SCENE_EFFECT_FLOOR)
+    report["flagged"] = bool(report["flagged"] or report["ignores_scene"])
     out.mkdir(parents=True, exist_ok=True)
     (out / "diagnose.json").write_text(json.dumps(report, indent=1))
     plot_diagnosis(report, out / "diagnose.png")
@@ -371,10 +409,20 @@ def format_report(report: dict[str, Any]) -> str:
             row += f"{a:12.2f}{g:13.2f}"
         lines.append(row)
     lines.append("normalized MSE: " + ", ".join(f"{m} {v:.4f}" for m, v in report["normalized_mse"].items()))
-    if report["flagged"]:
+    if report.get("scene_effect") is not None:
+        lines.append(
+            f"scene effect: swapping in another episode's cameras (same state) moves the chunk by "
+            f"{report['scene_effect']:.4f} (normalized MSE), {report['scene_effect_ratio']:.2f} of the error"
+        )
+    if report["normalized_mse"]["policy"] >= report["normalized_mse"][report["flag_reference"]]:
         lines.append(
             f"WARNING: the policy's error is not below the {report['flag_reference']} baseline's: "
             "it does not use its cameras (train longer, on more demonstrations, or check the inputs)"
+        )
+    if report.get("ignores_scene"):
+        lines.append(
+            "WARNING: the policy's actions barely change with the scene: it acts from its state alone "
+            "(see docs/dspv2.md, 'The CPU configuration')"
         )
     return "\n".join(lines)
 
