@@ -256,3 +256,14 @@ def test_configs_paper_small_yaml_and_validation(tmp_path):
         load_config(PolicyConfig, "configs/policy/dspv2_small.yaml", ["n_action_steps=20"])
     with pytest.raises(ConfigError, match="num_heads"):
         load_config(PolicyConfig, "configs/policy/dspv2_small.yaml", ["head.num_heads=7"])
+
+
+def test_small_cpu_train_yaml_is_the_quickstart_recipe():
+    from dspv2.quickstart import cpu_dataset
+    from dspv2.training.config import TrainConfig
+
+    cfg = load_config(TrainConfig, "configs/train/small_cpu.yaml")
+    assert to_dict(cfg.policy) == to_dict(small_config()), "small_cpu.yaml drifted from small_config()"
+    assert to_dict(cfg.dataset) == to_dict(cpu_dataset("data/cache")), (
+        "small_cpu.yaml drifted from cpu_dataset()"
+    )
