@@ -304,7 +304,8 @@ def test_full_resolution_head_depth_matches_the_reference_chain(voxel_size):
     )
     assert len(coords) > 30_000
     np.testing.assert_array_equal(coords, ref_coords)
-    np.testing.assert_allclose(feats, ref_feats, rtol=0, atol=1e-7)
+    # float32 features: half an ulp is 1.2e-7 for the metres in [2, 4) that the 3 m crop keeps
+    np.testing.assert_allclose(feats, ref_feats, rtol=0, atol=1.25e-7)
 
 
 def test_voxelize_far_apart_points_takes_the_lexsort_path():
