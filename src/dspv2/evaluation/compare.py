@@ -233,7 +233,16 @@ def run_compare(cfg: CompareConfig) -> dict[str, Any]:
             if not finished:
                 print(f"== {task}: training {name} ({cfg.size}) for {tcfg.steps} steps -> {run_dir}")
                 train(tcfg, resume=ckpt is not None)
-            evals = {}
+            evals: dict[str, Any] = {}
+            results["tasks"][task] = task_result
+            task_result[name] = {
+                "run": str(run_dir),
+                "cache": str(cache),
+                "steps": tcfg.steps,
+                "budget": budget,
+                "execution": cfg.execution,
+                "evals": evals,  # filled in as each setting finishes
+            }
             for variant in [None, *cfg.variants_of(task)]:
                 label = variant or "original"
                 summary = evaluate(
@@ -249,18 +258,7 @@ def run_compare(cfg: CompareConfig) -> dict[str, Any]:
                     )
                 )
                 evals[label] = {"stages": summary["stages"], "out": summary["out"]}
-                results["tasks"].setdefault(task, task_result)
-                task_result[name] = {"run": str(run_dir), "cache": str(cache), "evals": dict(evals)}
                 write_json(results, out / "comparison.json")  # every finished cell is on disk at once
-            task_result[name] = {
-                "run": str(run_dir),
-                "cache": str(cache),
-                "steps": tcfg.steps,
-                "budget": budget,
-                "execution": cfg.execution,
-                "evals": evals,
-            }
-        results["tasks"][task] = task_result
     write_json(results, out / "comparison.json")
     (out / "comparison.md").write_text(comparison_markdown(results))
     return results
