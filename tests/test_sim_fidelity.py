@@ -2,9 +2,13 @@
 command is stationary the robot has reached it (one seed per task; the 50-seed figures are in
 benchmarks/results/expert_success_<Task>.json)."""
 
+import math
+
+import numpy as np
 import pytest
 
 import dspv2.sim  # noqa: F401
+from dspv2 import geometry
 from dspv2.sim.env import make_env
 from dspv2.sim.metrics import FidelityMonitor
 
@@ -16,15 +20,27 @@ def test_expert_demonstration_has_no_self_penetration_and_reachable_commands(tas
     expert = env.make_expert()
     expert.reset(obs)
     monitor = FidelityMonitor(env.sim)
+    head = env.sim.controller.slices["head"]
+    gaze = []  # the commanded head x axis (base frame) per step
     for _ in range(env.max_steps):
         action = expert.act(obs)
+        gaze.append(geometry.quat_to_matrix(action[head][3:7])[:, 0])
         obs, _, terminated, truncated, info = env.step(action)
         monitor.update(action, obs["state"])
         if terminated or truncated:
             break
+    ctrl = env.sim.controller
     env.close()
     summary = monitor.summary()
     assert info["success"], info
+    # the head command is one the 2-DoF head can follow: no step faster than its joints, no tilt
+    # beyond its limit (a plain look-at flipped by up to 175 deg in one step as a target passed below)
+    gaze = np.array(gaze)
+    step_deg = np.degrees(np.arccos(np.clip((gaze[1:] * gaze[:-1]).sum(1), -1, 1)))
+    max_step = np.degrees(math.hypot(*(ctrl.head_vmax * env.sim.cfg.control_dt))) + 0.5
+    assert step_deg.max() <= max_step, (step_deg.max(), int(step_deg.argmax()))
+    tilt = np.arctan2(-gaze[:, 2], np.hypot(gaze[:, 0], gaze[:, 1]))
+    assert tilt.max() <= ctrl.head_lim[1, 1] + 1e-6, tilt.max()
     assert summary["robot_robot_mm"] < 5.0, summary
     for part, limit in (("torso", 30.0), ("left_arm", 20.0), ("right_arm", 20.0)):
         track = summary["tracking"][part]

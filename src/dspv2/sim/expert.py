@@ -78,6 +78,40 @@ def frame_from_x(x_axis: np.ndarray, up: tuple[float, float, float] = (0.0, 0.0,
     return np.stack([x, y, np.cross(x, y)], axis=1)
 
 
+GAZE_LIMIT_MARGIN = 0.05  # rad inside the head's pan/tilt limits, so a gaze command is always reachable
+
+
+def gaze_direction(
+    previous: np.ndarray,
+    wanted: np.ndarray,
+    limits: np.ndarray,
+    max_step: np.ndarray,
+    margin: float = 0.0,
+) -> np.ndarray:
+    """The head's next pointing direction (unit x axis, base frame) on its way to look along ``wanted``.
+
+    A look-at command is not always one the 2-DoF head can follow: a target below the head makes the
+    pan ill-defined (it flips by 180 deg as the target passes underneath), a target far to the side is
+    beyond the pan limit, and a new target would be commanded in one step. So pan and tilt move
+    towards the target's at most ``max_step`` (pan, tilt) rad per step, stay ``margin`` inside
+    ``limits`` ((2, 2): pan and tilt (lo, hi), tilt positive = down), and the pan is held while the
+    target is steeper below the head than the tilt can reach.
+    """
+    prev = np.asarray(previous, float)
+    pan0 = math.atan2(prev[1], prev[0])
+    tilt0 = math.atan2(-prev[2], math.hypot(prev[0], prev[1]))
+    d = np.asarray(wanted, float)
+    horizontal = math.hypot(d[0], d[1])
+    tilt = math.atan2(-d[2], horizontal)
+    tilt_hi = limits[1, 1] - margin
+    pan = pan0 if tilt > tilt_hi else math.atan2(d[1], d[0])
+    pan = float(np.clip(pan0 + geometry.wrap_angle(pan - pan0), limits[0, 0] + margin, limits[0, 1] - margin))
+    tilt = float(np.clip(tilt, limits[1, 0] + margin, tilt_hi))
+    pan = pan0 + float(np.clip(pan - pan0, -max_step[0], max_step[0]))
+    tilt = tilt0 + float(np.clip(tilt - tilt0, -max_step[1], max_step[1]))
+    return np.array([math.cos(tilt) * math.cos(pan), math.cos(tilt) * math.sin(pan), -math.sin(tilt)])
+
+
 def planar_frame(pose: np.ndarray, height: float, inverse: bool = False) -> np.ndarray:
     """4x4 world pose of a base frame at planar pose (x, y, yaw), ``height`` above the floor."""
     T = geometry.se2_to_matrix(np.asarray(pose, float))
@@ -331,7 +365,12 @@ class Expert(abc.ABC):
             target = self.sim.to_base(np.block([[np.eye(3), self.gaze[:, None]], [np.zeros((1, 3)), 1]]))[
                 :3, 3
             ]
-            head[:3, :3] = frame_from_x(target - p_head)
+            ctrl = self.sim.controller
+            head[:3, :3] = frame_from_x(
+                gaze_direction(
+                    head[:3, 0], target - p_head, ctrl.head_lim, ctrl.head_vmax * self.dt, GAZE_LIMIT_MARGIN
+                )
+            )
             head[:3, 3] = p_head
             self.cmd["head"] = head
 
