@@ -8,7 +8,8 @@ Every episode uses the expert's default randomization and action noise (what ``d
 records). Rendering is off: the expert does not look at images, and physics does not depend on them.
 Per episode and per setting it also reports (:class:`dspv2.sim.metrics.FidelityMonitor`) the deepest
 robot-robot and robot-object penetration at any control step, and the command-vs-achieved error of the
-torso frame and both tool points where the command is stationary (p50 / p95, position and angle).
+torso frame and both tool points where the command is stationary (p50 / p95, position and angle),
+and the head's pointing error and largest commanded gaze step.
 """
 
 from __future__ import annotations
@@ -70,6 +71,8 @@ def run_episode(env, seed: int, pooled: FidelityMonitor) -> dict:
     }
     for c, rows in monitor.errors.items():
         pooled.errors[c].extend(rows)
+    pooled.head_pointing.extend(monitor.head_pointing)
+    pooled.head_command_step = max(pooled.head_command_step, monitor.head_command_step)
     return record
 
 

@@ -41,6 +41,9 @@ def test_expert_demonstration_has_no_self_penetration_and_reachable_commands(tas
     assert step_deg.max() <= max_step, (step_deg.max(), int(step_deg.argmax()))
     tilt = np.arctan2(-gaze[:, 2], np.hypot(gaze[:, 0], gaze[:, 1]))
     assert tilt.max() <= ctrl.head_lim[1, 1] + 1e-6, tilt.max()
+    head = summary["tracking"]["head_pointing"]
+    assert abs(head["largest_command_step_deg"] - step_deg.max()) < 0.01, head
+    assert head["angle_deg_p95"] < 3.0, head
     assert summary["robot_robot_mm"] < 5.0, summary
     for part, limit in (("torso", 30.0), ("left_arm", 20.0), ("right_arm", 20.0)):
         track = summary["tracking"][part]

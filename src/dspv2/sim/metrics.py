@@ -18,6 +18,10 @@ Used by ``benchmarks/expert_success.py`` (committed per task) and by the tests::
   the torso frame and both tool points, at the steps where the command has been *stationary* (moved
   less than 1 cm and 0.05 rad over the last 0.5 s): there the servos have had time to arrive, and a
   remaining error means the command was not reachable.
+- **Head**: the 2-DoF head realizes only a pointing direction, so it is compared by its x axis (the
+  optical axis): the angle between the commanded and the reached direction at every step, and the
+  largest change of the commanded direction from one step to the next (a gaze that jumps faster
+  than the head turns is a label the robot never follows).
 """
 
 from __future__ import annotations
@@ -54,15 +58,19 @@ class FidelityMonitor:
         self.robot_object = 0.0
         self.robot_robot_pair = ""
         self.errors: dict[str, list[tuple[float, float]]] = {c: [] for c in TRACKED}
+        self.head_pointing: list[float] = []  # rad, every step
+        self.head_command_step = 0.0  # rad, the largest step-to-step change of the commanded gaze
         self.new_episode()
 
     def new_episode(self) -> None:
         """Forget the command history (call after each reset)."""
         self._history: dict[str, deque[np.ndarray]] = {c: deque(maxlen=STATIONARY_STEPS + 1) for c in TRACKED}
+        self._last_gaze: np.ndarray | None = None
 
     def update(self, action: np.ndarray, state: np.ndarray) -> None:
         """After ``env.step(action)``: record this step's contacts and tracking errors."""
         self._contacts()
+        self._head(np.asarray(action), np.asarray(state))
         for c in TRACKED:
             cmd = geometry.pose_to_matrix(np.asarray(action)[self.slices[c]])
             hist = self._history[c]
@@ -79,6 +87,16 @@ class FidelityMonitor:
             self.errors[c].append(
                 (float(np.linalg.norm(got[:3, 3] - cmd[:3, 3])), _angle(got[:3, :3], cmd[:3, :3]))
             )
+
+    def _head(self, action: np.ndarray, state: np.ndarray) -> None:
+        s = self.slices["head"]
+        gaze = geometry.quat_to_matrix(action[s][3:7])[:, 0]
+        reached = geometry.quat_to_matrix(state[s][3:7])[:, 0]
+        self.head_pointing.append(float(np.arccos(np.clip(gaze @ reached, -1.0, 1.0))))
+        if self._last_gaze is not None:
+            step = float(np.arccos(np.clip(gaze @ self._last_gaze, -1.0, 1.0)))
+            self.head_command_step = max(self.head_command_step, step)
+        self._last_gaze = gaze
 
     def _contacts(self) -> None:
         d = self.sim.data
@@ -113,6 +131,14 @@ class FidelityMonitor:
                 "position_mm_p95": round(float(np.percentile(a[:, 0], 95)) * 1e3, 2),
                 "angle_deg_p50": round(float(np.degrees(np.percentile(a[:, 1], 50))), 2),
                 "angle_deg_p95": round(float(np.degrees(np.percentile(a[:, 1], 95))), 2),
+            }
+        if self.head_pointing:
+            p = np.degrees(np.asarray(self.head_pointing))
+            tracking["head_pointing"] = {
+                "n": len(p),
+                "angle_deg_p50": round(float(np.percentile(p, 50)), 2),
+                "angle_deg_p95": round(float(np.percentile(p, 95)), 2),
+                "largest_command_step_deg": round(float(np.degrees(self.head_command_step)), 2),
             }
         return {
             "robot_robot_mm": round(self.robot_robot * 1e3, 2),
