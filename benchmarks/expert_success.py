@@ -40,6 +40,20 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+def code_commit() -> str | None:
+    """The checkout's commit (with ``+dirty`` for uncommitted changes), None outside git."""
+    import subprocess
+
+    try:
+        here = Path(__file__).parent
+        git = {"cwd": here, "capture_output": True, "text": True, "check": True}
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], **git).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain"], **git).stdout.strip()
+        return sha + ("+dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
 def run_episode(env, seed: int, pooled: FidelityMonitor) -> dict:
     """One expert episode; its stationary-command tracking errors are added to ``pooled``."""
     t0 = time.perf_counter()
@@ -92,6 +106,7 @@ def main(argv: list[str] | None = None) -> int:
         "task": args.task,
         "date": dt.datetime.now().isoformat(timespec="seconds"),
         "machine": {"cpu": cpu_model(), "cores": os.cpu_count(), "python": platform.python_version()},
+        "code_commit": code_commit(),
         "seeds": args.seeds,
         "seed_start": args.seed_start,
         "variants": {},
