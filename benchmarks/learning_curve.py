@@ -51,6 +51,7 @@ VARIANTS: dict[str, list[str]] = {
     "q595": ["policy.normalization_quantiles=[5,95]"],
     # a convolutional patch encoder instead of the random-init ViT
     "conv": ["policy.vision.backbone=conv"],
+    "conv_noaug": ["policy.vision.backbone=conv", "dataset.image_augmentation.enabled=false"],
     # finer token cells: two sparse stages (16 cm cells, ~100-160 per frame) or one (8 cm, ~300-500)
     "cells16": ["policy.sparse.planes=[16,32]", "policy.sparse.blocks=[1,1]", "policy.sparse.max_tokens=192"],
     "cells8": ["policy.sparse.planes=[32]", "policy.sparse.blocks=[2]", "policy.sparse.max_tokens=512"],
@@ -136,6 +137,7 @@ def run_cell(
             variant=variant,
             episodes=args.eval_episodes,
             execution=args.execution,
+            ensemble_decay=args.ensemble_decay,
             videos=args.videos,
             max_steps=args.max_steps,
             out=str(cell / "eval" / setting),
@@ -152,6 +154,7 @@ def run_cell(
         "steps": steps,
         "task": args.task,
         "execution": args.execution,
+        "ensemble_decay": args.ensemble_decay,
         "eval_episodes": args.eval_episodes,
         "results": results,
         "open_loop": {
@@ -200,6 +203,9 @@ def main() -> int:
     p.add_argument("--eval-episodes", type=int, default=20)
     p.add_argument("--diagnose-episodes", type=int, default=5)
     p.add_argument("--execution", default="ensemble", choices=["ensemble", "open_loop"])
+    p.add_argument(
+        "--ensemble-decay", type=float, default=0.01, help="ensembling weight exp(-k i), i = 0 oldest"
+    )
     p.add_argument("--videos", type=int, default=1)
     p.add_argument("--max-steps", type=int, default=None, help="cut evaluation episodes short (smoke tests)")
     p.add_argument("--threads", type=int, default=2)

@@ -47,6 +47,19 @@ def test_ensemble_weights_older_predictions_more():
     assert sched.next_action()[0] == pytest.approx((w[0] * 1.0 + w[1] * 10.0) / w.sum())
 
 
+def test_negative_decay_weights_the_newest_prediction_more_and_nonsense_is_refused():
+    sched = ActionScheduler(GRIPPER, horizon=4, mode="ensemble", ensemble_decay=-1.0)
+    sched.receive(np.array([[0.0], [1.0], [2.0], [3.0]]), obs_step=0)
+    sched.next_action()
+    sched.receive(np.array([[10.0], [11.0], [12.0], [13.0]]), obs_step=1)
+    w = np.exp(1.0 * np.arange(2))
+    got = sched.next_action()[0]
+    assert got == pytest.approx((w[0] * 1.0 + w[1] * 10.0) / w.sum()) and got > 5.5  # nearer the new one
+    for bad in (float("nan"), float("inf"), 50.0):
+        with pytest.raises(ValueError, match="ensemble_decay"):
+            ActionScheduler(GRIPPER, horizon=4, mode="ensemble", ensemble_decay=bad)
+
+
 def test_quaternions_are_averaged_sign_aligned():
     """Two predictions of almost the same 180-degree turn about x, canonicalized (w >= 0) to opposite
     signs: a plain average cancels to the identity (a 180-degree error); aligned, it stays the turn."""

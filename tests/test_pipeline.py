@@ -377,3 +377,25 @@ def test_simulated_episodes_and_caches_from_the_old_cameras_are_refused(tmp_path
     (tmp_path / "cache" / "meta.json").write_text(json.dumps(legacy))
     with pytest.raises(ConfigError, match="did not record camera models.*16:9"):
         CacheIndex(tmp_path / "cache")
+
+
+def test_image_augmentation_zooms_without_stretching_a_wide_frame():
+    """Crops keep the frame's aspect ratio: resized back, a 16:9 crop is a zoom, not a squash.
+
+    A square crop of a 84x150 frame, resized to 84x150, stretches it 1.8x horizontally, while
+    inference sees unstretched frames (what the default did before)."""
+    from dspv2.data.dataset import ImageAugmentation, ImageAugmentationConfig
+
+    torch.manual_seed(0)
+    h, w = 84, 150
+    frame = torch.zeros(8, 3, h, w)
+    frame[:, 0] = torch.arange(w, dtype=torch.float32).view(1, 1, w) / w  # source column / w
+    frame[:, 1] = torch.arange(h, dtype=torch.float32).view(1, h, 1) / h  # source row / h
+    cfg = ImageAugmentationConfig(perspective_p=0.0, jitter_p=0.0, crop_scale=(0.6, 0.7))
+    out = ImageAugmentation(cfg, (h, w))({OBS_IMAGES: frame})[OBS_IMAGES]
+    cols_per_pixel = (out[:, 0, :, 1:] - out[:, 0, :, :-1]).mean() * w  # source columns per output column
+    rows_per_pixel = (out[:, 1, 1:, :] - out[:, 1, :-1, :]).mean() * h
+    assert 0.7 < float(rows_per_pixel) < 0.9  # zoomed in (area 0.6-0.7 -> side ~0.8)
+    assert float(cols_per_pixel) == pytest.approx(float(rows_per_pixel), rel=0.05)
+    with pytest.raises(ValueError, match="crop_ratio"):
+        ImageAugmentationConfig(crop_ratio=(2.0, 1.0))

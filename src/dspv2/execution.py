@@ -11,7 +11,8 @@ Three modes (``ActionScheduler(mode=...)``):
   for the inference latency.
 - ``ensemble`` (ACT's temporal ensembling): ask whenever no request is in flight; each executed
   action is the weighted mean ``exp(-decay * i)`` (i = 0 for the oldest) of every received
-  prediction for the current step. With zero latency that is "ask every step".
+  prediction for the current step. With zero latency that is "ask every step". ACT's positive
+  decay favours the oldest predictions (smooth); a negative one favours the newest (reactive).
 - ``async``: ask for the next chunk while the current one executes, when ``request_at`` actions
   remain; when it arrives, skip the rows whose time passed during inference and blend from the old
   chunk into the new one over ``blend_steps`` steps, so there is no jump at the seam.
@@ -33,6 +34,7 @@ A chunk containing NaN or inf is never executed: :meth:`ActionScheduler.receive`
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -127,7 +129,8 @@ class ActionScheduler:
         horizon: rows of a chunk from the observed step on (``chunk_size - first_executed``).
         n_action_steps: rows ``open_loop`` executes per chunk (default: all).
         mode: ``open_loop``, ``ensemble`` or ``async`` (see the module docstring).
-        ensemble_decay: ACT's weight decay k in ``exp(-k * i)``.
+        ensemble_decay: ACT's weight decay k in ``exp(-k * i)``, i = 0 for the oldest prediction;
+            k > 0 favours old predictions, k < 0 the newest ones, 0 weighs them all equally.
         request_at: ``async`` asks for the next chunk when this many actions remain; None = the
             measured latency (the largest of the last 8, in steps) plus ``blend_steps``.
         blend_steps: ``async`` blends linearly from the old chunk into the new one over this many steps.
@@ -157,8 +160,10 @@ class ActionScheduler:
             raise ValueError(
                 f"request_at must be >= 1 (actions left when the next chunk is asked for), got {request_at}"
             )
-        if blend_steps < 0 or ensemble_decay < 0:
-            raise ValueError("blend_steps and ensemble_decay must be >= 0")
+        if blend_steps < 0:
+            raise ValueError(f"blend_steps must be >= 0, got {blend_steps}")
+        if not math.isfinite(ensemble_decay) or abs(ensemble_decay) > 5:
+            raise ValueError(f"ensemble_decay must be a finite number in [-5, 5], got {ensemble_decay}")
         self.layout, self.horizon, self.n_action_steps = layout, int(horizon), n_action_steps
         self.mode, self.decay, self.request_at, self.blend_steps = (
             mode,

@@ -49,13 +49,18 @@ from dspv2.pointcloud import collate_voxels, crop_mask
 
 @dataclass
 class ImageAugmentationConfig:
-    """Per-image augmentation (each view of each sample independently), the authors' recipe."""
+    """Per-image augmentation (each view of each sample independently), the authors' recipe.
+
+    ``crop_ratio`` is the crop's width/height range; None (the default) keeps the image's own aspect
+    ratio, which is the authors' fixed 16/9 on their 16:9 frames. A ratio other than the image's
+    stretches every training crop when it is resized back, while inference sees unstretched frames.
+    """
 
     enabled: bool = True
     perspective: float = 0.2
     perspective_p: float = 0.5
     crop_scale: tuple[float, float] = (0.6, 1.0)
-    crop_ratio: tuple[float, float] = (1.0, 1.0)
+    crop_ratio: tuple[float, float] | None = None
     jitter_p: float = 0.3
     brightness: float = 0.4
     contrast: float = 0.4
@@ -65,6 +70,8 @@ class ImageAugmentationConfig:
     def __post_init__(self) -> None:
         if not 0 < self.crop_scale[0] <= self.crop_scale[1] <= 1:
             raise ValueError(f"crop_scale must satisfy 0 < lo <= hi <= 1, got {self.crop_scale}")
+        if self.crop_ratio is not None and not 0 < self.crop_ratio[0] <= self.crop_ratio[1]:
+            raise ValueError(f"crop_ratio must satisfy 0 < lo <= hi (width/height), got {self.crop_ratio}")
         for name in ("perspective_p", "jitter_p"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
@@ -381,9 +388,11 @@ class ImageAugmentation(nn.Module):
         super().__init__()
         import kornia.augmentation as K
 
+        aspect = size[1] / size[0]
+        ratio = (aspect, aspect) if cfg.crop_ratio is None else tuple(cfg.crop_ratio)
         self.ops = nn.Sequential(
             K.RandomPerspective(distortion_scale=cfg.perspective, p=cfg.perspective_p),
-            K.RandomResizedCrop(size, scale=cfg.crop_scale, ratio=cfg.crop_ratio),
+            K.RandomResizedCrop(size, scale=cfg.crop_scale, ratio=ratio),
             K.ColorJitter(cfg.brightness, cfg.contrast, cfg.saturation, cfg.hue, p=cfg.jitter_p),
         )
 

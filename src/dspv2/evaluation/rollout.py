@@ -81,8 +81,13 @@ class EvalConfig:
     def __post_init__(self) -> None:
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
-        if self.videos < 0 or self.ensemble_decay < 0:
-            raise ValueError("videos and ensemble_decay must be >= 0")
+        if self.videos < 0:
+            raise ValueError(f"videos must be >= 0, got {self.videos}")
+        if not math.isfinite(self.ensemble_decay) or abs(self.ensemble_decay) > 5:
+            raise ValueError(
+                f"ensemble_decay must be a finite number in [-5, 5] (< 0 favours the newest "
+                f"predictions), got {self.ensemble_decay}"
+            )
         if (
             self.latency_ms < 0
             or self.blend_steps < 0
