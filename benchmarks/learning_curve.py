@@ -51,6 +51,8 @@ VARIANTS: dict[str, list[str]] = {
     "q595": ["policy.normalization_quantiles=[5,95]"],
     # a convolutional patch encoder instead of the random-init ViT
     "conv": ["policy.vision.backbone=conv"],
+    # each token also embeds where its voxels lie inside its 32 cm cell (mean, spread, count)
+    "conv_geom": ["policy.vision.backbone=conv", "policy.sparse.token_geometry=true"],
     "conv_noaug": ["policy.vision.backbone=conv", "dataset.image_augmentation.enabled=false"],
     # finer token cells: two sparse stages (16 cm cells, ~100-160 per frame) or one (8 cm, ~300-500)
     "cells16": ["policy.sparse.planes=[16,32]", "policy.sparse.blocks=[1,1]", "policy.sparse.max_tokens=192"],

@@ -363,6 +363,46 @@ def test_gradients_reach_every_parameter(backend):
         assert p.grad is not None and p.grad.abs().sum() > 0, name
 
 
+def test_cell_geometry_places_the_voxels_inside_their_cell():
+    """Mean, spread and count of each token cell's voxels, in cell units, for a hand-made cloud."""
+    from dspv2.models.sparse_encoder import cell_geometry
+
+    stride = 4
+    # sample 0: one voxel at the lowest corner of cell (0,0,0), two spanning cell (1,0,-1) in x;
+    # sample 1: one voxel at the highest corner of cell (0,0,0)
+    coords = torch.tensor([[0, 0, 0, 0], [0, 4, 1, -4], [0, 7, 1, -4], [1, 3, 3, 3]])
+    batch = torch.tensor([0, 0, 1])
+    cells = torch.tensor([[0, 0, 0], [1, 0, -1], [0, 0, 0]])
+    g = cell_geometry(coords, batch, cells, stride)
+    edge = 2 * (0.5 / stride) - 1  # a voxel's centre at the low edge, -0.75
+    torch.testing.assert_close(g[0], torch.tensor([edge, edge, edge, 0, 0, 0, 0.0]))
+    torch.testing.assert_close(g[2], torch.tensor([-edge, -edge, -edge, 0, 0, 0, 0.0]))
+    # x: voxels at offsets 0.5/4 and 3.5/4 -> mean 0.5 (centre, 0), std 0.375 -> 0.75
+    torch.testing.assert_close(g[1, [0, 3, 6]], torch.tensor([0.0, 0.75, math.log(2) / math.log(64)]))
+    with pytest.raises(RuntimeError, match="holds no input voxel"):
+        cell_geometry(coords, batch, torch.tensor([[0, 0, 0], [5, 5, 5], [0, 0, 0]]), stride)
+
+
+def test_token_geometry_adds_a_trained_embedding_and_keeps_positions():
+    """token_geometry adds an embedding to the tokens of the plain network (same weights otherwise),
+    leaves their positions alone, and receives gradients."""
+    cfg = _small_cfg(backend="torch", token_geometry=True)
+    torch.manual_seed(0)
+    enc = SparseEncoder(cfg, 48).eval()
+    batch = _batch(with_empty=True)
+    out = enc(batch.coords, batch.feats, batch.batch_size)
+    plain = SparseEncoder(_small_cfg(backend="torch"), 48).eval()
+    plain.load_state_dict({k: v for k, v in enc.state_dict().items() if not k.startswith("geometry_proj")})
+    ref = plain(batch.coords, batch.feats, batch.batch_size)
+    diff = (out.tokens - ref.tokens)[~out.padding_mask]
+    assert diff.abs().max() > 1e-3  # the geometry embedding is added
+    torch.testing.assert_close(out.pos, ref.pos)
+    enc.train()
+    out = enc(batch.coords, batch.feats, batch.batch_size)
+    (out.tokens * torch.randn_like(out.tokens)).sum().backward()
+    assert enc.geometry_proj.weight.grad.abs().sum() > 0
+
+
 def test_duplicate_coordinates_are_averaged():
     enc = SparseEncoder(_small_cfg(backend="torch"), 48).eval()
     coords = torch.tensor([[0, 1, 2, 3], [0, 1, 2, 3], [0, 40, 2, 3]])

@@ -40,6 +40,7 @@ stays aligned.
 
 from __future__ import annotations
 
+import math
 import numbers
 import warnings
 from dataclasses import dataclass
@@ -73,6 +74,10 @@ class SparseEncoderConfig:
     ``voxel_size`` must match the point-cloud config; it only converts cells to metres (centres).
     ``pos_offset`` / ``pos_max``: token positions (input-voxel units) are shifted and clamped to
     ``[0, pos_max - 1]`` before the sine-cosine embedding.
+    ``token_geometry`` (not in the paper; off there) adds to each token a linear embedding of where
+    its input voxels lie inside its cell: their mean and spread per axis (in cell units) and their
+    count. The cell's corner alone places a token to within a cell (16-32 cm), the convolutions
+    have to infer the rest from summed coordinates; this hands the readout the sub-cell position.
     """
 
     in_channels: int = 3
@@ -87,6 +92,7 @@ class SparseEncoderConfig:
     pos_offset: int = 400
     pos_max: int = 800
     backend: Backend = "spconv"
+    token_geometry: bool = False
 
     def __post_init__(self) -> None:
         self.planes = tuple(self.planes)
@@ -194,6 +200,38 @@ class BasicBlock(nn.Module):
         return y.replace_feature(F.relu(x.features + self.bn2(y.features)))
 
 
+GEOMETRY_FEATURES = 7  # mean (3) and spread (3) of the voxels inside a cell, and their count
+
+
+def cell_geometry(voxel_coords: Tensor, batch: Tensor, cells: Tensor, stride: int) -> Tensor:
+    """(T, 7) where the input voxels of each token cell lie: per axis the mean position in the cell
+    (-1 .. 1 edge to edge) and the standard deviation (cell units x 2), and log(count) / log(stride^3).
+
+    Every voxel's cell ``floor(v / stride)`` is one of the tokens' cells (a stride-2 level keeps
+    exactly ``unique(floor(c / 2))``), so voxels and tokens meet on one integer key.
+    """
+    v = voxel_coords[:, 1:].long()
+    vcell = torch.div(v, stride, rounding_mode="floor")
+    lo = torch.minimum(vcell.min(0).values, cells.min(0).values)
+    hi = torch.maximum(vcell.max(0).values, cells.max(0).values)
+    shape = tuple(int(e) for e in (hi - lo + 1).tolist())
+    vkey = linear_key(torch.cat([voxel_coords[:, :1].long(), vcell - lo], 1), shape)
+    tkey = linear_key(torch.cat([batch[:, None].long(), cells - lo], 1), shape)
+    ukey, inverse = torch.unique(vkey, sorted=True, return_inverse=True)
+    offset = ((v - vcell * stride).double() + 0.5) / stride  # (0, 1) inside the cell
+    n = ukey.shape[0]
+    count = offset.new_zeros(n).index_add_(0, inverse, offset.new_ones(len(v)))
+    mean = offset.new_zeros((n, 3)).index_add_(0, inverse, offset) / count[:, None]
+    var = offset.new_zeros((n, 3)).index_add_(0, inverse, (offset - mean[inverse]) ** 2) / count[:, None]
+    per_cell = torch.cat(
+        [2 * mean - 1, 2 * var.sqrt(), (count.log() / math.log(stride**3))[:, None]], 1
+    ).float()
+    where = torch.searchsorted(ukey, tkey)
+    if bool((where >= n).any()) or bool((ukey[where.clamp(max=n - 1)] != tkey).any()):
+        raise RuntimeError("sparse encoder: a token cell holds no input voxel (coordinate bookkeeping bug)")
+    return per_cell[where]
+
+
 class SparseEncoder(nn.Module):
     """Voxels of a batch of clouds -> padded, position-embedded tokens (see the module docstring)."""
 
@@ -216,6 +254,7 @@ class SparseEncoder(nn.Module):
             dim_model, cfg.pos_temperature, cfg.pos_offset, cfg.pos_max
         )
         self.empty_token = nn.Parameter(torch.randn(dim_model) * 0.02)
+        self.geometry_proj = nn.Linear(GEOMETRY_FEATURES, dim_model) if cfg.token_geometry else None
         self._warned_fallback = False
         self.cpu_inference_kernels = True  # see _backend_for
 
@@ -330,6 +369,9 @@ class SparseEncoder(nn.Module):
             batch = idx[:, 0]
             cells = idx[:, 1:] + torch.div(shift, stride, rounding_mode="floor")  # token grid, unshifted
             out = self.proj(x.features)
+            if self.geometry_proj is not None:
+                geometry = cell_geometry(voxel_coords, batch, cells, stride)
+                out = out + self.geometry_proj(geometry.to(out.dtype))
         return self._pack(batch, cells, out, batch_size)
 
     def _pack(self, batch: Tensor, cells: Tensor, feats: Tensor, batch_size: int) -> VoxelTokens:
