@@ -60,6 +60,21 @@ VARIANTS: dict[str, list[str]] = {
 }
 
 
+def split_overrides(body: str) -> list[str]:
+    """``a=1,b=[2,3]`` -> ``["a=1", "b=[2,3]"]``: commas inside brackets belong to a list value."""
+    parts, depth, start = [], 0, 0
+    for i, ch in enumerate(body):
+        if ch in "[{(":
+            depth += 1
+        elif ch in "]})":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            parts.append(body[start:i])
+            start = i + 1
+    parts.append(body[start:])
+    return [o.strip() for o in parts if o.strip()]
+
+
 def parse_cell(text: str) -> tuple[str, int, int]:
     try:
         name, demos, steps = text.split(":")
@@ -216,7 +231,7 @@ def main() -> int:
     variants = dict(VARIANTS)
     for spec in args.variant:
         name, _, body = spec.partition("=")
-        variants[name] = [o for o in body.split(",") if o]
+        variants[name] = split_overrides(body)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results = out / "results.jsonl"
