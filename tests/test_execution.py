@@ -55,9 +55,14 @@ def test_negative_decay_weights_the_newest_prediction_more_and_nonsense_is_refus
     w = np.exp(1.0 * np.arange(2))
     got = sched.next_action()[0]
     assert got == pytest.approx((w[0] * 1.0 + w[1] * 10.0) / w.sum()) and got > 5.5  # nearer the new one
+    from dspv2.evaluation.rollout import EvalConfig
+
     for bad in (float("nan"), float("inf"), 50.0):
         with pytest.raises(ValueError, match="ensemble_decay"):
             ActionScheduler(GRIPPER, horizon=4, mode="ensemble", ensemble_decay=bad)
+        with pytest.raises(ValueError, match="ensemble_decay"):
+            EvalConfig(ensemble_decay=bad)
+    assert EvalConfig(ensemble_decay=-0.3).ensemble_decay == -0.3
 
 
 def test_quaternions_are_averaged_sign_aligned():

@@ -44,6 +44,19 @@ import numpy as np
 
 Mode = Literal["open_loop", "ensemble", "async"]
 MODES: tuple[str, ...] = ("open_loop", "ensemble", "async")
+MAX_ENSEMBLE_DECAY = 5.0  # |k|: beyond it exp(k * 15) makes one prediction all of the weight
+
+
+def check_ensemble_decay(decay: float) -> float:
+    """``decay`` if it is a usable ensembling weight decay (finite, |k| <= 5), else a ValueError."""
+    if not math.isfinite(decay) or abs(decay) > MAX_ENSEMBLE_DECAY:
+        raise ValueError(
+            f"ensemble_decay must be a finite number in [-{MAX_ENSEMBLE_DECAY:g}, {MAX_ENSEMBLE_DECAY:g}] "
+            f"(< 0 favours the newest predictions), got {decay}"
+        )
+    return float(decay)
+
+
 _KIND_DIMS = {"se2_delta": 3, "pose": 7, "scalar": 1}
 
 
@@ -162,8 +175,7 @@ class ActionScheduler:
             )
         if blend_steps < 0:
             raise ValueError(f"blend_steps must be >= 0, got {blend_steps}")
-        if not math.isfinite(ensemble_decay) or abs(ensemble_decay) > 5:
-            raise ValueError(f"ensemble_decay must be a finite number in [-5, 5], got {ensemble_decay}")
+        check_ensemble_decay(ensemble_decay)
         self.layout, self.horizon, self.n_action_steps = layout, int(horizon), n_action_steps
         self.mode, self.decay, self.request_at, self.blend_steps = (
             mode,

@@ -34,7 +34,14 @@ from tqdm.auto import tqdm
 
 from dspv2.configs import ConfigError, to_dict
 from dspv2.evaluation.report import bar_chart, markdown_table, stage_rates, write_json
-from dspv2.execution import ActionLayout, ActionScheduler, SimulatedLatency, latency_steps, seam_jumps
+from dspv2.execution import (
+    ActionLayout,
+    ActionScheduler,
+    SimulatedLatency,
+    check_ensemble_decay,
+    latency_steps,
+    seam_jumps,
+)
 from dspv2.observation import ObservationProcessor, ObservationSpec
 from dspv2.policies.base import Policy
 
@@ -83,11 +90,7 @@ class EvalConfig:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
         if self.videos < 0:
             raise ValueError(f"videos must be >= 0, got {self.videos}")
-        if not math.isfinite(self.ensemble_decay) or abs(self.ensemble_decay) > 5:
-            raise ValueError(
-                f"ensemble_decay must be a finite number in [-5, 5] (< 0 favours the newest "
-                f"predictions), got {self.ensemble_decay}"
-            )
+        check_ensemble_decay(self.ensemble_decay)
         if (
             self.latency_ms < 0
             or self.blend_steps < 0
