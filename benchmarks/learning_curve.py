@@ -54,6 +54,12 @@ VARIANTS: dict[str, list[str]] = {
     # each token also embeds where its voxels lie inside its 32 cm cell (mean, spread, count)
     "conv_geom": ["policy.vision.backbone=conv", "policy.sparse.token_geometry=true"],
     "conv_noaug": ["policy.vision.backbone=conv", "dataset.image_augmentation.enabled=false"],
+    # the same with the whole state hidden in 20 % of the samples instead of 50 %
+    "conv_noaug_sd02": [
+        "policy.vision.backbone=conv",
+        "dataset.image_augmentation.enabled=false",
+        "policy.state_encoder.dropout_prob=0.2",
+    ],
     # the same with the head camera only (no wrist or torso views): 1.6x faster steps
     "conv_noaug_head": [
         "policy.vision.backbone=conv",
