@@ -192,6 +192,11 @@ def run_cell(
             "grasp_window": {
                 m: {k: v["mean"] for k, v in g["grasp"].items()} for m, g in diag["errors"].items()
             },
+            # the first step alone (older diagnose reports lack it)
+            "grasp_window_next": {
+                m: {k: v["mean"] for k, v in g.get("grasp_next", {}).items()}
+                for m, g in diag["errors"].items()
+            },
         },
         "timings": timings,
         "machine": machine(),

@@ -76,6 +76,16 @@ def test_an_untrained_policy_is_flagged_and_the_report_is_written(tmp_path):
     saved = json.loads((tmp_path / "d" / "diagnose.json").read_text())
     assert set(saved["errors"]) == {"policy", "hold"}
     assert "left_arm.pos_cm" in saved["errors"]["policy"]["all"]
+    # the first step alone: for "hold" that is how far each frame's arm is from its next command
+    arm = EMB.slice("left_arm")
+    gaps = []
+    for i in range(2):
+        ep = make_synthetic_episode(12, (28, 28), seed=i)
+        frames = (np.arange(12) % 4 == 0) | grasp_frames(ep.action, EMB, fps=10.0)  # frame_stride 4
+        gap = np.linalg.norm(ep.state[:, arm][:, :3] - ep.action[:, arm][:, :3], axis=1)
+        gaps.append(100 * gap[frames])
+    next_err = saved["errors"]["hold"]["all_next"]["left_arm.pos_cm"]["mean"]
+    assert next_err == pytest.approx(np.concatenate(gaps).mean(), rel=1e-6)
     assert (tmp_path / "d" / "diagnose.png").stat().st_size > 10_000
     with pytest.raises(FileNotFoundError, match="no episode files"):
         diagnose(DiagnoseConfig(checkpoint=str(ckpt), episodes=str(tmp_path / "d"), progress=False))

@@ -14,7 +14,10 @@ each predicted step is compared with the recorded action of the same step:
 The normalized MSE is taken on the policy's features before they are decoded (the training loss's
 space, rotations as 6-D vectors), so it matches the validation loss. Errors are reported over all
 frames and over the **grasp window** (from 2 s before to 0.5 s after
-each recorded gripper closing), where a few cm decide success. Two references sit beside the policy:
+each recorded gripper closing), where a few cm decide success, each for the whole chunk and for its
+first step alone (``all_next``, ``grasp_next``: the action executed next; the whole chunk's error
+also contains how uncertain the demonstrations' timing is over the horizon). Two references sit
+beside the policy:
 
 - ``hold``: predict the current state for every step (the chassis stands still), which a policy
   that has learned nothing but "stay near where you are" matches;
@@ -292,7 +295,9 @@ def diagnose(cfg: DiagnoseConfig) -> dict[str, Any]:
     blind_s = time.perf_counter() - t0
 
     methods = ["policy", "hold"] + (["blind"] if blind else [])
-    errors: dict[str, dict[str, dict[str, list[np.ndarray]]]] = {m: {"all": {}, "grasp": {}} for m in methods}
+    errors: dict[str, dict[str, dict[str, list[np.ndarray]]]] = {
+        m: {g: {} for g in ("all", "grasp", "all_next", "grasp_next")} for m in methods
+    }
     norm_mse: dict[str, list[float]] = {m: [] for m in methods}
     frames_done = 0
     scene_effect: list[float] = []
@@ -329,6 +334,7 @@ def diagnose(cfg: DiagnoseConfig) -> dict[str, Any]:
                     for key, v in errs.items():
                         for group in ("all", "grasp") if grasp[t] else ("all",):
                             errors[m][group].setdefault(key, []).append(v[valid])
+                            errors[m][f"{group}_next"].setdefault(key, []).append(v[:1])
                     norm_mse[m].append(float(((p_n[valid] - tgt_n) ** 2).mean()))
                 frames_done += 1
     report: dict[str, Any] = {
