@@ -336,6 +336,30 @@ class FeatureLayout:
         self.embodiment.component(name)
         return self.slices()[name]
 
+    def position_indices(self) -> list[int]:
+        """Feature entries holding a pose component's position (x, y, z in the base frame)."""
+        return [
+            i
+            for c, s in zip(self.embodiment.components, self.slices().values())
+            if c.kind == "pose"
+            for i in range(s.start, s.start + 3)
+        ]
+
+    def relative_to(self, action_feats: Any, state_feats: Any, inverse: bool = False) -> Any:
+        """Action features (..., T, F) with each pose position taken relative to the state's (..., F).
+
+        Only positions move: orientations, grippers and the chassis deltas are returned as they are.
+        ``inverse=True`` adds the state's positions back (relative -> absolute).
+        """
+        mask = np.zeros(self.dim)
+        mask[self.position_indices()] = 1.0
+        if geometry._is_torch(state_feats):
+            import torch
+
+            mask = torch.as_tensor(mask, dtype=state_feats.dtype, device=state_feats.device)
+        offset = (state_feats * mask)[..., None, :]
+        return action_feats + offset if inverse else action_feats - offset
+
     def state_indices(self) -> list[int]:
         """Feature entries the policy sees as state: everything but the chassis."""
         skip = self.embodiment.chassis

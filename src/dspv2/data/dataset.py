@@ -42,7 +42,7 @@ from dspv2.constants import (
     SIM_CAMERA_MODEL,
 )
 from dspv2.embodiment import Embodiment
-from dspv2.normalization import NormalizationStats, feature_stats
+from dspv2.normalization import NormalizationStats, compute_stats, feature_stats
 from dspv2.observation import ObservationSpec, resize_images, sample_points
 from dspv2.pointcloud import collate_voxels, crop_mask
 
@@ -427,6 +427,18 @@ def split_episodes(names: Sequence[str], cfg: DatasetConfig, seed: int) -> tuple
     return train, val
 
 
+def relative_chunk_features(policy_config: Any, state: np.ndarray, action: np.ndarray) -> np.ndarray:
+    """Every training target of one episode for ``action_positions='relative'``, flattened (N * T, F):
+    the chunk of each frame (clipped at the episode's end) relative to that frame's state."""
+    features = policy_config.features
+    start, horizon = policy_config.action_window
+    n = len(state)
+    idx = np.clip(np.arange(n)[:, None] + start + np.arange(horizon)[None], 0, n - 1)
+    chunks = features.encode(np.asarray(action, np.float64)[idx])  # (N, T, F)
+    rel = features.relative_to(chunks, features.encode(np.asarray(state, np.float64)))
+    return rel.reshape(-1, features.dim)
+
+
 def build_datasets(
     cfg: DatasetConfig, policy_config: Any, seed: int
 ) -> tuple[ChunkDataset, ChunkDataset | None, NormalizationStats]:
@@ -442,6 +454,15 @@ def build_datasets(
     actions = np.concatenate([cache.arrays(n, "action") for n in train_names])
     lo, hi = policy_config.normalization_quantiles
     stats = feature_stats(policy_config.features, states, actions, lo, hi, cfg.stats_range_floor)
+    if getattr(policy_config, "action_positions", "absolute") == "relative":
+        # the targets are chunks relative to their frame's state: describe those, not the poses
+        rel = [
+            relative_chunk_features(policy_config, cache.arrays(n, "state"), cache.arrays(n, "action"))
+            for n in train_names
+        ]
+        stats.features[ACTION] = compute_stats(
+            np.concatenate(rel), low_q=lo, high_q=hi, range_floor=cfg.stats_range_floor
+        )
     train = ChunkDataset(cache, train_names, policy_config, cfg, seed, train=True)
     val = ChunkDataset(cache, val_names, policy_config, cfg, seed, train=False) if val_names else None
     return train, val, stats

@@ -164,7 +164,9 @@ def fit_blind_baseline(policy: Any, episodes: list[tuple[np.ndarray, np.ndarray]
             xs.append(state[t])
             ys.append(target_chunk(action, t, horizon, emb)[0])
     x = policy.policy_state(policy.normalize("state", torch.as_tensor(np.stack(xs))))
-    y = policy.normalize("action", torch.as_tensor(np.stack(ys))).flatten(1)
+    y = policy.normalize(
+        "action", torch.as_tensor(np.stack(ys)), state=torch.as_tensor(np.stack(xs))
+    ).flatten(1)
     g = torch.Generator().manual_seed(0)
     net = nn.Sequential(nn.Linear(x.shape[1], 256), nn.GELU(), nn.Linear(256, 256), nn.GELU())
     net.append(nn.Linear(256, y.shape[1]))
@@ -183,7 +185,7 @@ def fit_blind_baseline(policy: Any, episodes: list[tuple[np.ndarray, np.ndarray]
     def predict(state: np.ndarray) -> tuple[np.ndarray, torch.Tensor]:
         s = policy.policy_state(policy.normalize("state", torch.as_tensor(state[None])))
         feats = net(s).view(1, horizon, -1)
-        return policy.unnormalize_actions(feats)[0].double().numpy(), feats[0]
+        return policy.unnormalize_actions(feats, torch.as_tensor(state[None]))[0].double().numpy(), feats[0]
 
     return predict
 
@@ -314,10 +316,11 @@ def diagnose(cfg: DiagnoseConfig) -> dict[str, Any]:
                 batch = processor(_frames(reader, spec, t))
                 feats = policy.predict_action_features(batch)[0, policy.config.first_executed :].cpu()
                 hold = hold_chunk(emb, state[t], horizon)
+                current = torch.as_tensor(state[t])
                 # (robot units, normalized features): the features are the training loss's space
                 preds = {
-                    "policy": (policy.unnormalize_actions(feats).double().numpy(), feats),
-                    "hold": (hold, policy.normalize("action", torch.as_tensor(hold))),
+                    "policy": (policy.unnormalize_actions(feats, current).double().numpy(), feats),
+                    "hold": (hold, policy.normalize("action", torch.as_tensor(hold), state=current)),
                 }
                 if blind:
                     preds["blind"] = blind(state[t])
@@ -328,7 +331,7 @@ def diagnose(cfg: DiagnoseConfig) -> dict[str, Any]:
                         0, policy.config.first_executed :
                     ]
                     scene_effect.append(float(((f_other.cpu() - feats)[valid] ** 2).mean()))
-                tgt_n = policy.normalize("action", torch.as_tensor(target[valid]))
+                tgt_n = policy.normalize("action", torch.as_tensor(target[valid]), state=current)
                 for m, (p, p_n) in preds.items():
                     errs = component_errors(emb, p, target)
                     for key, v in errs.items():

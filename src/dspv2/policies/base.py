@@ -97,6 +97,12 @@ class PolicyConfig(ChoiceRegistry):
         observation: which cameras, image size, point cloud settings the method consumes; the same
             spec drives the training cache reader and live inference, and is saved with the weights.
         optimizer: the method's training preset.
+        action_positions: ``absolute`` (the paper: each pose component's position in the base
+            frame) or ``relative``: the network regresses each position in the chunk minus the
+            current state's position of that component; orientations, grippers and chassis deltas
+            are unchanged, inputs and outputs stay absolute robot vectors. Zero then means "stay
+            where you are", and the normalization range is the motion over one chunk (centimetres)
+            instead of the workspace (a metre): openpi's delta actions, UMI's relative trajectories.
     """
 
     embodiment: Embodiment = field(default_factory=lambda: get_embodiment("s1"))
@@ -109,8 +115,13 @@ class PolicyConfig(ChoiceRegistry):
     image_augmentation: bool = True
     observation: ObservationSpec = field(default_factory=ObservationSpec)
     optimizer: OptimizerPreset = field(default_factory=OptimizerPreset)
+    action_positions: Literal["absolute", "relative"] = "absolute"
 
     def __post_init__(self) -> None:
+        if self.action_positions not in ("absolute", "relative"):
+            raise ValueError(
+                f"action_positions must be 'absolute' or 'relative', got {self.action_positions!r}"
+            )
         if self.chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1, got {self.chunk_size}")
         if self.n_obs_steps < 1:
@@ -241,17 +252,43 @@ class Policy(nn.Module, abc.ABC):
     def forward(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
         self.validate_batch(batch, training=True)
         batch = dict(batch)
-        batch[OBS_STATE] = self.normalize(OBS_STATE, batch[OBS_STATE])
-        batch[ACTION] = self.normalize(ACTION, batch[ACTION])
+        state = batch[OBS_STATE]
+        batch[OBS_STATE] = self.normalize(OBS_STATE, state)
+        batch[ACTION] = self.normalize(ACTION, batch[ACTION], state=state)
         return self.compute_loss(batch)
 
-    def normalize(self, key: str, vec: torch.Tensor) -> torch.Tensor:
-        """Robot vectors (..., D) -> normalized features (..., F) (encoded in float64, then float32)."""
-        return self.normalizers[key].normalize(self.features.encode(vec.double()).float())
+    def _current_state_features(self, state: torch.Tensor | None) -> torch.Tensor:
+        """Features (..., F) of the current frame's state: what relative action positions refer to."""
+        if state is None:
+            raise ValueError(
+                f"{self.name}: action_positions='relative' needs the current state (robot vector) to "
+                "turn actions into network targets and back; pass state="
+            )
+        state = torch.as_tensor(state)
+        if self.config.n_obs_steps > 1:
+            state = state[..., -1, :]  # (B, To, D): the newest frame
+        return self.features.encode(state.double())
 
-    def unnormalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
-        """Normalized action features (..., F) -> robot vectors (..., D), standardized."""
-        return self.features.decode(self.normalizers[ACTION].unnormalize(actions.float()).double())
+    def normalize(self, key: str, vec: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
+        """Robot vectors (..., D) -> normalized features (..., F) (encoded in float64, then float32).
+
+        Actions (..., T, D) need the current ``state`` (..., D) when ``action_positions='relative'``.
+        """
+        feats = self.features.encode(vec.double())
+        if key == ACTION and self.config.action_positions == "relative":
+            feats = self.features.relative_to(feats, self._current_state_features(state))
+        return self.normalizers[key].normalize(feats.float())
+
+    def unnormalize_actions(self, actions: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
+        """Normalized action features (..., T, F) -> robot vectors (..., T, D), standardized.
+
+        ``state`` (..., D): the observation's robot state, needed when ``action_positions='relative'``.
+        """
+        feats = self.normalizers[ACTION].unnormalize(actions.float()).double()
+        if self.config.action_positions == "relative":
+            current = self._current_state_features(state).to(feats.device)
+            feats = self.features.relative_to(feats, current, inverse=True)
+        return self.features.decode(feats)
 
     @property
     def inference_precision(self) -> str:
@@ -269,7 +306,8 @@ class Policy(nn.Module, abc.ABC):
         ``precision``: ``fp32`` or ``bf16`` (default: ``inference_precision``); normalization and the
         returned actions are fp32 either way.
         """
-        return self.unnormalize_actions(self.predict_action_features(obs, precision)).float()
+        feats = self.predict_action_features(obs, precision)
+        return self.unnormalize_actions(feats, obs[OBS_STATE]).float()
 
     @torch.no_grad()
     def predict_action_features(
