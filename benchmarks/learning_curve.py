@@ -60,6 +60,12 @@ VARIANTS: dict[str, list[str]] = {
         "dataset.image_augmentation.enabled=false",
         "policy.state_encoder.dropout_prob=0.2",
     ],
+    # the same with pose positions learned relative to the current state (action_positions)
+    "conv_noaug_rel": [
+        "policy.vision.backbone=conv",
+        "dataset.image_augmentation.enabled=false",
+        "policy.action_positions=relative",
+    ],
     # the same with the head camera only (no wrist or torso views): 1.6x faster steps
     "conv_noaug_head": [
         "policy.vision.backbone=conv",
