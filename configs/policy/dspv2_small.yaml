@@ -7,6 +7,7 @@ chunk_size: 16
 n_action_steps: 16
 n_obs_steps: 1
 rotation: rot6d
+action_positions: absolute  # relative: pose positions learned relative to the current state (docs/dspv2.md)
 normalization: min_max_01
 normalization_quantiles: [0.0, 100.0]
 image_augmentation: true
