@@ -450,16 +450,14 @@ def build_datasets(
     cache = CacheIndex(cfg.cache_dir)
     names = cache.names[: cfg.max_episodes] if cfg.max_episodes else cache.names
     train_names, val_names = split_episodes(names, cfg, seed)
-    states = np.concatenate([cache.arrays(n, "state") for n in train_names])
-    actions = np.concatenate([cache.arrays(n, "action") for n in train_names])
+    per_episode = [(cache.arrays(n, "state"), cache.arrays(n, "action")) for n in train_names]
+    states = np.concatenate([s for s, _ in per_episode])
+    actions = np.concatenate([a for _, a in per_episode])
     lo, hi = policy_config.normalization_quantiles
     stats = feature_stats(policy_config.features, states, actions, lo, hi, cfg.stats_range_floor)
     if getattr(policy_config, "action_positions", "absolute") == "relative":
         # the targets are chunks relative to their frame's state: describe those, not the poses
-        rel = [
-            relative_chunk_features(policy_config, cache.arrays(n, "state"), cache.arrays(n, "action"))
-            for n in train_names
-        ]
+        rel = [relative_chunk_features(policy_config, s, a) for s, a in per_episode]
         stats.features[ACTION] = compute_stats(
             np.concatenate(rel), low_q=lo, high_q=hi, range_floor=cfg.stats_range_floor
         )
