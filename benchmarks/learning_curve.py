@@ -66,6 +66,19 @@ VARIANTS: dict[str, list[str]] = {
         "dataset.image_augmentation.enabled=false",
         "policy.action_positions=relative",
     ],
+    # relative positions with the state always visible (whole-state dropout off) or hidden in 20 %
+    "conv_noaug_rel_sd0": [
+        "policy.vision.backbone=conv",
+        "dataset.image_augmentation.enabled=false",
+        "policy.action_positions=relative",
+        "policy.state_encoder.dropout_prob=0.0",
+    ],
+    "conv_noaug_rel_sd02": [
+        "policy.vision.backbone=conv",
+        "dataset.image_augmentation.enabled=false",
+        "policy.action_positions=relative",
+        "policy.state_encoder.dropout_prob=0.2",
+    ],
     # the same with the head camera only (no wrist or torso views): 1.6x faster steps
     "conv_noaug_head": [
         "policy.vision.backbone=conv",

@@ -287,9 +287,10 @@ def _reference_depth_to_voxels(depth, intrinsics, T, cfg):
     return coords, feats
 
 
-@pytest.mark.parametrize("voxel_size", [0.005, 0.01])
+@pytest.mark.parametrize("voxel_size", [0.005, 0.01, 0.02])
 def test_full_resolution_head_depth_matches_the_reference_chain(voxel_size):
-    """A 1280x720 floor-and-table depth image (the benchmark's scene): same voxels, same means."""
+    """A 1280x720 floor-and-table depth image (the benchmark's scene): same voxels, same means
+    (5 mm and 1 cm take the sort path, 2 cm the dense-grid path)."""
     import sys
     from pathlib import Path
 
@@ -302,10 +303,31 @@ def test_full_resolution_head_depth_matches_the_reference_chain(voxel_size):
     ref_coords, ref_feats = _reference_depth_to_voxels(
         scene["depth"], scene["intrinsics"], scene["T_base_cam"], cfg
     )
-    assert len(coords) > 30_000
+    assert len(coords) > 10_000
     np.testing.assert_array_equal(coords, ref_coords)
     # float32 features: half an ulp is 1.2e-7 for the metres in [2, 4) that the 3 m crop keeps
     np.testing.assert_allclose(feats, ref_feats, rtol=0, atol=1.25e-7)
+
+
+def test_dense_grid_and_sort_paths_give_identical_bits(monkeypatch):
+    """The two ways of finding the cells (bincount over the bounding grid, or one sort) must agree to
+    the bit, so that a cache and live inference never differ by which path a cloud happened to take."""
+    import dspv2.pointcloud as pc
+
+    rng = np.random.default_rng(4)
+    pts = np.concatenate([rng.normal(0.0, 0.3, (20000, 3)), rng.uniform(-1, 1, (500, 3)) + 0.004])
+    pts = np.hstack([pts, rng.uniform(0, 1, (len(pts), 3))])  # extra channels are averaged too
+    columns = [pts[:, j].copy() for j in range(6)]
+    cells = np.floor(pts[:, :3] / 0.05).astype(np.int64)
+    grid = np.prod(cells.max(0) - cells.min(0) + 1)
+    assert grid <= pc.DENSE_CELLS_PER_POINT * len(pts) + pc.DENSE_CELLS_MIN  # the dense path by default
+    dense = pc._voxelize_columns(columns, 0.05)
+    monkeypatch.setattr(pc, "DENSE_CELLS_PER_POINT", 0)
+    monkeypatch.setattr(pc, "DENSE_CELLS_MIN", 0)
+    sorted_path = pc._voxelize_columns(columns, 0.05)
+    np.testing.assert_array_equal(dense[0], sorted_path[0])
+    assert dense[1].tobytes() == sorted_path[1].tobytes()
+    np.testing.assert_array_equal(dense[0], np.unique(cells, axis=0))
 
 
 def test_voxelize_far_apart_points_takes_the_lexsort_path():

@@ -295,12 +295,21 @@ def voxelize(points: np.ndarray, voxel_size: float = 0.005) -> tuple[np.ndarray,
     return _voxelize_columns([pts[:, j] for j in range(c)], voxel_size)
 
 
+# dense-grid voxelization (no sort) while the cloud's bounding grid has at most this many cells per
+# point (plus a floor for small clouds): its bincount arrays then stay a small multiple of the input
+DENSE_CELLS_PER_POINT = 4
+DENSE_CELLS_MIN = 1 << 16
+
+
 def _voxelize_columns(columns: Sequence[np.ndarray], voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
     """:func:`voxelize` on per-channel float64 arrays (x, y, z first; finite, at least one point).
 
-    One sort of an int64 per point that packs the cell key (lexicographic in x, y, z) above the
-    point's index; the per-cell means are then ``bincount`` sums over the points in input order,
-    the same additions in the same order as a ``np.unique``-based voxelization (identical bits).
+    The cell key is lexicographic in (x, y, z) over the cloud's bounding grid. When that grid has
+    at most ~4 cells per point (a 2 cm grid over a workspace crop), the cells are bins of one
+    ``bincount`` per channel, with no sort (about 2x faster on a 1280x720 depth); otherwise one
+    sort of an int64 per point that packs the key above the point's index. Either way the per-cell
+    means are ``bincount`` sums over the points in input order: the same additions in the same
+    order as a ``np.unique``-based voxelization (identical bits, same output order).
     """
     n = len(columns[0])
     cells = [np.floor(col / voxel_size) for col in columns[:3]]
@@ -310,8 +319,21 @@ def _voxelize_columns(columns: Sequence[np.ndarray], voxel_size: float) -> tuple
     cells = [v.astype(np.int64) for v in cells]
     lo = [int(v.min()) for v in cells]
     extent = [int(v.max()) - low + 1 for v, low in zip(cells, lo)]
+    num_cells = extent[0] * extent[1] * extent[2]
+    if num_cells <= DENSE_CELLS_PER_POINT * n + DENSE_CELLS_MIN:
+        key = ((cells[0] - lo[0]) * extent[1] + (cells[1] - lo[1])) * extent[2] + (cells[2] - lo[2])
+        counts = np.bincount(key, minlength=num_cells)
+        occupied = np.flatnonzero(counts)
+        feats = np.empty((len(occupied), len(columns)), np.float64)
+        for j, col in enumerate(columns):
+            feats[:, j] = np.bincount(key, weights=col, minlength=num_cells)[occupied]
+        feats /= counts[occupied][:, None]
+        xy, z = np.divmod(occupied, extent[2])
+        x, y = np.divmod(xy, extent[1])
+        coords = np.stack([x + lo[0], y + lo[1], z + lo[2]], axis=1)
+        return coords.astype(np.int32), feats.astype(np.float32)
     index_bits = max(1, (n - 1).bit_length())
-    if extent[0] * extent[1] * extent[2] < 2 ** (62 - index_bits):
+    if num_cells < 2 ** (62 - index_bits):
         key = ((cells[0] - lo[0]) * extent[1] + (cells[1] - lo[1])) * extent[2] + (cells[2] - lo[2])
         packed = np.sort((key << index_bits) | np.arange(n, dtype=np.int64))
         order = packed & ((1 << index_bits) - 1)
