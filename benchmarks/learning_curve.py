@@ -79,6 +79,14 @@ VARIANTS: dict[str, list[str]] = {
         "policy.action_positions=relative",
         "policy.state_encoder.dropout_prob=0.2",
     ],
+    # rel_sd0 with the Dense Head's latents starting from the state token instead of zeros
+    "conv_noaug_rel_sd0_start": [
+        "policy.vision.backbone=conv",
+        "dataset.image_augmentation.enabled=false",
+        "policy.action_positions=relative",
+        "policy.state_encoder.dropout_prob=0.0",
+        "policy.head.start_token=state",
+    ],
     # the same with the head camera only (no wrist or torso views): 1.6x faster steps
     "conv_noaug_head": [
         "policy.vision.backbone=conv",

@@ -148,8 +148,35 @@ def test_padded_condition_tokens_cannot_change_the_actions():
     assert not torch.allclose(head(cond3, pad)[0], out[0])
 
 
+def test_state_start_token_is_the_last_condition_token(monkeypatch):
+    """``start_token="state"``: level 1 refines two copies of the last condition token (DSPv2's state
+    token), so the latents start from the robot's state; a padded last token is refused."""
+    head = make_head(8, k=3, start_token="state").eval()
+    assert "start" not in head.state_dict()
+    first_inputs: list[torch.Tensor] = []
+    original = head._refine
+
+    def spy(h, level, cond, mask):
+        if level == 1:
+            first_inputs.append(h.detach().clone())
+        return original(h, level, cond, mask)
+
+    monkeypatch.setattr(head, "_refine", spy)
+    cond = torch.randn(2, 3, D)
+    out = head(cond)
+    torch.testing.assert_close(first_inputs[0], cond[:, -1:].expand(2, 2, D))
+    cond2 = cond.clone()
+    cond2[:, -1] += torch.randn(D)  # the start token feeds every latent: the output moves with it
+    assert not torch.allclose(head(cond2), out)
+    pad = torch.zeros(2, 3, dtype=torch.bool)
+    pad[1, -1] = True
+    with pytest.raises(ValueError, match="last condition token"):
+        head(cond, pad)
+
+
 @pytest.mark.parametrize(
-    "options", [{}, {"start_token": "learned", "level_embedding": True, "norm_first": True}]
+    "options",
+    [{}, {"start_token": "learned", "level_embedding": True, "norm_first": True}, {"start_token": "state"}],
 )
 def test_head_can_overfit_fixed_targets(options):
     torch.manual_seed(0)

@@ -26,7 +26,9 @@ Differences from the authors' BERT-based head (each documented where it is imple
 - Condition tokens have their own learned slot embeddings (ids 0..K-1), so they do not shift between
   levels as the authors' BERT position ids did (they were numbered after the action tokens).
 - Optional per-level embedding (``level_embedding``; off by default, as the authors).
-- Start token: zeros (authors, default) or a learned vector (``start_token="learned"``).
+- Start token: zeros (authors, default), a learned vector (``start_token="learned"``), or the last
+  condition token (``start_token="state"``: DSPv2 puts the state token F_S there), so that every
+  latent starts from the robot's current state instead of a constant and the passes refine it.
 - Condition tokens may come with a padding mask (all-tokens readout).
 - Loss: MSE on the final level (authors, default) or per-level keyframe supervision
   (``loss="per_level"``), both ignoring steps past the episode end (``action_is_pad``).
@@ -50,7 +52,7 @@ from dspv2.models.transformer import (
     init_weights,
 )
 
-StartToken = Literal["zeros", "learned"]
+StartToken = Literal["zeros", "learned", "state"]
 HeadLoss = Literal["final", "per_level"]
 
 
@@ -67,8 +69,8 @@ class DenseHeadConfig(TransformerStackConfig):
         super().__post_init__()
         if self.num_layers < 1:
             raise ValueError(f"num_layers must be >= 1, got {self.num_layers}")
-        if self.start_token not in ("zeros", "learned"):
-            raise ValueError(f"start_token must be 'zeros' or 'learned', got {self.start_token!r}")
+        if self.start_token not in ("zeros", "learned", "state"):
+            raise ValueError(f"start_token must be 'zeros', 'learned' or 'state', got {self.start_token!r}")
         if self.loss not in ("final", "per_level"):
             raise ValueError(f"loss must be 'final' or 'per_level', got {self.loss!r}")
 
@@ -185,7 +187,14 @@ class DenseHead(nn.Module):
         key_padding_mask = None
         if cond_padding_mask is not None:
             action_keys = torch.zeros(B, self.max_len, dtype=torch.bool, device=cond.device)
-        h = self.start.to(cond.dtype).expand(B, 1, self.dim_model)
+        if self.cfg.start_token == "state":
+            if cond_padding_mask is not None and bool(cond_padding_mask[:, -1].any()):
+                raise ValueError(
+                    "start_token='state' starts from the last condition token, which is padding here"
+                )
+            h = cond[:, -1:]
+        else:
+            h = self.start.to(cond.dtype).expand(B, 1, self.dim_model)
         levels = []
         self.last_num_passes = 0
         for level in range(1, self.passes + 1):
