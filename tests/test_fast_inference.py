@@ -294,3 +294,31 @@ def test_bf16_works_for_a_baseline_policy():
         policy.generator = torch.Generator().manual_seed(0)
         chunks[precision] = _network_chunk(policy, obs, precision)
     assert (chunks["bf16"] - chunks["fp32"]).abs().max() < 0.1
+
+
+def test_bf16_on_a_cpu_without_bf16_instructions_warns_once(monkeypatch):
+    """Emulated bf16 is far slower than fp32 (85x on an AVX2 EPYC): the user is told, once."""
+    import warnings
+
+    from dspv2.policies import precision as P
+    from tests_helpers import tiny_dp3_policy
+
+    policy = tiny_dp3_policy().eval()
+    cfg = policy.config
+    obs = {
+        OBS_STATE: torch.rand(1, cfg.n_obs_steps, 33),
+        "points": torch.rand(1, cfg.n_obs_steps, cfg.observation.num_points, cfg.observation.point_channels),
+    }
+    P._warn_slow_cpu_bf16.cache_clear()
+    monkeypatch.setattr(P, "cpu_has_fast_bf16", lambda: False)
+    with pytest.warns(RuntimeWarning, match="AVX512-BF16"):
+        policy.predict_action_chunk(obs, precision="bf16")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        policy.predict_action_chunk(obs, precision="bf16")  # once per process
+        policy.predict_action_chunk(obs, precision="fp32")
+    P._warn_slow_cpu_bf16.cache_clear()
+    monkeypatch.setattr(P, "cpu_has_fast_bf16", lambda: True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        policy.predict_action_chunk(obs, precision="bf16")

@@ -14,14 +14,18 @@ per projection instead of three), and a module can keep parts of itself in fp32 
 layer, which reads xyz in metres, and everything that only spconv would run: spconv 2.3 has no bf16).
 
 On a CPU with AMX (Sapphire Rapids and later) bf16 matrix products run several times faster than
-fp32; on CUDA, bf16 uses the tensor cores. Elsewhere bf16 may be slower than fp32.
+fp32; on CUDA, bf16 uses the tensor cores. A CPU without AMX or AVX512-BF16 emulates bf16: on a
+2-core AVX2 AMD EPYC a 1024^2 matrix product ran 85x slower in bf16 than in fp32 (0.9 vs 79
+GFLOP/s), so asking for bf16 there warns once (:func:`cpu_has_fast_bf16`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import copy
+import functools
 import itertools
+import warnings
 from collections.abc import Iterator
 from typing import Any, Literal
 
@@ -37,6 +41,26 @@ def check_precision(value: Any) -> str:
     if value not in PRECISIONS:
         raise ValueError(f"precision must be one of {list(PRECISIONS)}, got {value!r}")
     return value
+
+
+def cpu_has_fast_bf16() -> bool:
+    """Whether this CPU has bf16 matrix instructions (AMX tiles or AVX512-BF16) that torch uses."""
+    probes = (
+        getattr(torch.cpu, "_is_amx_tile_supported", None),
+        getattr(torch.cpu, "_is_avx512_bf16_supported", None),
+    )
+    return any(bool(probe()) for probe in probes if probe is not None)
+
+
+@functools.cache
+def _warn_slow_cpu_bf16() -> None:
+    warnings.warn(
+        "bf16 inference on a CPU without AMX or AVX512-BF16: torch emulates bf16 here, which is much "
+        "slower than fp32 (85x for matrix products on a 2-core AVX2 EPYC); use precision='fp32' "
+        "on this machine",
+        RuntimeWarning,
+        stacklevel=3,
+    )
 
 
 def weights_signature(model: nn.Module) -> tuple[tuple[int, int], ...]:
@@ -124,6 +148,8 @@ def network_precision(owner: nn.Module, precision: str, attribute: str = "model"
     device = tensor.device if tensor is not None else torch.device("cpu")
     if device.type not in ("cpu", "cuda"):
         raise ValueError(f"precision {precision!r} runs on CPU or CUDA, not on {device.type}")
+    if device.type == "cpu" and not cpu_has_fast_bf16():
+        _warn_slow_cpu_bf16()
     copies = owner.__dict__.setdefault("_inference_copies", InferenceCopies())
     dtype = DTYPES[precision]
     owner._modules[attribute] = copies.get(fp32, dtype)
