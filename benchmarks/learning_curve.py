@@ -79,6 +79,12 @@ VARIANTS: dict[str, list[str]] = {
         "policy.action_positions=relative",
         "policy.state_encoder.dropout_prob=0.2",
     ],
+    # conv_noaug with the Dense Head's latents starting from the state token instead of zeros
+    "conv_noaug_start": [
+        "policy.vision.backbone=conv",
+        "dataset.image_augmentation.enabled=false",
+        "policy.head.start_token=state",
+    ],
     # rel_sd0 with the Dense Head's latents starting from the state token instead of zeros
     "conv_noaug_rel_sd0_start": [
         "policy.vision.backbone=conv",
