@@ -79,15 +79,17 @@ VARIANTS: dict[str, list[str]] = {
         "policy.action_positions=relative",
         "policy.state_encoder.dropout_prob=0.2",
     ],
-    # conv_noaug with the scene moved relative to the base by a random planar motion per sample (cloud and
-    # every pose label alike; the images stay): at grasp time the basket lies within a few cm of one
-    # place in the base frame, so the policy can place its hands there without reading the cloud
+    # conv_noaug with the scene moved relative to the base by a random planar motion per sample (the
+    # cloud and the hands' pose labels alike; torso, head, chassis and images stay): at grasp time the
+    # hands' targets in the base frame vary by 2.5 mm laterally across 100 demonstrations, so the
+    # policy can place its hands there without reading the cloud
     "conv_noaug_pcaug": [
         "policy.vision.backbone=conv",
         "dataset.image_augmentation.enabled=false",
         "dataset.pointcloud_augmentation.enabled=true",
         "dataset.pointcloud_augmentation.translation=0.04",
         "dataset.pointcloud_augmentation.yaw_degrees=5",
+        "dataset.pointcloud_augmentation.poses=[left_arm,right_arm]",
     ],
     # conv_noaug with the Dense Head's latents starting from the state token instead of zeros
     "conv_noaug_start": [

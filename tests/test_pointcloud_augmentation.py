@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from dspv2 import geometry
+from dspv2.configs import ConfigError
 from dspv2.constants import ACTION, OBS_STATE, OBS_VOXEL_COORDS, OBS_VOXEL_FEATS
 from dspv2.data.dataset import DatasetConfig, PointCloudAugmentationConfig, build_datasets
 from dspv2.data.episode import write_episode
@@ -34,8 +35,10 @@ def cache(tmp_path_factory):
     return str(root / "cache")
 
 
-def _datasets(cache, enabled, translation=0.05, yaw_degrees=10.0):
-    aug = PointCloudAugmentationConfig(enabled=enabled, translation=translation, yaw_degrees=yaw_degrees)
+def _datasets(cache, enabled, translation=0.05, yaw_degrees=10.0, poses=None):
+    aug = PointCloudAugmentationConfig(
+        enabled=enabled, translation=translation, yaw_degrees=yaw_degrees, poses=poses
+    )
     data = DatasetConfig(cache_dir=cache, val_fraction=0.0, pointcloud_augmentation=aug)
     train, _, _ = build_datasets(data, tiny_dspv2_config(), seed=0)
     return train
@@ -92,3 +95,18 @@ def test_validation_and_evaluation_samples_are_never_moved(cache):
     np.testing.assert_array_equal(a[OBS_VOXEL_FEATS], b[OBS_VOXEL_FEATS])
     with pytest.raises(ValueError, match=">= 0"):
         PointCloudAugmentationConfig(translation=-0.1)
+
+
+def test_only_the_named_poses_move(cache):
+    """``poses=[left_arm, right_arm]``: the hands follow the scene, torso and head stay on the base."""
+    plain, moved = _datasets(cache, False), _datasets(cache, True, poses=["left_arm", "right_arm"])
+    emb = plain.embodiment
+    a, b = plain[(3, 1)], moved[(3, 1)]
+    for name in ("torso", "head"):
+        s = emb.slice(name)
+        np.testing.assert_allclose(b[ACTION][:, s], a[ACTION][:, s], atol=1e-6, err_msg=name)
+    for name in ("left_arm", "right_arm"):
+        s = emb.slice(name)
+        assert np.abs(b[ACTION][:, s][:, :3] - a[ACTION][:, s][:, :3]).max() > 1e-3, name
+    with pytest.raises(ConfigError, match="pointcloud_augmentation.poses.*left_gripper"):
+        _datasets(cache, True, poses=["left_arm", "left_gripper"])

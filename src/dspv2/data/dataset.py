@@ -81,19 +81,25 @@ class ImageAugmentationConfig:
 class PointCloudAugmentationConfig:
     """Random planar rigid motion of the scene relative to the base (DSP v1 used SE(3) jitter).
 
-    The same transform moves the cloud (then cropped to the box again) and every ``pose`` component
-    of state and action, so the labels stay consistent. Chassis deltas describe the base's own
-    motion and the RGB images cannot be moved, so keep the ranges small. Off by default (the DSPv2
-    authors use none).
+    The same transform moves the cloud (then cropped to the box again) and the ``pose`` components
+    named in ``poses`` (default: every one) in state and action, so the labels stay consistent.
+    Chassis deltas describe the base's own motion and the RGB images cannot be moved, so keep the
+    ranges small. On a whole-body robot move only the hands (``poses=[left_arm, right_arm]``): the
+    torso and head are carried by the base, and their base-frame poses barely vary in the data, so
+    a few cm of motion would be many normalized units of label. Off by default (the DSPv2 authors
+    use none).
     """
 
     enabled: bool = False
     translation: float = 0.05
     yaw_degrees: float = 10.0
+    poses: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.translation < 0 or self.yaw_degrees < 0:
             raise ValueError("point cloud augmentation ranges must be >= 0")
+        if self.poses is not None:
+            self.poses = tuple(self.poses)
 
 
 @dataclass
@@ -257,6 +263,13 @@ class ChunkDataset(torch.utils.data.Dataset):
                 )
         if self.spec.use_voxels and self.n_obs != 1:
             raise ConfigError("voxel inputs support n_obs_steps = 1 only")
+        moved = self.cfg.pointcloud_augmentation.poses
+        pose_names = [c.name for c in self.embodiment.components if c.kind == "pose"]
+        if moved is not None and not set(moved) <= set(pose_names):
+            raise ConfigError(
+                f"dataset.pointcloud_augmentation.poses: {sorted(set(moved) - set(pose_names))} are not "
+                f"pose components of embodiment {self.embodiment.name!r} (poses: {pose_names})"
+            )
         dim = self.embodiment.dim
         first = self.episodes[0] if self.episodes else None
         if first is not None:
@@ -358,8 +371,9 @@ class ChunkDataset(torch.utils.data.Dataset):
 
     def _move_poses(self, vec: np.ndarray, T: np.ndarray) -> np.ndarray:
         out = vec.astype(np.float64).copy()
+        names = self.cfg.pointcloud_augmentation.poses
         for comp in self.embodiment.components:
-            if comp.kind == "pose":
+            if comp.kind == "pose" and (names is None or comp.name in names):
                 s = self.embodiment.slice(comp.name)
                 out[..., s] = geometry.matrix_to_pose(T @ geometry.pose_to_matrix(out[..., s]))
         return out.astype(np.float32)
