@@ -42,6 +42,7 @@ COLLIDE_BODY = {
 }
 VISUAL = {"contype": "0", "conaffinity": "0", "group": "1", "density": "0"}
 FLOOR_SOLREF = (0.005, 1.0)  # time constant (s), damping ratio
+RENDER_SLICES, RENDER_STACKS = 12, 6  # tessellation of spheres, capsules, cylinders
 FLOOR_GRID, LAMP_FLOOR_GRID = 0.5, 0.1  # floor render quads (m): plain lights / a spot light
 FLOOR_SOLIMP = (0.95, 0.99, 0.001)
 
@@ -93,8 +94,11 @@ class SceneBuilder:
             impratio=10,
         )
         vis = sub(self.root, "visual")
-        # shadows and MSAA off (reference/simulation_notes.md: 70-90 ms/camera and 1.3-1.9x)
-        sub(vis, "quality", shadowsize=0, offsamples=0)
+        # shadows and MSAA off (reference/simulation_notes.md: 70-90 ms/camera and 1.3-1.9x); round
+        # geoms tessellated with 12 slices x 6 stacks instead of MuJoCo's 28 x 16: software GL pays per
+        # vertex, and at 128 px the change moves silhouettes by < 1 px (a 4 cm bottle's outline by
+        # 1.4 mm) for ~40 % less render time (benchmarks/sim_speed.py)
+        sub(vis, "quality", shadowsize=0, offsamples=0, numslices=RENDER_SLICES, numstacks=RENDER_STACKS)
         sub(vis, "global", offwidth=offscreen_size, offheight=offscreen_size)
         self.headlight = sub(vis, "headlight")
         self.asset = sub(self.root, "asset")
