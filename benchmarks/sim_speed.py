@@ -234,6 +234,8 @@ def main(argv: list[str] | None = None) -> int:
         "image_shape": list(EnvConfig(image_size=args.image_size).image_shape),
     }
     env = make_env(args.task, render=False)
+    q = env.sim.model.vis.quality
+    report["render_tessellation"] = {"numslices": int(q.numslices), "numstacks": int(q.numstacks)}
     report["physics"] = physics_rate(env)
     report["control_no_render"] = step_profile(env, args.steps)
     env.close()
