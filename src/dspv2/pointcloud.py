@@ -320,8 +320,10 @@ def _voxelize_columns(columns: Sequence[np.ndarray], voxel_size: float) -> tuple
     lo = [int(v.min()) for v in cells]
     extent = [int(v.max()) - low + 1 for v, low in zip(cells, lo)]
     num_cells = extent[0] * extent[1] * extent[2]
-    if num_cells <= DENSE_CELLS_PER_POINT * n + DENSE_CELLS_MIN:
+    index_bits = max(1, (n - 1).bit_length())
+    if num_cells < 2 ** (62 - index_bits):  # lexicographic cell key in one int64
         key = ((cells[0] - lo[0]) * extent[1] + (cells[1] - lo[1])) * extent[2] + (cells[2] - lo[2])
+    if num_cells <= DENSE_CELLS_PER_POINT * n + DENSE_CELLS_MIN:
         counts = np.bincount(key, minlength=num_cells)
         occupied = np.flatnonzero(counts)
         feats = np.empty((len(occupied), len(columns)), np.float64)
@@ -332,9 +334,7 @@ def _voxelize_columns(columns: Sequence[np.ndarray], voxel_size: float) -> tuple
         x, y = np.divmod(xy, extent[1])
         coords = np.stack([x + lo[0], y + lo[1], z + lo[2]], axis=1)
         return coords.astype(np.int32), feats.astype(np.float32)
-    index_bits = max(1, (n - 1).bit_length())
     if num_cells < 2 ** (62 - index_bits):
-        key = ((cells[0] - lo[0]) * extent[1] + (cells[1] - lo[1])) * extent[2] + (cells[2] - lo[2])
         packed = np.sort((key << index_bits) | np.arange(n, dtype=np.int64))
         order = packed & ((1 << index_bits) - 1)
         key = packed >> index_bits

@@ -43,8 +43,10 @@ def check_precision(value: Any) -> str:
     return value
 
 
+@functools.cache
 def cpu_has_fast_bf16() -> bool:
-    """Whether this CPU has bf16 matrix instructions (AMX tiles or AVX512-BF16) that torch uses."""
+    """Whether this CPU has bf16 matrix instructions (AMX tiles or AVX512-BF16) that torch uses
+    (probed once per process: it is asked on every bf16 inference call)."""
     probes = (
         getattr(torch.cpu, "_is_amx_tile_supported", None),
         getattr(torch.cpu, "_is_avx512_bf16_supported", None),
