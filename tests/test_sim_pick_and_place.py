@@ -21,6 +21,42 @@ def test_expert_succeeds(env, seed):
     assert not history[first_pick]["stages"]["place"]
 
 
+def test_stop_spread_is_opt_in_and_leaves_the_default_plan_alone(env):
+    """Off-centre stops are drawn only when asked (after every other plan parameter), so the default
+    demonstrations stay what they were; out-of-range spreads are refused."""
+    env.reset(seed=3)
+    centred = env.make_expert()
+    env.reset(seed=3)
+    spread = env.make_expert(stop_spread=(0.08, 0.10))
+    assert (centred.stop_lateral, centred.stop_yaw) == (0.0, 0.0)
+    assert 0 < abs(spread.stop_lateral) <= 0.08 and 0 < abs(spread.stop_yaw) <= 0.10
+    plan = ("standoff", "tilt", "depth", "speed", "place_lean")
+    assert [getattr(spread, k) for k in plan] == [getattr(centred, k) for k in plan]
+    with pytest.raises(ValueError, match="stop_spread"):
+        env.make_expert(stop_spread=(0.3, 0.0))
+    with pytest.raises(ValueError, match="standoff"):
+        env.make_expert(standoff=(0.6, 0.5))
+
+
+def test_off_centre_stops_are_grasped_by_the_arms(env):
+    """When the base stops 4 cm off the basket's centre line the arms reach for the basket where it
+    is: such demonstrations show hands correcting for the base's stop."""
+    lateral = {}
+    for offset in (0.04, -0.04):
+        at_pick = {}
+
+        def note(step, action, info, expert, at_pick=at_pick):
+            if info["stages"]["pick"] and not at_pick:
+                at_pick["basket"] = expert.world_to_base(expert.task.privileged(expert.sim)["basket"])
+            return action
+
+        info, _ = rollout(env, 100, expert_kwargs={"stop_offset": (offset, 0.0)}, edit=note)
+        assert info["stages"]["pick"], info
+        lateral[offset] = at_pick["basket"][1, 3]
+    # the basket lies on the other side of the base's centre line by the offset (8 cm apart)
+    assert lateral[-0.04] - lateral[0.04] == pytest.approx(0.08, abs=0.015)
+
+
 def test_nothing_done_without_acting(env):
     obs, info = env.reset(seed=7)
     hold = obs["state"].copy()

@@ -1,5 +1,7 @@
 """Collector -> episode file -> renderer, on a tiny episode (small images, a few steps)."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -69,3 +71,17 @@ def test_parallel_collection_is_reproducible_and_never_overwrites(tmp_path):
     assert all((tmp_path / "a" / n).stat().st_mtime_ns == t for n, t in before.items())
     with pytest.raises(ValueError, match="image size"):  # reusing files recorded at another size
         collect.collect("PickAndPlace", 2, tmp_path / "a", image_size=32, workers=1, progress=False)
+
+
+def test_expert_options_are_recorded_and_checked_on_reuse(tmp_path):
+    """``expert_kwargs`` reach the expert, are stored with the episode, and a re-run with the same
+    options (tuples or lists) reuses the file while other options are refused."""
+    kwargs = {"stop_spread": (0.08, 0.10)}
+    first = collect.collect("PickAndPlace", 1, tmp_path, image_size=24, progress=False, expert_kwargs=kwargs)
+    assert first["written"] == 1
+    meta = read_episode(tmp_path / "episode_000000.hdf5").metadata
+    assert json.loads(meta["expert_kwargs"]) == {"stop_spread": [0.08, 0.10]}
+    again = collect.collect("PickAndPlace", 1, tmp_path, image_size=24, progress=False, expert_kwargs=kwargs)
+    assert again["skipped"] == 1
+    with pytest.raises(ValueError, match="expert kwargs"):
+        collect.collect("PickAndPlace", 1, tmp_path, image_size=24, progress=False)

@@ -151,8 +151,9 @@ _NOT_RECORDED = frozenset({"out", "overwrite", "keep_failures"})
 
 
 def recorded_settings(base: dict[str, Any]) -> dict[str, Any]:
-    """Everything that decides an episode's content (stored with it, compared when reusing it)."""
-    return {k: v for k, v in base.items() if k not in _NOT_RECORDED and k != "env"}
+    """Everything that decides an episode's content (stored with it, compared when reusing it),
+    as its JSON round trip (tuples become lists) so that it compares equal to what was stored."""
+    return json.loads(json.dumps({k: v for k, v in base.items() if k not in _NOT_RECORDED and k != "env"}))
 
 
 def _check_existing(path: Path, base: dict[str, Any]) -> None:
@@ -200,8 +201,12 @@ def collect(
     overwrite: bool = False,
     workers: int = 1,
     progress: bool = True,
+    expert_kwargs: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Record ``episodes`` seeds (``seed_start + i``) of ``task``'s expert into ``out``.
+
+    ``expert_kwargs`` go to the task's expert (e.g. PickAndPlace's ``stop_spread``); ``noise``
+    overrides theirs. Both are recorded in each episode's metadata.
 
     Existing files are skipped (resumable) unless ``overwrite``; unsuccessful demonstrations are
     dropped unless ``keep_failures``. ``workers`` processes each build one environment and take
@@ -224,7 +229,7 @@ def collect(
         "variant": variant,
         "out": str(out),
         "image_size": image_size,
-        "expert_kwargs": {} if noise is None else {"noise": noise},
+        "expert_kwargs": {**(expert_kwargs or {}), **({} if noise is None else {"noise": noise})},
         "clean_labels": clean_labels,
         "keep_failures": keep_failures,
         "overwrite": overwrite,

@@ -23,7 +23,8 @@ pick it touches nothing and hangs > 3 cm above the floor: released in mid-air); 
 Variants: ``light`` (per seed a shadow-casting lamp of another direction, colour temperature and
 intensity, the room lights dimmed: :mod:`dspv2.sim.lighting`), ``spatial`` (table 5 cm higher).
 
-Expert: drives up to face the basket, grasps the two short end walls with both grippers (approach
+Expert: drives up to face the basket (optionally stopping off its centre line: ``stop_spread``),
+grasps the two short end walls with both grippers (approach
 tilted ~35 deg forward so the wrists stay within limits), lifts, backs away, turns and drives to
 the mat, crouches and leans to set the basket down, releases and withdraws.
 """
@@ -275,6 +276,10 @@ class PickAndPlaceExpert(Expert):
             miss the goal on purpose).
         release_height: height (m) of the basket bottom above the floor when the grippers open
             (tests use a large value to drop it).
+        standoff: range (m) of the basket centre's distance ahead of the base when grasping.
+        stop_spread: (lateral m, yaw rad) half-ranges of where the base stops relative to the
+            centred stance, drawn per episode; (0, 0) = always centred (the default).
+        stop_offset: a fixed (lateral m, yaw rad) stop offset instead of a drawn one.
     """
 
     def __init__(
@@ -285,10 +290,17 @@ class PickAndPlaceExpert(Expert):
         jitter: bool = True,
         place_offset: tuple[float, float] = (0.0, 0.0),
         release_height: float = 0.01,
+        standoff: tuple[float, float] = (0.50, 0.55),
+        stop_spread: tuple[float, float] = (0.0, 0.0),
+        stop_offset: tuple[float, float] | None = None,
     ) -> None:
         super().__init__(env, rng, noise, jitter)
+        if not 0.3 <= standoff[0] <= standoff[1] <= 0.7:
+            raise ValueError(f"standoff must be a range (lo, hi) within [0.3, 0.7] m, got {standoff}")
+        if not (0 <= stop_spread[0] <= 0.10 and 0 <= stop_spread[1] <= 0.15):
+            raise ValueError(f"stop_spread must be (0-0.10 m lateral, 0-0.15 rad yaw), got {stop_spread}")
         u = self.draw
-        self.standoff = u(0.50, 0.55)  # basket centre ahead of the base when grasping
+        self.standoff = u(*standoff)  # basket centre ahead of the base when grasping
         self.tilt = u(0.55, 0.70)  # approach tilt from vertical (rad)
         self.depth = u(0.020, 0.030)  # pad centre below the rim top
         self.speed = u(0.40, 0.55)
@@ -302,6 +314,16 @@ class PickAndPlaceExpert(Expert):
         self.place_lean = 1.85 - self.place_crouch + u(-0.03, 0.05)
         self.place_offset = np.asarray(place_offset, float)
         self.release_height = float(release_height)
+        # where the base stops: with a centred stop the hands' grasp poses in the base frame vary by
+        # 2.5 mm sideways across 100 demonstrations, so nothing shows arms reaching for a basket
+        # the base stopped beside. The arms re-plan from the measured base either way. Drawn last
+        # (and only when asked) so that the default demonstrations do not change.
+        self.stop_lateral, self.stop_yaw = 0.0, 0.0
+        if stop_spread[0] > 0 or stop_spread[1] > 0:
+            lateral, yaw = stop_spread
+            self.stop_lateral, self.stop_yaw = u(-lateral, lateral), u(-yaw, yaw)
+        if stop_offset is not None:
+            self.stop_lateral, self.stop_yaw = (float(v) for v in stop_offset)
 
     # ------------------------------------------------------------------------------- geometry
     def _grasp_poses(self, T_base_basket: np.ndarray, back: float = 0.0, up: float = 0.0):
@@ -339,9 +361,9 @@ class PickAndPlaceExpert(Expert):
         # arms to the pre-grasp posture relative to where the base will stop, then drive there
         goal = np.array(
             [
-                T_wb[0, 3] - self.standoff * math.cos(yaw_b),
-                T_wb[1, 3] - self.standoff * math.sin(yaw_b),
-                yaw_b,
+                T_wb[0, 3] - self.standoff * math.cos(yaw_b) - self.stop_lateral * math.sin(yaw_b),
+                T_wb[1, 3] - self.standoff * math.sin(yaw_b) + self.stop_lateral * math.cos(yaw_b),
+                yaw_b + self.stop_yaw,
             ]
         )
         T_goal_basket = planar_frame(goal, self.kin.base_height, inverse=True) @ T_wb
