@@ -1,0 +1,75 @@
+"""Temporal ensembling for every component but the chassis step, which comes from the newest
+prediction only: a probe of whether ensembling's lag is what makes the base stop off.
+
+    python benchmarks/chassis_newest.py eval --checkpoint CKPT --out DIR [--episodes 20] [--threads 1]
+    python benchmarks/chassis_newest.py grasp_alignment --checkpoint CKPT --seeds 100000 ... --out F
+
+It patches ``ActionScheduler`` in this process (not a library option) and then runs the
+evaluation or ``grasp_alignment.py`` unchanged.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import dspv2.execution as execution
+
+_planned = execution.ActionScheduler._planned
+
+
+def _chassis_from_newest(self, t):
+    out = _planned(self, t)
+    if out is None or self.mode != "ensemble" or self.layout.chassis is None:
+        return out
+    preds = [r for r in (self._row(c, t) for c in self.chunks) if r is not None]
+    if preds:
+        out = out.copy()
+        out[self.layout.chassis] = preds[-1][self.layout.chassis]
+    return out
+
+
+execution.ActionScheduler._planned = _chassis_from_newest
+
+
+def main() -> None:
+    if len(sys.argv) < 2 or sys.argv[1] not in ("eval", "grasp_alignment"):
+        raise SystemExit(__doc__)
+    what, rest = sys.argv[1], sys.argv[2:]
+    if what == "grasp_alignment":
+        sys.path.insert(0, str(Path(__file__).parent))
+        import grasp_alignment
+
+        sys.argv = ["grasp_alignment.py", *rest]
+        grasp_alignment.main()
+        return
+    import argparse
+
+    import torch
+
+    from dspv2.evaluation.rollout import EvalConfig, evaluate
+
+    p = argparse.ArgumentParser()
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--seed", type=int, default=100000)
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args(rest)
+    torch.set_num_threads(args.threads)
+    evaluate(
+        EvalConfig(
+            checkpoint=args.checkpoint,
+            task="PickAndPlace",
+            episodes=args.episodes,
+            seed=args.seed,
+            execution="ensemble",
+            ensemble_decay=0.01,
+            videos=1,
+            out=args.out,
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
