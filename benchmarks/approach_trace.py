@@ -1,0 +1,124 @@
+"""The approach to the basket step by step, policy beside expert (PickAndPlace, one seed).
+
+    python benchmarks/approach_trace.py --checkpoint CKPT --seed 100002 [--out trace.json]
+
+Per control step until the left gripper's close command (at most 200 steps): the basket's position
+in the base frame (x ahead, y left) and the commanded chassis step (dx, dy, dyaw), for the expert and
+for the policy (temporal ensembling, decay 0.01). Shows where a policy's base stops and why: a
+policy that never commands a zero step keeps creeping, and the creep adds up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from common import machine  # noqa: E402
+from grasp_alignment import basket_geometry  # noqa: E402
+
+
+def trace(env, actor, steps: int) -> list[dict]:
+    sl = env.unwrapped.sim.controller.slices
+    obs, _ = env.reset(seed=env.unwrapped._trace_seed)
+    rows = []
+    for step in range(steps):
+        action = actor(obs)
+        b = basket_geometry(env)["basket_in_base"]
+        rows.append(
+            {
+                "step": step,
+                "basket_x": round(b["x"], 4),
+                "basket_y": round(b["y"], 4),
+                "chassis_step": [round(float(v), 5) for v in action[sl["chassis"]]],
+            }
+        )
+        if action[sl["left_gripper"]][0] < 0.5:
+            break
+        obs, *_ = env.step(action)
+    return rows
+
+
+def main() -> None:
+    import gymnasium as gym
+
+    import dspv2.sim  # noqa: F401
+    from dspv2.evaluation.rollout import EvalConfig, make_scheduler, sim_render_width
+    from dspv2.execution import SimulatedLatency
+    from dspv2.observation import ObservationProcessor
+    from dspv2.policies.base import Policy
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--seed", type=int, default=100002)
+    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--out")
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    policy = Policy.from_pretrained(args.checkpoint)
+    policy.eval()
+    processor = ObservationProcessor(policy.config.observation, torch.device("cpu"))
+    env = gym.make("dspv2/PickAndPlace-v0", image_size=sim_render_width(policy.config.observation))
+    env.unwrapped._trace_seed = args.seed
+    expert = {}
+
+    def expert_act(obs):
+        if "e" not in expert:
+            expert["e"] = env.unwrapped.make_expert()
+            expert["e"].reset(obs)
+        return expert["e"].act(obs)
+
+    expert_rows = trace(env, expert_act, args.steps)
+    cfg = EvalConfig(checkpoint=args.checkpoint, execution="ensemble", ensemble_decay=0.01)
+    policy.reset()
+    driver = SimulatedLatency(make_scheduler(policy, cfg), 0)
+    first = policy.config.first_executed
+
+    def policy_act(obs):
+        def infer():
+            return policy.predict_action_chunk(processor(obs))[0, first:].float().cpu().numpy()
+
+        return driver.step(infer, state=obs["state"])
+
+    policy_rows = trace(env, policy_act, args.steps)
+    env.close()
+    stop = {
+        who: {
+            "close_step": rows[-1]["step"],
+            "basket_at_close": [rows[-1]["basket_x"], rows[-1]["basket_y"]],
+            "steps_creeping_after_x_below_0.55": int(
+                sum(1 for r in rows if r["basket_x"] < 0.55 and abs(r["chassis_step"][0]) > 0.002)
+            ),
+        }
+        for who, rows in (("expert", expert_rows), ("policy", policy_rows))
+    }
+    result = {
+        "benchmark": "approach_trace",
+        "machine": machine(),
+        "checkpoint": args.checkpoint,
+        "seed": args.seed,
+        "summary": stop,
+        "expert": expert_rows,
+        "policy": policy_rows,
+    }
+    print(json.dumps(stop, indent=1))
+    for i in range(0, max(len(expert_rows), len(policy_rows)), 4):
+        cells = []
+        for rows in (expert_rows, policy_rows):
+            r = rows[i] if i < len(rows) else None
+            cells.append(
+                f"{r['basket_x']:.3f} {r['basket_y']:+.3f} {r['chassis_step'][0]:+.4f}" if r else "-"
+            )
+        print(i, "|", " | ".join(cells))
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()
