@@ -1,8 +1,12 @@
-"""Temporal ensembling for every component but the chassis step, which comes from the newest
-prediction only: a probe of whether ensembling's lag is what makes the base stop off.
+"""Probes of the chassis step's execution: temporal ensembling for every component but the chassis
+step, which comes from the newest prediction only (``newest``: is ensembling's lag what makes the
+base stop off?), or the ensembled chassis step zeroed when it is smaller than a deadband
+(``deadband``, once the base has driven faster than 2 cm per step: is the policy's
+never-quite-zero creep what carries the base past the stance?).
 
     python benchmarks/chassis_newest.py eval --checkpoint CKPT --out DIR [--episodes 20] [--threads 1]
     python benchmarks/chassis_newest.py grasp_alignment --checkpoint CKPT --seeds 100000 ... --out F
+    CHASSIS_PROBE=deadband python benchmarks/chassis_newest.py eval ...   (1 cm / 0.01 rad)
 
 It patches ``ActionScheduler`` in this process (not a library option) and then runs the
 evaluation or ``grasp_alignment.py`` unchanged.
@@ -10,21 +14,36 @@ evaluation or ``grasp_alignment.py`` unchanged.
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
+
+import numpy as np
 
 import dspv2.execution as execution
 
 _planned = execution.ActionScheduler._planned
+PROBE = os.environ.get("CHASSIS_PROBE", "newest")
+DEADBAND_M, DEADBAND_RAD = 0.01, 0.01
+if PROBE not in ("newest", "deadband"):
+    raise SystemExit(f"CHASSIS_PROBE must be newest or deadband, got {PROBE!r}")
 
 
 def _chassis_from_newest(self, t):
     out = _planned(self, t)
     if out is None or self.mode != "ensemble" or self.layout.chassis is None:
         return out
+    out = out.copy()
+    if PROBE == "deadband":  # only once the base has driven (> 2 cm per step): a start is slow too
+        step = out[self.layout.chassis]
+        if np.hypot(step[0], step[1]) > 0.02:
+            self._has_driven = True
+        small = np.hypot(step[0], step[1]) < DEADBAND_M and abs(step[2]) < DEADBAND_RAD
+        if small and getattr(self, "_has_driven", False):
+            out[self.layout.chassis] = 0.0
+        return out
     preds = [r for r in (self._row(c, t) for c in self.chunks) if r is not None]
     if preds:
-        out = out.copy()
         out[self.layout.chassis] = preds[-1][self.layout.chassis]
     return out
 
