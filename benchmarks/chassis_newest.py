@@ -7,6 +7,7 @@ never-quite-zero creep what carries the base past the stance?).
     python benchmarks/chassis_newest.py eval --checkpoint CKPT --out DIR [--episodes 20] [--threads 1]
     python benchmarks/chassis_newest.py grasp_alignment --checkpoint CKPT --seeds 100000 ... --out F
     CHASSIS_PROBE=deadband python benchmarks/chassis_newest.py eval ...   (1 cm / 0.01 rad)
+    CHASSIS_PROBE=newest+deadband ...                                      (both)
 
 It patches ``ActionScheduler`` in this process (not a library option) and then runs the
 evaluation or ``grasp_alignment.py`` unchanged.
@@ -25,8 +26,8 @@ import dspv2.execution as execution
 _planned = execution.ActionScheduler._planned
 PROBE = os.environ.get("CHASSIS_PROBE", "newest")
 DEADBAND_M, DEADBAND_RAD = 0.01, 0.01
-if PROBE not in ("newest", "deadband"):
-    raise SystemExit(f"CHASSIS_PROBE must be newest or deadband, got {PROBE!r}")
+if PROBE not in ("newest", "deadband", "newest+deadband"):
+    raise SystemExit(f"CHASSIS_PROBE must be newest, deadband or newest+deadband, got {PROBE!r}")
 
 
 def _chassis_from_newest(self, t):
@@ -34,17 +35,17 @@ def _chassis_from_newest(self, t):
     if out is None or self.mode != "ensemble" or self.layout.chassis is None:
         return out
     out = out.copy()
-    if PROBE == "deadband":  # only once the base has driven (> 2 cm per step): a start is slow too
+    if PROBE.startswith("newest"):
+        preds = [r for r in (self._row(c, t) for c in self.chunks) if r is not None]
+        if preds:
+            out[self.layout.chassis] = preds[-1][self.layout.chassis]
+    if PROBE.endswith("deadband"):  # only once the base has driven (> 2 cm per step): a start is slow too
         step = out[self.layout.chassis]
         if np.hypot(step[0], step[1]) > 0.02:
             self._has_driven = True
         small = np.hypot(step[0], step[1]) < DEADBAND_M and abs(step[2]) < DEADBAND_RAD
         if small and getattr(self, "_has_driven", False):
             out[self.layout.chassis] = 0.0
-        return out
-    preds = [r for r in (self._row(c, t) for c in self.chunks) if r is not None]
-    if preds:
-        out[self.layout.chassis] = preds[-1][self.layout.chassis]
     return out
 
 
