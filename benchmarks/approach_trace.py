@@ -19,15 +19,17 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine  # noqa: E402
-from grasp_alignment import basket_geometry  # noqa: E402
+from grasp_alignment import basket_geometry, policy_actor  # noqa: E402
 
 
-def trace(env, actor, steps: int) -> list[dict]:
+def trace(env, seed: int, make_actor, steps: int) -> list[dict]:
+    """Rows until the close command; ``make_actor(obs)`` gives the episode's ``obs -> action``."""
     sl = env.unwrapped.sim.controller.slices
-    obs, _ = env.reset(seed=env.unwrapped._trace_seed)
+    obs, _ = env.reset(seed=seed)
+    act = make_actor(obs)
     rows = []
     for step in range(steps):
-        action = actor(obs)
+        action = act(obs)
         b = basket_geometry(env)["basket_in_base"]
         rows.append(
             {
@@ -47,8 +49,7 @@ def main() -> None:
     import gymnasium as gym
 
     import dspv2.sim  # noqa: F401
-    from dspv2.evaluation.rollout import EvalConfig, make_scheduler, sim_render_width
-    from dspv2.execution import SimulatedLatency
+    from dspv2.evaluation.rollout import EvalConfig, sim_render_width
     from dspv2.observation import ObservationProcessor
     from dspv2.policies.base import Policy
 
@@ -64,28 +65,15 @@ def main() -> None:
     policy.eval()
     processor = ObservationProcessor(policy.config.observation, torch.device("cpu"))
     env = gym.make("dspv2/PickAndPlace-v0", image_size=sim_render_width(policy.config.observation))
-    env.unwrapped._trace_seed = args.seed
-    expert = {}
 
-    def expert_act(obs):
-        if "e" not in expert:
-            expert["e"] = env.unwrapped.make_expert()
-            expert["e"].reset(obs)
-        return expert["e"].act(obs)
+    def expert_actor(obs):
+        expert = env.unwrapped.make_expert()
+        expert.reset(obs)
+        return expert.act
 
-    expert_rows = trace(env, expert_act, args.steps)
+    expert_rows = trace(env, args.seed, expert_actor, args.steps)
     cfg = EvalConfig(checkpoint=args.checkpoint, execution="ensemble", ensemble_decay=0.01)
-    policy.reset()
-    driver = SimulatedLatency(make_scheduler(policy, cfg), 0)
-    first = policy.config.first_executed
-
-    def policy_act(obs):
-        def infer():
-            return policy.predict_action_chunk(processor(obs))[0, first:].float().cpu().numpy()
-
-        return driver.step(infer, state=obs["state"])
-
-    policy_rows = trace(env, policy_act, args.steps)
+    policy_rows = trace(env, args.seed, lambda obs: policy_actor(policy, processor, cfg), args.steps)
     env.close()
     stop = {
         who: {

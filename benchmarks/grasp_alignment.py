@@ -61,25 +61,36 @@ def run_expert(seed: int) -> dict | None:
     return None
 
 
-def run_policy(checkpoint: str, seed: int, policy, processor, cfg) -> dict:
+def policy_actor(policy, processor, cfg):
+    """``obs -> action`` for one episode: the evaluation's executor around ``policy`` (no latency)."""
+    from dspv2.evaluation.rollout import make_scheduler
+    from dspv2.execution import SimulatedLatency
+
+    policy.reset()
+    driver = SimulatedLatency(make_scheduler(policy, cfg), 0)
+    first = policy.config.first_executed
+
+    def act(obs):
+        def infer():
+            return policy.predict_action_chunk(processor(obs))[0, first:].float().cpu().numpy()
+
+        return driver.step(infer, state=obs["state"])
+
+    return act
+
+
+def run_policy(seed: int, policy, processor, cfg) -> dict:
     import gymnasium as gym
 
-    from dspv2.evaluation.rollout import make_scheduler, sim_render_width
-    from dspv2.execution import SimulatedLatency
+    from dspv2.evaluation.rollout import sim_render_width
 
     env = gym.make("dspv2/PickAndPlace-v0", image_size=sim_render_width(policy.config.observation))
     obs, _ = env.reset(seed=seed)
     start = basket_geometry(env)["basket_in_base"]  # where the basket lay at the start
-    policy.reset()
-    driver = SimulatedLatency(make_scheduler(policy, cfg), 0)
+    act = policy_actor(policy, processor, cfg)
     grip = env.unwrapped.sim.controller.slices["left_gripper"]
-    first = policy.config.first_executed
     for step in range(env.unwrapped.max_steps):
-
-        def infer(obs=obs):
-            return policy.predict_action_chunk(processor(obs))[0, first:].float().cpu().numpy()
-
-        action = driver.step(infer, state=obs["state"])
+        action = act(obs)
         if action[grip][0] < 0.5:
             return {"seed": seed, "step": step, "basket_at_start": start, **basket_geometry(env)}
         obs, _, terminated, truncated, info = env.step(action)
@@ -122,7 +133,7 @@ def main() -> None:
     processor = ObservationProcessor(policy.config.observation, torch.device("cpu"))
     cfg = EvalConfig(checkpoint=args.checkpoint, task="PickAndPlace")
     expert = [run_expert(s) for s in args.seeds]
-    runs = [run_policy(args.checkpoint, s, policy, processor, cfg) for s in args.seeds]
+    runs = [run_policy(s, policy, processor, cfg) for s in args.seeds]
     result = {
         "benchmark": "grasp_alignment",
         "machine": machine(),
