@@ -60,6 +60,21 @@ VARIANTS: dict[str, list[str]] = {
         "dataset.image_augmentation.enabled=false",
         "policy.state_encoder.dropout_prob=0.2",
     ],
+    # the same with the state always visible (absolute positions)
+    "conv_noaug_sd0": [
+        "policy.vision.backbone=conv",
+        "dataset.image_augmentation.enabled=false",
+        "policy.state_encoder.dropout_prob=0.0",
+    ],
+    # the same with the auxiliary basket-pose loss (models/object_head.py): the condition tokens must
+    # also regress the basket's base-frame position and yaw (needs a cache with objects/basket)
+    "conv_noaug_objaux": [
+        "policy.vision.backbone=conv",
+        "dataset.image_augmentation.enabled=false",
+        "policy.object_aux.names=[basket]",
+        "policy.object_aux.weight=1.0",
+        "policy.object_aux.yaw_symmetry=2",
+    ],
     # the same with pose positions learned relative to the current state (action_positions)
     "conv_noaug_rel": [
         "policy.vision.backbone=conv",

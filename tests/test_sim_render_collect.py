@@ -40,6 +40,15 @@ def test_collect_writes_a_valid_episode_and_render_reads_it(tmp_path):
     # frame 0: the state before the first action; the expert's first arm/torso command starts there
     # (its head command turns straight towards the basket, so the head is left out)
     np.testing.assert_allclose(back.state[0, 3:26], back.action[0, 3:26], atol=0.05)
+    # the basket's ground-truth pose in the base frame, per frame (training-only targets)
+    basket = back.extras["object_pose_basket"]
+    assert basket.shape == (6, 7)
+    env = make_env("PickAndPlace", image_size=32, max_steps=6)
+    env.reset(seed=1)
+    want = env.sim.to_base(env.sim.body_pose("basket"))
+    env.close()
+    np.testing.assert_allclose(basket[0, :3], want[:3, 3], atol=1e-9)
+    assert 1.2 < basket[0, 0] < 2.8, "the basket lies 1.5-2.5 m ahead of the base"
 
     out = tmp_path / "render"
     assert render.main(["--episode", str(path), "--out", str(out), "--frames", "3"]) == 0

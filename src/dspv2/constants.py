@@ -8,6 +8,9 @@ OBS_STATE = "state"  # (B, D) the embodiment vector at the current step, robot u
 OBS_VOXEL_COORDS = "voxel_coords"  # (M, 4) int32 [batch, x, y, z] voxel indices — the sparse "voxels" batch
 OBS_VOXEL_FEATS = "voxel_feats"  # (M, C) float32 per-voxel features (xyz in metres)
 OBS_POINTS = "points"  # (B, N, C) float32 sampled point cloud (xyz [+ rgb]) for DP3 / WB-VIMA
+# (B, K, 7) training-only target: the tracked objects' base-frame poses (xyz + quaternion xyzw) of
+# the observed frame, from simulated episodes' ``extras/object_pose_<name>`` (see models/object_head.py)
+OBS_OBJECT_POSES = "object_poses"
 ACTION = "action"  # (B, T, D) target chunk, robot units
 ACTION_IS_PAD = "action_is_pad"  # (B, T) bool, True where the chunk runs past the episode end
 

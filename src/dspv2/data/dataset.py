@@ -35,6 +35,7 @@ from dspv2.constants import (
     ACTION,
     ACTION_IS_PAD,
     OBS_IMAGES,
+    OBS_OBJECT_POSES,
     OBS_POINTS,
     OBS_STATE,
     OBS_VOXEL_COORDS,
@@ -223,6 +224,10 @@ class ChunkDataset(torch.utils.data.Dataset):
         self.n_obs = int(policy_config.n_obs_steps)
         self.action_start, self.horizon = (int(v) for v in policy_config.action_window)
         self.keys = set(policy_config.input_keys)
+        targets = set(getattr(policy_config, "training_targets", ()))
+        self.object_names: tuple[str, ...] = (
+            tuple(policy_config.object_aux.names) if OBS_OBJECT_POSES in targets else ()
+        )
         self._check_compatible()
         lengths = [cache.frames(n) for n in self.episodes]
         self._ep_of = np.repeat(np.arange(len(self.episodes)), lengths)
@@ -230,6 +235,10 @@ class ChunkDataset(torch.utils.data.Dataset):
         self._low = {
             n: {k: cache.arrays(n, k).astype(np.float32) for k in ("state", "action")} for n in self.episodes
         }
+        for n in self.episodes:  # (N, K, 7) base-frame poses of the tracked objects
+            if self.object_names:
+                objects = [cache.arrays(n, f"objects/{o}").astype(np.float64) for o in self.object_names]
+                self._low[n]["objects"] = np.stack(objects, 1)
 
     def _check_compatible(self) -> None:
         cfg = self.cache.config
@@ -270,6 +279,17 @@ class ChunkDataset(torch.utils.data.Dataset):
                 f"dataset.pointcloud_augmentation.poses: {sorted(set(moved) - set(pose_names))} are not "
                 f"pose components of embodiment {self.embodiment.name!r} (poses: {pose_names})"
             )
+        for name in self.episodes if self.object_names else ():
+            have = self.cache.file(name).get("objects")
+            missing = [o for o in self.object_names if have is None or o not in have]
+            if missing:
+                where = self.cache.root / "episodes" / f"{name}.h5"
+                raise ConfigError(
+                    f"{where}: policy.object_aux needs the poses of {missing}, which this cache entry lacks "
+                    f"(has {sorted(have) if have is not None else []}); record episodes with the simulator's "
+                    "tracked objects (extras/object_pose_<name>) and preprocess with overwrite=true, or "
+                    "set policy.object_aux.weight=0"
+                )
         dim = self.embodiment.dim
         first = self.episodes[0] if self.episodes else None
         if first is not None:
@@ -359,6 +379,11 @@ class ChunkDataset(torch.utils.data.Dataset):
                 pts.append(p[:, : self.spec.point_channels])
             sample[OBS_POINTS] = np.stack(pts) if self.n_obs > 1 else pts[0]
         sample[OBS_STATE] = state if self.n_obs > 1 else state[0]
+        if self.object_names:
+            poses = low["objects"][int(obs_t[-1])]
+            if T is not None:  # the scene moved relative to the base: so did its objects
+                poses = geometry.matrix_to_pose(T @ geometry.pose_to_matrix(poses))
+            sample[OBS_OBJECT_POSES] = poses.astype(np.float32)
         if OBS_IMAGES in sample and self.n_obs == 1:
             sample[OBS_IMAGES] = sample[OBS_IMAGES][0]
         return sample

@@ -12,6 +12,8 @@ Layout (full description with units and frames in ``docs/episode_format.md``)::
     /action                     (N, D)       float64     commanded vector; chassis = delta during t
     /chassis_world              (N, 3)       float64     x, y, yaw in the world (analysis only)
     /extras/<key>               any numeric array (e.g. per-step stage flags, (N, ...))
+    /extras/object_pose_<name>  (N, 7)       float64     a tracked object's pose in the base frame
+                                                         (xyz + quaternion xyzw; simulated episodes)
     /metadata                   attrs only: free-form provenance (str / int / float / bool)
 
 Files are written to a temporary name and linked into place atomically, so a reader never sees
@@ -37,6 +39,9 @@ from tqdm import tqdm
 from dspv2.embodiment import Embodiment, get_embodiment
 from dspv2.errors import UserError
 from dspv2.safe_io import check_disk_full, discard, ensure_free_space, temp_path, writing_h5
+
+# extras/<prefix><name>: per-frame ground-truth pose of the task object <name> (training-only targets)
+OBJECT_POSE_PREFIX = "object_pose_"
 
 FORMAT_NAME = "dspv2-episode"
 FORMAT_VERSION = 1

@@ -15,7 +15,9 @@ Cache layout::
     <out>/episodes/<name>.h5         state (N, D), action (N, D), chassis_world (N, 3),
                                      images/<view> (N, 3, h, w) uint8,
                                      voxels/{coords (M, 3) int32, feats (M, C) float32, offsets (N+1,)},
-                                     points (N, P, C) float32 (only with fps_points)
+                                     points (N, P, C) float32 (only with fps_points),
+                                     objects/<name> (N, 7) base-frame object poses (only where the
+                                     episode has extras/object_pose_<name>, e.g. simulated ones)
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from tqdm.auto import tqdm
 
 from dspv2.configs import ConfigError, load_config, to_dict
 from dspv2.constants import SIM_CAMERA_MODEL
-from dspv2.data.episode import EpisodeError, EpisodeReader, list_episodes
+from dspv2.data.episode import OBJECT_POSE_PREFIX, EpisodeError, EpisodeReader, list_episodes
 from dspv2.normalization import NormalizationStats, compute_stats
 from dspv2.observation import ObservationSpec, cloud_voxels, resize_images, sample_points
 from dspv2.pointcloud import PointCloudConfig
@@ -181,6 +183,17 @@ def process_episode(source: Path, cfg: PreprocessConfig, config_hash: str) -> di
             with writing_h5(tmp, target) as f:
                 for key in ("state", "action", "chassis_world"):
                     f.create_dataset(key, data=getattr(ep, key))
+                objects = [k for k in ep.extra_names if k.startswith(OBJECT_POSE_PREFIX)]
+                for key in objects:  # ground-truth object poses for auxiliary losses (simulated data)
+                    pose = np.asarray(ep.extra(key), np.float64)
+                    if pose.shape != (n, 7) or not np.isfinite(pose).all():
+                        raise EpisodeError(
+                            f"/extras/{key} must be ({n}, 7) finite base-frame poses (xyz + quaternion "
+                            f"xyzw), got shape {pose.shape}",
+                            source,
+                            f"/extras/{key}",
+                        )
+                    f.create_dataset(f"objects/{key[len(OBJECT_POSE_PREFIX) :]}", data=pose)
                 h, w = cfg.image_size
                 ensure_free_space(target, n * len(views) * 3 * h * w)  # HDF5 cannot survive ENOSPC
                 for v in views:
@@ -243,6 +256,7 @@ def process_episode(source: Path, cfg: PreprocessConfig, config_hash: str) -> di
                     "recorded_by": ep.source,
                     "camera_model": str(ep.metadata.get("camera_model", "")),
                     "views": views,
+                    "objects": [k[len(OBJECT_POSE_PREFIX) :] for k in objects],
                     "mean_voxels": float(np.mean(voxel_counts)) if voxel_counts else 0.0,
                     "empty_clouds": int(sum(c == 0 for c in voxel_counts)),
                 }

@@ -183,6 +183,11 @@ class PolicyConfig(ChoiceRegistry):
             keys.append(OBS_POINTS)
         return tuple(keys)
 
+    @property
+    def training_targets(self) -> tuple[str, ...]:
+        """Extra keys the dataset provides in training only (auxiliary targets; none by default)."""
+        return ()
+
 
 class Policy(nn.Module, abc.ABC):
     """Base class: normalization, queueing, validation, save/load. Subclasses implement the network.

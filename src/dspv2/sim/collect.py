@@ -11,7 +11,8 @@ completely. A worker that dies stops the run with an error (the finished files s
 disk stops it at the first episode that does not fit, and workers die with the command.
 Frame ``t`` holds the observation before action ``t`` and action ``t``; the observation after the
 last action is not stored. Head depth is stored as uint16 millimetres (0 = invalid). Per-step stage
-flags go to ``extras/stage_<name>`` (the flags as of frame ``t``).
+flags go to ``extras/stage_<name>`` (the flags as of frame ``t``), and the base-frame pose of each of
+the task's ``tracked_objects`` to ``extras/object_pose_<name>`` (N, 7).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dspv2.data.episode import (
+    OBJECT_POSE_PREFIX,
     CameraData,
     Episode,
     EpisodeError,
@@ -32,6 +34,7 @@ from dspv2.data.episode import (
     verify_episode,
     write_episode,
 )
+from dspv2.geometry import matrix_to_pose
 from dspv2.pointcloud import quantize_depth
 from dspv2.safe_io import remove_stale_temporaries
 from dspv2.sim import robot as R
@@ -59,12 +62,15 @@ def record_episode(
     depth: dict[str, list[np.ndarray]] = {c: [] for c in env.depth_cameras}
     extr: dict[str, list[np.ndarray]] = {c: [] for c in env.cameras}
     intrinsics = {c: obs["intrinsics"][c] for c in env.cameras}
+    objects: dict[str, list[np.ndarray]] = {o: [] for o in env.task.tracked_objects}
     for _ in range(env.max_steps):
         action = expert.act(obs)
         states.append(obs["state"])
         actions.append(expert.clean_action if clean_labels else action)
         chassis.append(obs["chassis_world"])
         stage_rows.append([info["stages"][s] for s in env.task.stages])
+        for o in objects:
+            objects[o].append(matrix_to_pose(env.sim.to_base(env.sim.body_pose(o))))
         for c in env.cameras:
             rgb[c].append(obs["rgb"][c])
             extr[c].append(obs["T_base_cam"][c])
@@ -86,6 +92,7 @@ def record_episode(
     extras = {f"stage_{s}": stages[:, i] for i, s in enumerate(env.task.stages)}
     final = np.asarray([info["stages"][s] for s in env.task.stages], dtype=bool)
     extras["final_stages"] = final
+    extras.update({f"{OBJECT_POSE_PREFIX}{o}": np.stack(v).astype(np.float64) for o, v in objects.items()})
     return Episode(
         embodiment=env.embodiment.name,
         fps=float(env.config.control_hz),

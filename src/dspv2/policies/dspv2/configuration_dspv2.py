@@ -5,7 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from dspv2.constants import OBS_OBJECT_POSES
 from dspv2.models.dense_head import DenseHeadConfig
+from dspv2.models.object_head import ObjectPoseConfig
 from dspv2.models.qformer import QFormerConfig
 from dspv2.models.readout import ReadoutConfig
 from dspv2.models.sparse_encoder import SparseEncoderConfig
@@ -38,6 +40,8 @@ class DSPv2Config(PolicyConfig):
         readout: ``detr`` (authors: one pooled token) or ``all_tokens`` (the head attends to all).
         state_encoder: 30 % masking in training, MLP to one token.
         head: the Dense Head (coarse-to-fine, ceil(log2 T) passes).
+        object_aux: an auxiliary training loss (not in the paper; off by default): regress the tracked
+            objects' base-frame poses from the condition tokens (:mod:`dspv2.models.object_head`).
         vision_backbone: the DINOv2 architecture (``Dinov2Config.to_dict()``), recorded when the policy
             is first built so that a saved checkpoint is rebuilt offline, without the hub.
     """
@@ -50,6 +54,7 @@ class DSPv2Config(PolicyConfig):
     state_encoder: StateEncoderConfig = field(default_factory=StateEncoderConfig)
     head: DenseHeadConfig = field(default_factory=DenseHeadConfig)
     optimizer: OptimizerPreset = field(default_factory=_paper_optimizer)
+    object_aux: ObjectPoseConfig = field(default_factory=ObjectPoseConfig)
     vision_backbone: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
@@ -80,6 +85,10 @@ class DSPv2Config(PolicyConfig):
             getattr(self, name).check_dim(self.dim_model)
         if self.chunk_size < 2:
             raise ValueError("dspv2: chunk_size must be >= 2 (the Dense Head needs at least one pass)")
+
+    @property
+    def training_targets(self) -> tuple[str, ...]:
+        return (OBS_OBJECT_POSES,) if self.object_aux.enabled else ()
 
 
 def paper_config(**overrides) -> DSPv2Config:

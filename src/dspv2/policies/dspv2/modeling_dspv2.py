@@ -22,8 +22,17 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor, nn
 
-from dspv2.constants import ACTION, ACTION_IS_PAD, OBS_IMAGES, OBS_STATE, OBS_VOXEL_COORDS, OBS_VOXEL_FEATS
+from dspv2.constants import (
+    ACTION,
+    ACTION_IS_PAD,
+    OBS_IMAGES,
+    OBS_OBJECT_POSES,
+    OBS_STATE,
+    OBS_VOXEL_COORDS,
+    OBS_VOXEL_FEATS,
+)
 from dspv2.models.dense_head import DenseHead
+from dspv2.models.object_head import ObjectPoseHead
 from dspv2.models.qformer import QFormer
 from dspv2.models.readout import build_readout
 from dspv2.models.sparse_encoder import SparseEncoder
@@ -96,12 +105,24 @@ class DSPv2Model(DSPv2Encoder):
     ):
         super().__init__(cfg, state_dim, state_names, backbone_config)
         self.head = DenseHead(cfg.dim_model, action_dim, cfg.chunk_size, self.num_condition_tokens, cfg.head)
+        self.object_head = ObjectPoseHead(cfg.dim_model, cfg.object_aux) if cfg.object_aux.enabled else None
 
     def compute_loss(
         self, obs: dict[str, Any], state: Tensor, target: Tensor, action_is_pad: Tensor | None
     ) -> tuple[Tensor, dict[str, float]]:
         cond, mask = self.encode(obs, state)
-        return self.head.compute_loss(cond, target, action_is_pad, mask)
+        loss, metrics = self.head.compute_loss(cond, target, action_is_pad, mask)
+        if self.object_head is None:
+            return loss, metrics
+        if OBS_OBJECT_POSES not in obs:
+            raise KeyError(
+                f"object_aux is on (objects {list(self.cfg.object_aux.names)}) but the batch has no "
+                f"'{OBS_OBJECT_POSES}'; train from a cache built from episodes with extras/object_pose_<name>"
+            )
+        # the scene tokens the head attends to (the state token, last, carries no scene)
+        scene, scene_mask = cond[:, :-1], None if mask is None else mask[:, :-1]
+        aux, aux_metrics = self.object_head.loss(scene, scene_mask, obs[OBS_OBJECT_POSES])
+        return loss + self.cfg.object_aux.weight * aux, {**metrics, **aux_metrics}
 
     def generate(self, obs: dict[str, Any], state: Tensor) -> Tensor:
         cond, mask = self.encode(obs, state)

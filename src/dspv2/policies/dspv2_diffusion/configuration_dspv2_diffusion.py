@@ -70,6 +70,8 @@ class DSPv2DiffusionConfig(DSPv2Config):
                 "dspv2_diffusion: head.diffusion.clip_sample clamps to [-1, 1]; use normalization=min_max_11"
             )
         self.head.unet.check_horizon(self.chunk_size)
+        if self.object_aux.enabled:
+            raise ValueError("dspv2_diffusion has no auxiliary object-pose head; set object_aux.weight=0")
 
     @property
     def num_condition_tokens(self) -> int:

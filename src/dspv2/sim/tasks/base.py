@@ -174,6 +174,9 @@ class Task(abc.ABC):
     stages: ClassVar[tuple[str, ...]] = ()
     variants: ClassVar[tuple[str, ...]] = ()
     max_steps: ClassVar[int] = 400
+    # bodies whose base-frame pose every recorded frame stores (extras/object_pose_<name>): ground
+    # truth for auxiliary training targets and analysis, never an input of a policy
+    tracked_objects: ClassVar[tuple[str, ...]] = ()
     light_variation: ClassVar[LightVariation] = LightVariation()
 
     def __init__(self, variant: str | None = None) -> None:

@@ -126,6 +126,7 @@ class Bowling(Task):
     stages = ("grasp", "hit")
     variants = ()
     max_steps = 450
+    tracked_objects = ("ball",)
 
     ball = BallSpec()
     pin = PinSpec()

@@ -109,6 +109,7 @@ class CartPushing(Task):
     stages = ("success",)
     variants = ("scene",)
     max_steps = 400
+    tracked_objects = ("cart",)
 
     cart = CartSpec()
     goal = GoalSpec()

@@ -126,6 +126,7 @@ class Deliver(Task):
     stages = ("success",)
     variants = ("color",)
     max_steps = 500
+    tracked_objects = ("bottle",)
 
     bottle = BottleSpec()
     furniture = FurnitureSpec()

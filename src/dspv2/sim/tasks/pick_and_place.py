@@ -89,6 +89,7 @@ class PickAndPlace(Task):
     stages = ("pick", "place")
     variants = ("light", "spatial")
     max_steps = 450
+    tracked_objects = ("basket",)
 
     basket = BasketSpec()
     table = TableSpec()

@@ -1,0 +1,108 @@
+"""Auxiliary object-pose head: a training-only signal that makes the observation tokens carry where
+the task's objects are.
+
+Not in the paper. On PickAndPlace a policy given the basket's true pose (an MLP on state + pose)
+picks 10/10, while DSPv2 trained end to end on the same demonstrations, whose sparse encoder alone can
+regress the basket to ~1.5 cm at grasp range, places its hands several centimetres off: the
+scene's geometry is lost between the encoder and the actions. Here a few learned queries (one per
+tracked object) attend over the condition tokens the Dense Head sees and regress each object's pose
+in the robot's base frame (position and yaw), supervised by the simulator's ground truth
+(``extras/object_pose_<name>`` of simulated episodes). The head is unused at inference; the policy's
+inputs and outputs are unchanged.
+
+Target features per object: position / ``position_scale`` (3) and (cos, sin) of ``yaw_symmetry`` x yaw
+(2): a basket looks the same turned by 180 degrees, so its yaw is learned modulo pi with symmetry 2.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+POSE_DIM = 7  # xyz + quaternion xyzw, base frame
+FEATURE_DIM = 5  # xyz / scale, cos(k yaw), sin(k yaw)
+
+
+@dataclass
+class ObjectPoseConfig:
+    """Which objects' base-frame poses the auxiliary head regresses, and how much that loss weighs.
+
+    Args:
+        names: tracked objects (the simulator's body names, e.g. ``["basket"]``); the cache must hold
+            their per-frame poses (``dspv2 preprocess`` copies ``extras/object_pose_<name>``).
+        weight: weight of the auxiliary loss beside the action loss (0 = off, no head is built).
+        yaw_symmetry: the objects' yaw symmetry order (2: the same after a half turn).
+        position_scale: metres per unit of the position target.
+    """
+
+    names: tuple[str, ...] = ()
+    weight: float = 0.0
+    yaw_symmetry: int = 1
+    position_scale: float = 0.5
+
+    def __post_init__(self) -> None:
+        self.names = tuple(self.names)
+        if self.weight < 0:
+            raise ValueError(f"object_aux.weight must be >= 0, got {self.weight}")
+        if self.weight > 0 and not self.names:
+            raise ValueError("object_aux.weight > 0 needs object_aux.names (the objects to regress)")
+        if len(set(self.names)) != len(self.names):
+            raise ValueError(f"object_aux.names has duplicates: {list(self.names)}")
+        if self.yaw_symmetry < 1:
+            raise ValueError(f"object_aux.yaw_symmetry must be >= 1, got {self.yaw_symmetry}")
+        if self.position_scale <= 0:
+            raise ValueError(f"object_aux.position_scale must be > 0, got {self.position_scale}")
+
+    @property
+    def enabled(self) -> bool:
+        return self.weight > 0
+
+
+def object_pose_features(poses: Tensor, yaw_symmetry: int, position_scale: float) -> Tensor:
+    """(..., 7) base-frame poses (xyz, quaternion xyzw) -> (..., 5) regression targets."""
+    if poses.shape[-1] != POSE_DIM:
+        raise ValueError(
+            f"object poses must be (..., {POSE_DIM}) [xyz, qx, qy, qz, qw], got {tuple(poses.shape)}"
+        )
+    xyz, q = poses[..., :3], poses[..., 3:]
+    x, y, z, w = q.unbind(-1)
+    yaw = torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    k = yaw_symmetry * yaw
+    return torch.cat([xyz / position_scale, torch.cos(k)[..., None], torch.sin(k)[..., None]], -1)
+
+
+class ObjectPoseHead(nn.Module):
+    """One learned query per object attends over the condition tokens; an MLP reads out its pose."""
+
+    def __init__(self, dim: int, cfg: ObjectPoseConfig, num_heads: int = 4) -> None:
+        super().__init__()
+        self.cfg = cfg
+        heads = num_heads if dim % num_heads == 0 else 1
+        self.queries = nn.Parameter(torch.randn(1, len(cfg.names), dim) * 0.02)
+        self.attend = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.norm = nn.LayerNorm(dim)
+        self.out = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, FEATURE_DIM))
+
+    def forward(self, tokens: Tensor, padding_mask: Tensor | None) -> Tensor:
+        """tokens (B, K, D), padding_mask (B, K) True = padding -> (B, num_objects, 5)."""
+        q = self.queries.expand(tokens.shape[0], -1, -1)
+        pooled, _ = self.attend(q, tokens, tokens, key_padding_mask=padding_mask, need_weights=False)
+        return self.out(self.norm(pooled + q))
+
+    def loss(
+        self, tokens: Tensor, padding_mask: Tensor | None, poses: Tensor
+    ) -> tuple[Tensor, dict[str, float]]:
+        """MSE on the target features, and the position error in cm for the training log."""
+        want = (tokens.shape[0], len(self.cfg.names), POSE_DIM)
+        if tuple(poses.shape) != want:
+            raise ValueError(
+                f"object poses must be {want} (objects {list(self.cfg.names)}), got {tuple(poses.shape)}"
+            )
+        target = object_pose_features(poses.float(), self.cfg.yaw_symmetry, self.cfg.position_scale)
+        pred = self(tokens, padding_mask)
+        loss = F.mse_loss(pred, target)
+        err = (pred[..., :3] - target[..., :3]).detach().norm(dim=-1) * self.cfg.position_scale * 100
+        return loss, {"object_loss": float(loss.detach()), "object_error_cm": float(err.mean())}

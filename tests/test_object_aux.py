@@ -1,0 +1,158 @@
+"""The auxiliary object-pose target: episode extras -> cache -> dataset -> the DSPv2 loss."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dspv2.configs import ConfigError
+from dspv2.constants import OBS_OBJECT_POSES
+from dspv2.data.dataset import DatasetConfig, build_datasets, collate_samples
+from dspv2.data.episode import write_episode
+from dspv2.data.preprocess import PreprocessConfig, preprocess
+from dspv2.data.synthetic import make_synthetic_episode
+from dspv2.models.object_head import ObjectPoseConfig, object_pose_features
+from dspv2.pointcloud import PointCloudConfig
+from dspv2.policies.dspv2 import DSPv2Policy
+from tests_helpers import tiny_dspv2_config
+
+IMG = (28, 28)
+FRAMES = 10
+
+
+def _box_poses(seed: int) -> np.ndarray:
+    """A box drifting ahead of the base, turning about z: (FRAMES, 7) xyz + quaternion xyzw."""
+    t = np.arange(FRAMES)
+    yaw = 0.3 * seed + 0.1 * t
+    xyz = np.stack([1.0 + 0.05 * t + 0.1 * seed, 0.2 - 0.02 * t, np.full(FRAMES, 0.6)], -1)
+    quat = np.stack([np.zeros(FRAMES), np.zeros(FRAMES), np.sin(yaw / 2), np.cos(yaw / 2)], -1)
+    return np.concatenate([xyz, quat], -1)
+
+
+def _cache(tmp_path: Path, object_poses: bool = True, bad_shape: bool = False) -> tuple[Path, dict]:
+    eps = tmp_path / "episodes"
+    for i in range(3):
+        ep = make_synthetic_episode(FRAMES, (16, 16), seed=i)
+        if object_poses:
+            pose = _box_poses(i)
+            ep.extras["object_pose_box"] = pose[:, :6] if bad_shape else pose
+        write_episode(eps / f"episode_{i:06d}.hdf5", ep)
+    cfg = PreprocessConfig(
+        episodes=str(eps),
+        out=str(tmp_path / "cache"),
+        image_size=IMG,
+        pointcloud=PointCloudConfig(voxel_size=0.02),
+        workers=1,
+        progress=False,
+    )
+    return tmp_path / "cache", preprocess(cfg)
+
+
+def _aux_config(names=("box",), weight=1.0, **kw):
+    return tiny_dspv2_config(
+        image=IMG[0], object_aux=ObjectPoseConfig(names=names, weight=weight, yaw_symmetry=2), **kw
+    )
+
+
+def test_config_rejects_nonsense():
+    with pytest.raises(ValueError, match="weight must be >= 0"):
+        ObjectPoseConfig(names=("box",), weight=-1.0)
+    with pytest.raises(ValueError, match="needs object_aux.names"):
+        ObjectPoseConfig(weight=1.0)
+    with pytest.raises(ValueError, match="yaw_symmetry"):
+        ObjectPoseConfig(names=("box",), weight=1.0, yaw_symmetry=0)
+    with pytest.raises(ValueError, match="duplicates"):
+        ObjectPoseConfig(names=("box", "box"), weight=1.0)
+    assert not ObjectPoseConfig().enabled and tiny_dspv2_config().training_targets == ()
+    assert _aux_config().training_targets == (OBS_OBJECT_POSES,)
+
+
+def test_pose_features_read_the_yaw_modulo_the_symmetry():
+    def pose(yaw):
+        return torch.tensor([0.5, -0.25, 1.0, 0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)])
+
+    f = object_pose_features(pose(0.4), yaw_symmetry=1, position_scale=0.5)
+    torch.testing.assert_close(f, torch.tensor([1.0, -0.5, 2.0, math.cos(0.4), math.sin(0.4)]))
+    # a basket turned by half a turn looks the same: symmetry 2 gives it the same target
+    a = object_pose_features(pose(0.4), yaw_symmetry=2, position_scale=0.5)
+    b = object_pose_features(pose(0.4 + math.pi), yaw_symmetry=2, position_scale=0.5)
+    torch.testing.assert_close(a, b, atol=1e-6, rtol=0)
+    assert not torch.allclose(a, object_pose_features(pose(0.4 + math.pi / 2), 2, 0.5), atol=0.1)
+    with pytest.raises(ValueError, match=r"\(\.\.\., 7\)"):
+        object_pose_features(torch.zeros(2, 6), 1, 0.5)
+
+
+def test_dataset_gives_the_observed_frames_object_pose(tmp_path):
+    cache, _ = _cache(tmp_path)
+    train, _, _ = build_datasets(DatasetConfig(cache_dir=str(cache), val_fraction=0.0), _aux_config(), seed=0)
+    for index in (0, 7, 23):
+        name, t = train.episode_of(index)
+        want = _box_poses(int(name.split("_")[-1]))[t]
+        np.testing.assert_allclose(train[index][OBS_OBJECT_POSES], want[None], atol=1e-6)
+    # the policy without the auxiliary loss does not get the key
+    plain, _, _ = build_datasets(
+        DatasetConfig(cache_dir=str(cache), val_fraction=0.0), tiny_dspv2_config(IMG[0]), 0
+    )
+    assert OBS_OBJECT_POSES not in plain[0]
+
+
+def test_a_cache_without_the_objects_is_refused_by_name(tmp_path):
+    cache, _ = _cache(tmp_path)
+    with pytest.raises(ConfigError, match=r"poses of \['cup'\].*has \['box'\]"):
+        build_datasets(DatasetConfig(cache_dir=str(cache), val_fraction=0.0), _aux_config(("cup",)), 0)
+    bare, _ = _cache(tmp_path / "bare", object_poses=False)
+    with pytest.raises(ConfigError, match="object_aux.weight=0"):
+        build_datasets(DatasetConfig(cache_dir=str(bare), val_fraction=0.0), _aux_config(), 0)
+
+
+def test_a_malformed_object_pose_names_the_field(tmp_path):
+    _, meta = _cache(tmp_path, bad_shape=True)
+    assert not meta["episodes"] and len(meta["errors"]) == 3
+    assert all("/extras/object_pose_box" in e and "(10, 7)" in e for e in meta["errors"].values())
+
+
+def test_the_auxiliary_loss_is_added_and_learns(tmp_path, single_thread):
+    cache, _ = _cache(tmp_path)
+    cfg = _aux_config()
+    train, _, stats = build_datasets(DatasetConfig(cache_dir=str(cache), val_fraction=0.0), cfg, seed=0)
+    policy = DSPv2Policy(cfg, stats)
+    batch = collate_samples([train[i] for i in range(0, 30, 3)])
+    _, metrics = policy(batch)
+    assert {"object_loss", "object_error_cm"} <= set(metrics)
+    first = metrics["object_loss"]
+    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    for _ in range(60):
+        loss, metrics = policy(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert metrics["object_loss"] < 0.2 * first, (first, metrics["object_loss"])
+    # the scene tokens are what it learns from: the gradient reaches the sparse encoder
+    policy.zero_grad()
+    policy.model.object_head.loss(*_scene_tokens(policy, batch), batch[OBS_OBJECT_POSES])[0].backward()
+    grads = [p.grad for p in policy.model.sparse_encoder.parameters() if p.grad is not None]
+    assert grads and max(float(g.abs().max()) for g in grads) > 0
+    no_target = {k: v for k, v in batch.items() if k != OBS_OBJECT_POSES}
+    with pytest.raises(KeyError, match="object_aux is on"):
+        policy(no_target)
+    # the head is training-only: inference does not need the poses
+    policy.eval()
+    first_voxels = no_target["voxel_coords"][:, 0] == 0
+    obs = {
+        "state": no_target["state"][:1],
+        "images": no_target["images"][:1],
+        "voxel_coords": no_target["voxel_coords"][first_voxels],
+        "voxel_feats": no_target["voxel_feats"][first_voxels],
+    }
+    assert policy.predict_action_chunk(obs).shape == (1, cfg.chunk_size, policy.embodiment.dim)
+
+
+def _scene_tokens(policy, batch):
+    """The condition tokens the Dense Head attends to, without the state token."""
+    state = policy.policy_state(policy.normalize("state", batch["state"]))
+    cond, mask = policy.model.encode(batch, state)
+    return cond[:, :-1], None if mask is None else mask[:, :-1]
