@@ -92,7 +92,15 @@ def run_policy(seed: int, policy, processor, cfg) -> dict:
     for step in range(env.unwrapped.max_steps):
         action = act(obs)
         if action[grip][0] < 0.5:
-            return {"seed": seed, "step": step, "basket_at_start": start, **basket_geometry(env)}
+            out = {"seed": seed, "step": step, "basket_at_start": start, **basket_geometry(env)}
+            if getattr(policy.model, "object_head", None) is not None:  # what its tokens say
+                x, y, _, yaw = policy.predict_object_poses(processor(obs))[0, 0].tolist()
+                out["policy_estimate"] = {
+                    "x": round(x, 4),
+                    "y": round(y, 4),
+                    "yaw_deg": round(math.degrees(yaw), 2),
+                }
+            return out
         obs, _, terminated, truncated, info = env.step(action)
         if terminated or truncated:
             return {"seed": seed, "step": step, "ended": str(info.get("failure") or "time limit")}

@@ -123,7 +123,7 @@ def test_the_auxiliary_loss_is_added_and_learns(tmp_path, single_thread):
     batch = collate_samples([train[i] for i in range(0, 30, 3)])
     _, metrics = policy(batch)
     assert {"object_loss", "object_error_cm"} <= set(metrics)
-    first = metrics["object_loss"]
+    first, first_cm = metrics["object_loss"], metrics["object_error_cm"]
     opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
     for _ in range(60):
         loss, metrics = policy(batch)
@@ -149,6 +149,13 @@ def test_the_auxiliary_loss_is_added_and_learns(tmp_path, single_thread):
         "voxel_feats": no_target["voxel_feats"][first_voxels],
     }
     assert policy.predict_action_chunk(obs).shape == (1, cfg.chunk_size, policy.embodiment.dim)
+    # its estimates (in metres) are what the training loss measured: far nearer the truth than at first
+    full = {k: v for k, v in no_target.items() if k != "action"}
+    est = policy.predict_object_poses(full)[:, 0]
+    err_cm = float((est[:, :3] - batch[OBS_OBJECT_POSES][:, 0, :3]).norm(dim=-1).mean()) * 100
+    assert err_cm < 0.5 * first_cm and abs(err_cm - metrics["object_error_cm"]) < 0.3 * err_cm
+    with pytest.raises(ValueError, match="no object head"):
+        DSPv2Policy(tiny_dspv2_config(IMG[0]), stats).predict_object_poses(obs)
 
 
 def _scene_tokens(policy, batch):

@@ -195,3 +195,19 @@ class DSPv2Policy(Policy):
 
     def generate_actions(self, obs: dict[str, Any]) -> Tensor:
         return self.model.generate(obs, self.policy_state(obs[OBS_STATE]))
+
+    @torch.no_grad()
+    def predict_object_poses(self, obs: dict[str, Any]) -> Tensor:
+        """(B, K, 4) the auxiliary head's estimate of the tracked objects' base-frame poses:
+        x, y, z (m) and yaw (rad, modulo 2 pi / ``yaw_symmetry``). For analysis: what the condition
+        tokens say about the scene. Only for a policy trained with ``object_aux``."""
+        head = getattr(self.model, "object_head", None)
+        if head is None:
+            raise ValueError(f"{self.name}: this policy has no object head (trained without object_aux)")
+        self.validate_batch(obs, training=False)
+        state = self.policy_state(self.normalize(OBS_STATE, obs[OBS_STATE]))
+        cond, mask = self.model.encode(obs, state)
+        f = head(cond[:, :-1], None if mask is None else mask[:, :-1]).float()
+        aux = self.config.object_aux
+        yaw = torch.atan2(f[..., 4], f[..., 3]) / aux.yaw_symmetry
+        return torch.cat([f[..., :3] * aux.position_scale, yaw[..., None]], -1)
