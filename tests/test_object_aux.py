@@ -16,6 +16,7 @@ from dspv2.data.episode import write_episode
 from dspv2.data.preprocess import PreprocessConfig, preprocess
 from dspv2.data.synthetic import make_synthetic_episode
 from dspv2.models.object_head import ObjectPoseConfig, object_pose_features
+from dspv2.models.readout import ReadoutConfig
 from dspv2.pointcloud import PointCloudConfig
 from dspv2.policies.dspv2 import DSPv2Policy
 from tests_helpers import tiny_dspv2_config
@@ -133,7 +134,9 @@ def test_the_auxiliary_loss_is_added_and_learns(tmp_path, single_thread):
     assert metrics["object_loss"] < 0.2 * first, (first, metrics["object_loss"])
     # the scene tokens are what it learns from: the gradient reaches the sparse encoder
     policy.zero_grad()
-    policy.model.object_head.loss(*_scene_tokens(policy, batch), batch[OBS_OBJECT_POSES])[0].backward()
+    state = policy.policy_state(policy.normalize("state", batch["state"]))
+    objects = policy.model.condition(batch, state)[2]
+    policy.model.object_head.loss(objects, batch[OBS_OBJECT_POSES])[0].backward()
     grads = [p.grad for p in policy.model.sparse_encoder.parameters() if p.grad is not None]
     assert grads and max(float(g.abs().max()) for g in grads) > 0
     no_target = {k: v for k, v in batch.items() if k != OBS_OBJECT_POSES}
@@ -158,8 +161,20 @@ def test_the_auxiliary_loss_is_added_and_learns(tmp_path, single_thread):
         DSPv2Policy(tiny_dspv2_config(IMG[0]), stats).predict_object_poses(obs)
 
 
-def _scene_tokens(policy, batch):
-    """The condition tokens the Dense Head attends to, without the state token."""
-    state = policy.policy_state(policy.normalize("state", batch["state"]))
-    cond, mask = policy.model.encode(batch, state)
-    return cond[:, :-1], None if mask is None else mask[:, :-1]
+def test_object_tokens_as_condition_tokens_of_the_head(tmp_path, single_thread):
+    cache, _ = _cache(tmp_path)
+    readout = ReadoutConfig(mode="all_tokens", num_layers=0, num_heads=4)  # padded tokens: a mask
+    plain, cond = _aux_config(readout=readout), _aux_config(readout=readout)
+    cond.object_aux.as_condition = True
+    train, _, stats = build_datasets(DatasetConfig(cache_dir=str(cache), val_fraction=0.0), plain, seed=0)
+    batch = collate_samples([train[i] for i in range(0, 30, 3)])
+    a, b = DSPv2Policy(plain, stats), DSPv2Policy(cond, stats)
+    state = a.policy_state(a.normalize("state", batch["state"]))
+    tokens_a, _, objects = a.model.condition(batch, state)
+    tokens_b, mask_b, _ = b.model.condition(batch, state)
+    # one object token more, just before the state token, never padding
+    assert tokens_b.shape[1] == tokens_a.shape[1] + 1 and objects.shape == (10, 1, tokens_a.shape[2])
+    assert mask_b is not None and not mask_b[:, -2:].any()
+    loss, metrics = b(batch)
+    loss.backward()
+    assert "object_loss" in metrics and b.model.object_head.queries.grad.abs().sum() > 0

@@ -36,12 +36,16 @@ class ObjectPoseConfig:
         weight: weight of the auxiliary loss beside the action loss (0 = off, no head is built).
         yaw_symmetry: the objects' yaw symmetry order (2: the same after a half turn).
         position_scale: metres per unit of the position target.
+        as_condition: also hand the Dense Head the objects' pooled tokens as extra condition tokens
+            (one per object, between the scene tokens and the state token), so that the head can read
+            the supervised estimate directly instead of only sharing the tokens it was read from.
     """
 
     names: tuple[str, ...] = ()
     weight: float = 0.0
     yaw_symmetry: int = 1
     position_scale: float = 0.5
+    as_condition: bool = False
 
     def __post_init__(self) -> None:
         self.names = tuple(self.names)
@@ -86,23 +90,30 @@ class ObjectPoseHead(nn.Module):
         self.norm = nn.LayerNorm(dim)
         self.out = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, FEATURE_DIM))
 
-    def forward(self, tokens: Tensor, padding_mask: Tensor | None) -> Tensor:
-        """tokens (B, K, D), padding_mask (B, K) True = padding -> (B, num_objects, 5)."""
+    def pool(self, tokens: Tensor, padding_mask: Tensor | None) -> Tensor:
+        """tokens (B, K, D), padding_mask (B, K) True = padding -> one token per object (B, n, D)."""
         q = self.queries.expand(tokens.shape[0], -1, -1)
         pooled, _ = self.attend(q, tokens, tokens, key_padding_mask=padding_mask, need_weights=False)
-        return self.out(self.norm(pooled + q))
+        return self.norm(pooled + q)
 
-    def loss(
-        self, tokens: Tensor, padding_mask: Tensor | None, poses: Tensor
-    ) -> tuple[Tensor, dict[str, float]]:
-        """MSE on the target features, and the position error in cm for the training log."""
-        want = (tokens.shape[0], len(self.cfg.names), POSE_DIM)
+    def read(self, objects: Tensor) -> Tensor:
+        """Object tokens (B, n, D) -> target features (B, n, 5)."""
+        return self.out(objects)
+
+    def forward(self, tokens: Tensor, padding_mask: Tensor | None) -> Tensor:
+        """tokens (B, K, D), padding_mask (B, K) True = padding -> (B, n, 5)."""
+        return self.read(self.pool(tokens, padding_mask))
+
+    def loss(self, objects: Tensor, poses: Tensor) -> tuple[Tensor, dict[str, float]]:
+        """MSE of the object tokens' read-out against the target features, and the position error
+        in cm for the training log."""
+        want = (objects.shape[0], len(self.cfg.names), POSE_DIM)
         if tuple(poses.shape) != want:
             raise ValueError(
                 f"object poses must be {want} (objects {list(self.cfg.names)}), got {tuple(poses.shape)}"
             )
         target = object_pose_features(poses.float(), self.cfg.yaw_symmetry, self.cfg.position_scale)
-        pred = self(tokens, padding_mask)
+        pred = self.read(objects)
         loss = F.mse_loss(pred, target)
         err = (pred[..., :3] - target[..., :3]).detach().norm(dim=-1) * self.cfg.position_scale * 100
         return loss, {"object_loss": float(loss.detach()), "object_error_cm": float(err.mean())}

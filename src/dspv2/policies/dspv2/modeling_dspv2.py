@@ -104,28 +104,46 @@ class DSPv2Model(DSPv2Encoder):
         backbone_config: Dinov2Config | None = None,
     ):
         super().__init__(cfg, state_dim, state_names, backbone_config)
-        self.head = DenseHead(cfg.dim_model, action_dim, cfg.chunk_size, self.num_condition_tokens, cfg.head)
-        self.object_head = ObjectPoseHead(cfg.dim_model, cfg.object_aux) if cfg.object_aux.enabled else None
+        aux = cfg.object_aux
+        self.object_head = ObjectPoseHead(cfg.dim_model, aux) if aux.enabled else None
+        extra = len(aux.names) if aux.enabled and aux.as_condition else 0
+        self.head = DenseHead(
+            cfg.dim_model, action_dim, cfg.chunk_size, self.num_condition_tokens + extra, cfg.head
+        )
+
+    def condition(self, obs: dict[str, Any], state: Tensor) -> tuple[Tensor, Tensor | None, Tensor | None]:
+        """The Dense Head's condition tokens and padding mask, and the object tokens (None without
+        ``object_aux``; inserted before the state token with ``object_aux.as_condition``)."""
+        cond, mask = self.encode(obs, state)
+        if self.object_head is None:
+            return cond, mask, None
+        # pooled from the scene tokens the head attends to (the state token, last, carries no scene)
+        objects = self.object_head.pool(cond[:, :-1], None if mask is None else mask[:, :-1])
+        if not self.cfg.object_aux.as_condition:
+            return cond, mask, objects
+        cond = torch.cat([cond[:, :-1], objects, cond[:, -1:]], 1)
+        if mask is not None:
+            no_pad = torch.zeros(objects.shape[:2], dtype=torch.bool, device=mask.device)
+            mask = torch.cat([mask[:, :-1], no_pad, mask[:, -1:]], 1)
+        return cond, mask, objects
 
     def compute_loss(
         self, obs: dict[str, Any], state: Tensor, target: Tensor, action_is_pad: Tensor | None
     ) -> tuple[Tensor, dict[str, float]]:
-        cond, mask = self.encode(obs, state)
-        loss, metrics = self.head.compute_loss(cond, target, action_is_pad, mask)
-        if self.object_head is None:
-            return loss, metrics
-        if OBS_OBJECT_POSES not in obs:
+        if self.object_head is not None and OBS_OBJECT_POSES not in obs:
             raise KeyError(
                 f"object_aux is on (objects {list(self.cfg.object_aux.names)}) but the batch has no "
                 f"'{OBS_OBJECT_POSES}'; train from a cache built from episodes with extras/object_pose_<name>"
             )
-        # the scene tokens the head attends to (the state token, last, carries no scene)
-        scene, scene_mask = cond[:, :-1], None if mask is None else mask[:, :-1]
-        aux, aux_metrics = self.object_head.loss(scene, scene_mask, obs[OBS_OBJECT_POSES])
+        cond, mask, objects = self.condition(obs, state)
+        loss, metrics = self.head.compute_loss(cond, target, action_is_pad, mask)
+        if objects is None:
+            return loss, metrics
+        aux, aux_metrics = self.object_head.loss(objects, obs[OBS_OBJECT_POSES])
         return loss + self.cfg.object_aux.weight * aux, {**metrics, **aux_metrics}
 
     def generate(self, obs: dict[str, Any], state: Tensor) -> Tensor:
-        cond, mask = self.encode(obs, state)
+        cond, mask, _ = self.condition(obs, state)
         return self.head(cond, mask)
 
 
@@ -206,8 +224,7 @@ class DSPv2Policy(Policy):
             raise ValueError(f"{self.name}: this policy has no object head (trained without object_aux)")
         self.validate_batch(obs, training=False)
         state = self.policy_state(self.normalize(OBS_STATE, obs[OBS_STATE]))
-        cond, mask = self.model.encode(obs, state)
-        f = head(cond[:, :-1], None if mask is None else mask[:, :-1]).float()
+        f = head.read(self.model.condition(obs, state)[2]).float()
         aux = self.config.object_aux
         yaw = torch.atan2(f[..., 4], f[..., 3]) / aux.yaw_symmetry
         return torch.cat([f[..., :3] * aux.position_scale, yaw[..., None]], -1)
