@@ -75,6 +75,15 @@ VARIANTS: dict[str, list[str]] = {
         "policy.object_aux.weight=1.0",
         "policy.object_aux.yaw_symmetry=2",
     ],
+    # objaux whose object token is also a condition token of the Dense Head
+    "conv_noaug_objcond": [
+        "policy.vision.backbone=conv",
+        "dataset.image_augmentation.enabled=false",
+        "policy.object_aux.names=[basket]",
+        "policy.object_aux.weight=1.0",
+        "policy.object_aux.yaw_symmetry=2",
+        "policy.object_aux.as_condition=true",
+    ],
     # the same with pose positions learned relative to the current state (action_positions)
     "conv_noaug_rel": [
         "policy.vision.backbone=conv",
