@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import machine  # noqa: E402
+from common import machine, write_result  # noqa: E402
 
 
 def basket_geometry(env) -> dict:
@@ -151,11 +151,7 @@ def main() -> None:
         "expert": {"summary": summary(expert), "episodes": expert},
         "policy": {"summary": summary(runs), "episodes": runs},
     }
-    text = json.dumps(result, indent=1)
-    print(text)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + "\n")
+    write_result(result, "grasp_alignment", args.out and str(args.out))
 
 
 if __name__ == "__main__":

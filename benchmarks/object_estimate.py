@@ -13,7 +13,6 @@ object then sits in the hands.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
@@ -22,7 +21,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import machine  # noqa: E402
+from common import machine, write_result  # noqa: E402
 
 BINS = ((0.0, 1.0), (1.0, 2.0), (2.0, 9.0))
 
@@ -39,6 +38,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     from dspv2.data.episode import EpisodeReader
     from dspv2.evaluation.diagnose import _frames, _split
+    from dspv2.geometry import quat_to_yaw
     from dspv2.observation import ObservationProcessor
     from dspv2.policies.base import Policy
 
@@ -59,8 +59,7 @@ def main() -> None:
                 if picked is not None and picked[t]:
                     break
                 est = policy.predict_object_poses(processor(_frames(reader, spec, t)))[0, k].double().numpy()
-                q = truth[t, 3:]
-                yaw = math.atan2(2 * (q[3] * q[2] + q[0] * q[1]), 1 - 2 * (q[1] ** 2 + q[2] ** 2))
+                yaw = float(quat_to_yaw(truth[t, 3:]))
                 dyaw = (sym * (est[3] - yaw) + math.pi) % (2 * math.pi) - math.pi
                 rows.append(
                     {
@@ -92,11 +91,7 @@ def main() -> None:
         "held_out": held_out,
         "by_distance": bins,
     }
-    text = json.dumps(result, indent=1)
-    print(text)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + "\n")
+    write_result(result, "object_estimate", args.out and str(args.out))
 
 
 if __name__ == "__main__":

@@ -115,3 +115,10 @@ def test_single_pose_fast_paths_match_the_batched_conversions():
         np.testing.assert_allclose(g.matrix_to_quat(mats[i]), batched, atol=1e-12)
     np.testing.assert_allclose(g.quat_to_matrix(np.zeros(4)), np.eye(3))
     np.testing.assert_allclose(g.quat_to_matrix(2 * q[10]), mats[10], atol=1e-12)  # normalizes
+
+
+def test_quat_to_yaw_inverts_yaw_to_quat():
+    yaw = np.array([-3.0, -1.2, 0.0, 0.7, 3.1])
+    np.testing.assert_allclose(g.quat_to_yaw(g.yaw_to_quat(yaw)), yaw, atol=1e-12)
+    t = torch.tensor(yaw)
+    torch.testing.assert_close(g.quat_to_yaw(g.yaw_to_quat(t)), t)

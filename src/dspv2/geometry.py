@@ -293,6 +293,14 @@ def quat_from_axis_angle(axis: Array, angle: Array) -> Array:
     return np.concatenate([axis * np.sin(half), np.cos(half) * np.ones_like(axis[..., :1])], -1)
 
 
+def quat_to_yaw(q: Array) -> Array:
+    """(..., 4) xyzw -> (...) heading about z (rad, (-pi, pi]), the inverse of :func:`yaw_to_quat`."""
+    q = _asarray(q)
+    x, y, z, w = (q[..., i] for i in range(4))
+    num, den = 2 * (w * z + x * y), 1 - 2 * (y * y + z * z)
+    return torch.atan2(num, den) if _is_torch(q) else np.arctan2(num, den)
+
+
 def yaw_to_quat(yaw: Array) -> Array:
     yaw = _asarray(yaw)
     zero = 0 * yaw

@@ -22,6 +22,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from dspv2.geometry import quat_to_yaw
+
 POSE_DIM = 7  # xyz + quaternion xyzw, base frame
 FEATURE_DIM = 5  # xyz / scale, cos(k yaw), sin(k yaw)
 
@@ -71,10 +73,8 @@ def object_pose_features(poses: Tensor, yaw_symmetry: int, position_scale: float
         raise ValueError(
             f"object poses must be (..., {POSE_DIM}) [xyz, qx, qy, qz, qw], got {tuple(poses.shape)}"
         )
-    xyz, q = poses[..., :3], poses[..., 3:]
-    x, y, z, w = q.unbind(-1)
-    yaw = torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    k = yaw_symmetry * yaw
+    k = yaw_symmetry * quat_to_yaw(poses[..., 3:])
+    xyz = poses[..., :3]
     return torch.cat([xyz / position_scale, torch.cos(k)[..., None], torch.sin(k)[..., None]], -1)
 
 
