@@ -99,3 +99,29 @@ def test_placing_outside_the_goal_area_is_not_success(env):
     basket = env.sim.body_pose("basket")
     assert basket[2, 3] < 0.02 and basket[2, 2] > 0.95, "the basket was set down upright on the floor"
     assert np.linalg.norm(basket[:2, 3] - env.task.goal_xy) > 0.4
+
+
+def test_goal_mat_lies_to_the_right_unless_the_side_is_drawn(env):
+    """A one-frame policy cannot see the mat when it must choose which way to turn, so by default the
+    mat is always to the right of the start heading; ``random_goal_side`` draws the side per seed
+    and leaves the rest of the scene (basket, table, start) as it was."""
+
+    def scene(seed):
+        env.reset(seed=seed)
+        T_world_base = env.unwrapped.sim.T_world_base()
+        goal = np.linalg.inv(T_world_base) @ np.array([*env.unwrapped.task.goal_xy, 0.0, 1.0])
+        basket = env.unwrapped.task.privileged(env.unwrapped.sim)["basket"]
+        return goal[:3], basket
+
+    task = env.unwrapped.task
+    fixed = {seed: scene(seed) for seed in range(8)}
+    task.random_goal_side = True
+    try:
+        drawn = {seed: scene(seed) for seed in range(8)}
+    finally:
+        task.random_goal_side = False
+    assert all(-1.55 < goal[1] < -1.05 for goal, _ in fixed.values())
+    assert {np.sign(goal[1]) for goal, _ in drawn.values()} == {-1.0, 1.0}
+    for seed in range(8):
+        np.testing.assert_allclose(fixed[seed][1], drawn[seed][1])  # same basket pose
+        np.testing.assert_allclose(abs(fixed[seed][0][1]), abs(drawn[seed][0][1]), atol=1e-9)

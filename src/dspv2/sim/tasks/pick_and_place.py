@@ -8,7 +8,11 @@ Scene (randomized per episode, sizes from ``reference/robots_reference.md`` §4)
   lateral offset of ±0.4 m and a yaw of ±0.4 rad relative to the robot's heading, 10-16 cm behind
   the near edge of a 1.3 x 0.7 m table (top at 0.74 m, 0.79 m in the ``spatial`` variant) whose
   yaw differs from the basket's by up to ±0.15 rad;
-- the goal mat (Ø 0.9 m, visual only) lies 0.2-0.7 m ahead and 1.1-1.5 m to the left or right.
+- the goal mat (Ø 0.9 m, visual only) lies 0.2-0.7 m ahead and 1.1-1.5 m to the right (to a side
+  drawn per seed with ``random_goal_side``). The side is fixed by default because a policy that sees
+  one frame cannot know it: when the robot backs away from the table and must choose which way to
+  turn, the mat lies behind and beside it, outside every camera in about half of the seeds, so
+  the left and right demonstrations average to driving straight.
 
 Stages (physics only):
 
@@ -90,6 +94,8 @@ class PickAndPlace(Task):
     variants = ("light", "spatial")
     max_steps = 450
     tracked_objects = ("basket",)
+    # draw the mat's side per seed (see the module docstring); off = always to the robot's right
+    random_goal_side = False
 
     basket = BasketSpec()
     table = TableSpec()
@@ -199,7 +205,9 @@ class PickAndPlace(Task):
         table_xy = basket_xy - (local[0] * np.array([ct, st]) + local[1] * np.array([-st, ct]))
         self.place_static(sim, "table", table_xy, table_yaw)
         sim.set_free_body_pose("basket", (basket_xy[0], basket_xy[1], self.table_height + 0.002), basket_yaw)
-        side = rng.choice((-1.0, 1.0))
+        side = rng.choice((-1.0, 1.0))  # drawn either way, so the rest of the scene does not change
+        if not self.random_goal_side:
+            side = -1.0
         g_ahead, g_side = rng.uniform(0.2, 0.7), side * rng.uniform(1.1, 1.5)
         goal_xy = start[:2] + g_ahead * np.array([c, s]) + g_side * np.array([-s, c])
         self.place_static(sim, "goal_mat", goal_xy, 0.0)
