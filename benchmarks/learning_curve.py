@@ -29,9 +29,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine  # noqa: E402
 
-# Dotted overrides of the training config (policy.* = the policy), each an ablation of "base", the CPU
-# configuration the quickstart trains (dspv2 small_config + quickstart.cpu_dataset). The cells of the
-# study that chose it are in docs/dspv2.md, "The CPU configuration".
+# Dotted overrides of the training config (policy.* = the policy), each an ablation of "base" (dspv2
+# small_config + quickstart.cpu_dataset, the quickstart's configuration until 2026-12-18; the
+# quickstart now trains conv_noaug_objaux on off-centre-stop demonstrations). The cells of the
+# study are in docs/dspv2.md, "The CPU configuration".
 VARIANTS: dict[str, list[str]] = {
     "base": [],
     # the authors' readout: one learned query through a DETR encoder-decoder
@@ -167,12 +168,13 @@ def parse_cell(text: str) -> tuple[str, int, int]:
 def train_config(variant: list[str], cache: str, demos: int, steps: int, run_dir: Path) -> Any:
     """The quickstart's training settings on ``demos`` episodes of ``cache``, then the variant's overrides."""
     from dspv2.configs import load_config, to_dict
+    from dspv2.policies.dspv2.configuration_dspv2 import small_config
     from dspv2.quickstart import QuickstartConfig, cpu_dataset
     from dspv2.training.config import TrainConfig
 
     base = QuickstartConfig()
     data = {
-        "policy": to_dict(base.policy),
+        "policy": to_dict(small_config()),
         "dataset": {**to_dict(cpu_dataset(cache)), "max_episodes": demos},
         "output_dir": str(run_dir.parent),
         "run_name": run_dir.name,

@@ -267,3 +267,29 @@ def test_small_cpu_train_yaml_is_the_quickstart_recipe():
     assert to_dict(cfg.dataset) == to_dict(cpu_dataset("data/cache")), (
         "small_cpu.yaml drifted from cpu_dataset()"
     )
+
+
+def test_pick_and_place_cpu_yaml_is_the_quickstart_recipe():
+    from dspv2.quickstart import QuickstartConfig, cpu_dataset, cpu_policy
+    from dspv2.training.config import TrainConfig
+
+    cfg = load_config(TrainConfig, "configs/train/pick_and_place_cpu.yaml")
+    quick = QuickstartConfig()
+    assert to_dict(cfg.policy) == to_dict(cpu_policy()) == to_dict(quick.policy), (
+        "yaml drifted from cpu_policy()"
+    )
+    assert to_dict(cfg.dataset) == to_dict(cpu_dataset("data/pnp/cache", image_augmentation=False))
+    assert cfg.steps == quick.steps and cfg.batch_size == quick.batch_size
+    assert quick.policy.vision.backbone == "conv" and quick.policy.object_aux.names == ("basket",)
+    assert not quick.image_augmentation and quick.expert_kwargs["stop_spread"] == [0.08, 0.10]
+
+
+def test_quickstart_refuses_an_auxiliary_object_the_task_does_not_track():
+    from dspv2.quickstart import QuickstartConfig
+
+    with pytest.raises(ValueError, match=r"not tracked by task 'Bowling'.*\['ball'\]"):
+        QuickstartConfig(task="Bowling", expert_kwargs={})
+    cfg = load_config(
+        QuickstartConfig, None, ["task=Bowling", "expert_kwargs={}", "policy.object_aux.names=[ball]"]
+    )
+    assert cfg.policy.object_aux.names == ("ball",)

@@ -63,6 +63,16 @@ def test_collect_cli_rejects_unknown_task_and_variant(tmp_path, capsys):
     with pytest.raises(SystemExit):
         collect.main(["--task", "PickAndPlace", "--variant", "scene", "--out", str(tmp_path)])
     assert "no variant" in capsys.readouterr().err
+    # expert options are checked against the task's expert before anything is written
+    for option, named in (("stop_sprad=[0.08,0.1]", "stop_sprad"), ("stop_spread=[0.5,0.1]", "stop_spread")):
+        with pytest.raises(SystemExit):
+            collect.main(["--task", "PickAndPlace", "--out", str(tmp_path / "x"), "--expert", option])
+        err = capsys.readouterr().err
+        assert "expert options" in err and named in err, err
+        assert not (tmp_path / "x").exists()
+    with pytest.raises(SystemExit):
+        collect.main(["--task", "PickAndPlace", "--out", str(tmp_path), "--expert", "stop_spread"])
+    assert "KEY=VALUE" in capsys.readouterr().err
 
 
 def test_parallel_collection_is_reproducible_and_never_overwrites(tmp_path):
@@ -86,8 +96,8 @@ def test_expert_options_are_recorded_and_checked_on_reuse(tmp_path):
     """``expert_kwargs`` reach the expert, are stored with the episode, and a re-run with the same
     options (tuples or lists) reuses the file while other options are refused."""
     kwargs = {"stop_spread": (0.08, 0.10)}
-    first = collect.collect("PickAndPlace", 1, tmp_path, image_size=24, progress=False, expert_kwargs=kwargs)
-    assert first["written"] == 1
+    args = ["--task", "PickAndPlace", "--episodes", "1", "--out", str(tmp_path), "--image-size", "24"]
+    assert collect.main([*args, "--expert", "stop_spread=[0.08, 0.10]"]) == 0  # the command line's way
     meta = read_episode(tmp_path / "episode_000000.hdf5").metadata
     assert json.loads(meta["expert_kwargs"]) == {"stop_spread": [0.08, 0.10]}
     again = collect.collect("PickAndPlace", 1, tmp_path, image_size=24, progress=False, expert_kwargs=kwargs)

@@ -23,25 +23,45 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 from dspv2.configs import ConfigError, load_config, to_dict
 from dspv2.data.dataset import DatasetConfig, ImageAugmentationConfig
+from dspv2.models.object_head import ObjectPoseConfig
 from dspv2.policies.dspv2.configuration_dspv2 import DSPv2Config, small_config
 from dspv2.threads import add_threads_argument
 from dspv2.training.config import TrainConfig
 
+# PickAndPlace demonstrations for the CPU recipe: the expert stops 0.45-0.57 m from the basket and up
+# to 8 cm / 0.1 rad off its centre line, so that where the hands go at grasp time varies with where
+# the basket is seen (from centred stops a policy can place its hands from the task phase alone)
+PICK_AND_PLACE_EXPERT: dict[str, Any] = {"stop_spread": [0.08, 0.10], "standoff": [0.45, 0.57]}
 
-def cpu_dataset(cache_dir: str) -> DatasetConfig:
-    """The dataset side of the CPU recipe: a 2 cm floor on every normalization range (a dimension that
-    barely moves in the demos is not blown up to full scale) and no hue jitter (a tenth of a CPU step
-    in kornia's HSV round trip, for no measured gain)."""
+
+def cpu_dataset(cache_dir: str, image_augmentation: bool = True) -> DatasetConfig:
+    """The dataset side of the CPU configuration: a 2 cm floor on every normalization range (a
+    dimension that barely moves in the demos is not blown up to full scale) and no hue jitter (a tenth
+    of a CPU step in kornia's HSV round trip, for no measured gain); the quickstart also turns the
+    image augmentation off (``image_augmentation=False``: better picks with the conv encoder)."""
     return DatasetConfig(
         cache_dir=cache_dir,
         val_fraction=0.1,
         stats_range_floor=0.02,
-        image_augmentation=ImageAugmentationConfig(hue=0.0),
+        image_augmentation=ImageAugmentationConfig(hue=0.0, enabled=image_augmentation),
+    )
+
+
+def cpu_policy() -> DSPv2Config:
+    """The quickstart's policy: :func:`small_config` with the two changes that made it pick on
+    PickAndPlace (docs/dspv2.md "The CPU configuration"): a small convolutional patch encoder instead
+    of the random-init ViT, and the auxiliary basket-pose loss (training only; the policy's inputs
+    and outputs are unchanged)."""
+    base = small_config()
+    return small_config(
+        vision=replace(base.vision, backbone="conv"),
+        object_aux=ObjectPoseConfig(names=("basket",), weight=1.0, yaw_symmetry=2),
     )
 
 
@@ -54,7 +74,12 @@ class QuickstartConfig:
         task: simulator task to learn.
         episodes: demonstrations to collect (successful ones; seeds 0..episodes-1).
         workers: processes for collection and preprocessing.
-        policy: the DSPv2 configuration to train (default: ``small_config()``).
+        expert_kwargs: options of the task's scripted expert (default: PickAndPlace's off-centre
+            stops, :data:`PICK_AND_PLACE_EXPERT`; ``{}`` for other tasks).
+        policy: the DSPv2 configuration to train (default: :func:`cpu_policy`, whose auxiliary loss
+            regresses PickAndPlace's basket: for another task set ``policy.object_aux.names`` to its
+            tracked objects, or ``policy.object_aux.weight=0``).
+        image_augmentation: colour/crop augmentation of the training images.
         steps / batch_size: training length.
         eval_episodes: evaluation rollouts (seeds 100000+, disjoint from the demonstrations).
         eval_max_steps: cut evaluation episodes short (default: the task's time limit).
@@ -66,7 +91,9 @@ class QuickstartConfig:
     task: str = "PickAndPlace"
     episodes: int = 100
     workers: int = 2
-    policy: DSPv2Config = field(default_factory=small_config)
+    expert_kwargs: dict[str, Any] = field(default_factory=lambda: dict(PICK_AND_PLACE_EXPERT))
+    policy: DSPv2Config = field(default_factory=cpu_policy)
+    image_augmentation: bool = False
     steps: int = 1500
     batch_size: int = 16
     num_workers: int = 1
@@ -80,6 +107,16 @@ class QuickstartConfig:
             raise ValueError(f"episodes must be >= 2 (one is held out for validation), got {self.episodes}")
         if self.steps < 1 or self.batch_size < 1 or self.eval_episodes < 1 or self.workers < 1:
             raise ValueError("steps, batch_size, eval_episodes and workers must be >= 1")
+        if self.policy.object_aux.enabled:
+            from dspv2.sim.tasks import get_task
+
+            tracked = get_task(self.task).tracked_objects
+            unknown = [n for n in self.policy.object_aux.names if n not in tracked]
+            if unknown:
+                raise ValueError(
+                    f"policy.object_aux.names {unknown} are not tracked by task {self.task!r} (it tracks "
+                    f"{list(tracked)}): set policy.object_aux.names to those, or policy.object_aux.weight=0"
+                )
 
 
 def run(cfg: QuickstartConfig) -> dict:
@@ -114,7 +151,14 @@ def _run(cfg: QuickstartConfig) -> dict:
     t = time.perf_counter()
     print(f"[1/5] collecting {cfg.episodes} {cfg.task} demonstrations -> {out / 'episodes'}")
     width = width_covering(*obs.image_size)  # 16:9 frames that cover the policy's input size
-    got = collect(cfg.task, cfg.episodes, out / "episodes", image_size=width, workers=cfg.workers)
+    got = collect(
+        cfg.task,
+        cfg.episodes,
+        out / "episodes",
+        image_size=width,
+        workers=cfg.workers,
+        expert_kwargs=cfg.expert_kwargs,
+    )
     timings["collect_s"] = time.perf_counter() - t
     worked["collect_s"] = got["skipped"] < cfg.episodes
 
@@ -138,7 +182,7 @@ def _run(cfg: QuickstartConfig) -> dict:
     run_dir = out / "run"
     train_cfg = TrainConfig(
         policy=cfg.policy,
-        dataset=cpu_dataset(str(out / "cache")),
+        dataset=cpu_dataset(str(out / "cache"), image_augmentation=cfg.image_augmentation),
         output_dir=str(out),
         run_name="run",
         steps=cfg.steps,

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 from tqdm import tqdm
 
 from dspv2.data.episode import (
@@ -195,6 +196,21 @@ def _check_existing(path: Path, base: dict[str, Any]) -> None:
         )
 
 
+def check_expert_kwargs(task: str, variant: str | None, expert_kwargs: dict[str, Any]) -> None:
+    """Build the task's expert once with ``expert_kwargs`` (no rendering), so that an unknown or
+    out-of-range option is refused before any worker starts or any file is written."""
+    from dspv2.sim.env import make_env
+
+    env = make_env(task, variant, render=False)
+    try:
+        env.reset(seed=0)
+        env.make_expert(**expert_kwargs)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"expert options {expert_kwargs} for {task}: {err}") from None
+    finally:
+        env.close()
+
+
 def collect(
     task: str,
     episodes: int,
@@ -227,6 +243,8 @@ def collect(
         raise ValueError(f"task {task!r} has no variant {variant!r}; variants: {list(task_cls.variants)}")
     if episodes < 1 or workers < 1:
         raise ValueError("episodes and workers must be >= 1")
+    if expert_kwargs:
+        check_expert_kwargs(task, variant, expert_kwargs)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(out)  # left by a killed run; a live parallel collector's are kept
@@ -295,9 +313,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--keep-failures", action="store_true", help="also write unsuccessful episodes")
     parser.add_argument("--overwrite", action="store_true", help="replace existing episode files")
     parser.add_argument("--workers", type=int, default=1, help="parallel processes (one environment each)")
+    parser.add_argument(
+        "--expert",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an option of the task's expert, value as YAML (e.g. --expert stop_spread=[0.08,0.10])",
+    )
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error("--episodes must be >= 1")
+    expert_kwargs = {}
+    for item in args.expert:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            parser.error(f"--expert {item!r} must be KEY=VALUE")
+        expert_kwargs[key] = yaml.safe_load(value)
     try:
         summary = collect(
             args.task,
@@ -311,6 +342,7 @@ def main(argv: list[str] | None = None) -> int:
             keep_failures=args.keep_failures,
             overwrite=args.overwrite,
             workers=args.workers,
+            expert_kwargs=expert_kwargs or None,
         )
     except EpisodeError:
         raise  # damaged files found: one line from the command line's error handler, exit 1
