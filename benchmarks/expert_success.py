@@ -2,7 +2,7 @@
 physical fidelity of its demonstrations, as JSON.
 
     python benchmarks/expert_success.py --task PickAndPlace --seeds 50 [--variants original light spatial]
-        [--out benchmarks/results/expert_success_PickAndPlace.json]
+        [--out benchmarks/results/expert_success_PickAndPlace.json] [--expert stop_spread=[0.08,0.10]]
 
 Every episode uses the expert's default randomization and action noise (what ``dspv2 collect``
 records). Rendering is off: the expert does not look at images, and physics does not depend on them.
@@ -54,11 +54,11 @@ def code_commit() -> str | None:
         return None
 
 
-def run_episode(env, seed: int, pooled: FidelityMonitor) -> dict:
+def run_episode(env, seed: int, pooled: FidelityMonitor, expert_kwargs: dict | None = None) -> dict:
     """One expert episode; its stationary-command tracking errors are added to ``pooled``."""
     t0 = time.perf_counter()
     obs, info = env.reset(seed=seed)
-    expert = env.make_expert()
+    expert = env.make_expert(**(expert_kwargs or {}))
     expert.reset(obs)
     monitor = FidelityMonitor(env.sim)
     first = dict.fromkeys(info["stages"])
@@ -97,7 +97,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed-start", type=int, default=0, help="first seed")
     parser.add_argument("--variants", nargs="+", default=["original"], help="'original' = no variant")
     parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    parser.add_argument(
+        "--expert", action="append", default=[], metavar="KEY=VALUE", help="an expert option, value as YAML"
+    )
     args = parser.parse_args(argv)
+    import yaml
+
+    expert_kwargs = {}
+    for item in args.expert:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            parser.error(f"--expert {item!r} must be KEY=VALUE")
+        expert_kwargs[key] = yaml.safe_load(value)
 
     import dspv2.sim  # noqa: F401  (registers tasks)
     from dspv2.sim.env import make_env
@@ -109,13 +120,15 @@ def main(argv: list[str] | None = None) -> int:
         "code_commit": code_commit(),
         "seeds": args.seeds,
         "seed_start": args.seed_start,
+        "expert_kwargs": expert_kwargs,
         "variants": {},
     }
     for variant in args.variants:
         env = make_env(args.task, None if variant == "original" else variant, render=False)
         monitor = FidelityMonitor(env.sim)
         seeds = range(args.seed_start, args.seed_start + args.seeds)
-        episodes = [run_episode(env, s, monitor) for s in tqdm(seeds, desc=f"{args.task}/{variant}")]
+        bar = tqdm(seeds, desc=f"{args.task}/{variant}")
+        episodes = [run_episode(env, s, monitor, expert_kwargs) for s in bar]
         env.close()
         fidelity = monitor.summary()
         deepest = max(episodes, key=lambda e: e["robot_robot_mm"])
