@@ -19,6 +19,8 @@ def test_expert_succeeds(env, seed):
     first_pick = next(i for i, h in enumerate(history) if h["stages"]["pick"])
     assert 0 < first_pick < len(history) - 1  # pick happens strictly before place
     assert not history[first_pick]["stages"]["place"]
+    outcome = env.task.outcome(env.sim)  # what evaluation stores per episode
+    assert outcome["goal_distance_m"] < 0.3 and outcome["tilt_deg"] < 15 and outcome["lowest_point_m"] < 0.01
 
 
 def test_stop_spread_is_opt_in_and_leaves_the_default_plan_alone(env):
@@ -99,6 +101,8 @@ def test_placing_outside_the_goal_area_is_not_success(env):
     basket = env.sim.body_pose("basket")
     assert basket[2, 3] < 0.02 and basket[2, 2] > 0.95, "the basket was set down upright on the floor"
     assert np.linalg.norm(basket[:2, 3] - env.task.goal_xy) > 0.4
+    outcome = env.task.outcome(env.sim)
+    assert outcome["goal_distance_m"] > 0.4 and outcome["tilt_deg"] < 18
 
 
 def test_goal_mat_lies_to_the_right_unless_the_side_is_drawn(env):

@@ -225,6 +225,9 @@ def run_episode(
         "hold_steps": driver.scheduler.holds,
         "jumps": seam_jumps(np.stack(actions), seams, driver.scheduler.layout) if actions else {},
     }
+    task = getattr(env.unwrapped, "task", None)
+    if task is not None and hasattr(task, "outcome"):  # where the objects ended up (sim tasks)
+        record_["outcome"] = task.outcome(env.unwrapped.sim)
     return record_, frames
 
 

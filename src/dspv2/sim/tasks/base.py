@@ -252,6 +252,11 @@ class Task(abc.ABC):
         """Ground-truth quantities an expert may plan with (object poses, goal positions)."""
         return {}
 
+    def outcome(self, sim: Simulation) -> dict[str, float]:
+        """Where the episode left the task's objects, in numbers (e.g. distance to the goal, tilt);
+        evaluation stores it with each episode so that failures can be told apart. Default: none."""
+        return {}
+
     @abc.abstractmethod
     def make_expert(self, env: Any, rng: np.random.Generator, **kwargs: Any) -> Expert:
         """The scripted expert for this task (acts only through the action vector)."""

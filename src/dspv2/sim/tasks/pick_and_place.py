@@ -259,6 +259,16 @@ class PickAndPlace(Task):
             failure = "basket tipped over"
         return TaskStatus({"pick": pick, "place": place}, failure)
 
+    def outcome(self, sim: Simulation) -> dict[str, float]:
+        """The basket's distance from the mat centre (m, the goal radius is 0.3), its tilt (deg) and
+        the height of its lowest point (m)."""
+        T = sim.body_pose("basket")
+        return {
+            "goal_distance_m": round(float(np.linalg.norm(T[:2, 3] - self.goal_xy)), 3),
+            "tilt_deg": round(math.degrees(math.acos(float(np.clip(T[2, 2], -1.0, 1.0)))), 1),
+            "lowest_point_m": round(self._lowest_point(T), 3),
+        }
+
     def _lowest_point(self, T: np.ndarray) -> float:
         b = self.basket
         corners = np.array(
