@@ -1,6 +1,6 @@
 # The quickstart's recipe (dspv2 quickstart): quickstart.cpu_policy + quickstart.cpu_dataset without
 # image augmentation, on PickAndPlace demonstrations whose expert stops off the basket's centre line:
-#   dspv2 collect --task PickAndPlace --episodes 100 --out data/pnp/episodes --image-size 150 --workers 2 \
+#   dspv2 collect --task PickAndPlace --episodes 100 --out data/pnp/episodes --image-size 150 --workers 2 --clean-labels \
 #     --expert stop_spread=[0.08,0.10] --expert standoff=[0.45,0.57]
 #   dspv2 preprocess --episodes data/pnp/episodes --out data/pnp/cache 'image_size=[84,84]' pointcloud.voxel_size=0.02
 #   dspv2 train --config configs/train/pick_and_place_cpu.yaml

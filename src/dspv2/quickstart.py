@@ -74,6 +74,8 @@ class QuickstartConfig:
         task: simulator task to learn.
         episodes: demonstrations to collect (successful ones; seeds 0..episodes-1).
         workers: processes for collection and preprocessing.
+        clean_labels: record the expert's noise-free command as the action while its noisy one is
+            executed (DART-style; every cell of the CPU study was trained on such data).
         expert_kwargs: options of the task's scripted expert (default: PickAndPlace's off-centre
             stops, :data:`PICK_AND_PLACE_EXPERT`; ``{}`` for other tasks).
         policy: the DSPv2 configuration to train (default: :func:`cpu_policy`, whose auxiliary loss
@@ -91,6 +93,7 @@ class QuickstartConfig:
     task: str = "PickAndPlace"
     episodes: int = 100
     workers: int = 2
+    clean_labels: bool = True
     expert_kwargs: dict[str, Any] = field(default_factory=lambda: dict(PICK_AND_PLACE_EXPERT))
     policy: DSPv2Config = field(default_factory=cpu_policy)
     image_augmentation: bool = False
@@ -157,6 +160,7 @@ def _run(cfg: QuickstartConfig) -> dict:
         out / "episodes",
         image_size=width,
         workers=cfg.workers,
+        clean_labels=cfg.clean_labels,
         expert_kwargs=cfg.expert_kwargs,
     )
     timings["collect_s"] = time.perf_counter() - t
