@@ -54,10 +54,10 @@ def cpu_dataset(cache_dir: str, image_augmentation: bool = True) -> DatasetConfi
 
 
 def cpu_policy() -> DSPv2Config:
-    """The quickstart's policy: :func:`small_config` with the two changes that made it pick on
-    PickAndPlace (docs/dspv2.md "The CPU configuration"): a small convolutional patch encoder instead
-    of the random-init ViT, and the auxiliary basket-pose loss (training only; the policy's inputs
-    and outputs are unchanged)."""
+    """The quickstart's policy: :func:`small_config` with the two changes of the PickAndPlace cell that
+    picked most often (docs/dspv2.md "The CPU configuration"; 16/40 once, 0/21 when trained again):
+    a small convolutional patch encoder instead of the random-init ViT, and the auxiliary
+    basket-pose loss (training only; the policy's inputs and outputs are unchanged)."""
     base = small_config()
     return small_config(
         vision=replace(base.vision, backbone="conv"),
