@@ -67,7 +67,7 @@ def cpu_policy() -> DSPv2Config:
 
 @dataclass
 class QuickstartConfig:
-    """Sizes of the quickstart. Defaults are tuned to finish in < 30 min on 2 CPU cores.
+    """Sizes of the quickstart. With the defaults it took about 45 min on 2 CPU cores (README).
 
     Args:
         out: working folder (episodes/, cache/, run/ inside).
