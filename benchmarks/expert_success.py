@@ -101,14 +101,12 @@ def main(argv: list[str] | None = None) -> int:
         "--expert", action="append", default=[], metavar="KEY=VALUE", help="an expert option, value as YAML"
     )
     args = parser.parse_args(argv)
-    import yaml
+    from dspv2.configs import ConfigError, parse_overrides
 
-    expert_kwargs = {}
-    for item in args.expert:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            parser.error(f"--expert {item!r} must be KEY=VALUE")
-        expert_kwargs[key] = yaml.safe_load(value)
+    try:
+        expert_kwargs = parse_overrides(args.expert)
+    except ConfigError as err:
+        parser.error(f"--expert KEY=VALUE: {err}")
 
     import dspv2.sim  # noqa: F401  (registers tasks)
     from dspv2.sim.env import make_env

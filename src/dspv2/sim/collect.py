@@ -23,9 +23,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 from tqdm import tqdm
 
+from dspv2.configs import ConfigError, parse_overrides
 from dspv2.data.episode import (
     OBJECT_POSE_PREFIX,
     CameraData,
@@ -323,12 +323,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error("--episodes must be >= 1")
-    expert_kwargs = {}
-    for item in args.expert:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            parser.error(f"--expert {item!r} must be KEY=VALUE")
-        expert_kwargs[key] = yaml.safe_load(value)
+    try:
+        expert_kwargs = parse_overrides(args.expert)
+    except ConfigError as err:
+        parser.error(f"--expert KEY=VALUE: {err}")
     try:
         summary = collect(
             args.task,
