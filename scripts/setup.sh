@@ -27,6 +27,6 @@ PY=${PYTHON:-python3}
 torch_args=()
 [ -n "${TORCH_INDEX:-}" ] && torch_args+=(--extra-index-url "$TORCH_INDEX")
 .venv/bin/python -m pip install -q "${TORCH_SPEC:-torch==2.13.0}" "${torch_args[@]}"
-.venv/bin/python -m pip install -q -e ".[sim,train,serve,lerobot,viz,dev]" "${SPARSE_SPEC:-spconv==2.3.8}"
+.venv/bin/python -m pip install -q -e ".[sim,train,serve,lerobot,viz,fast,dev]" "${SPARSE_SPEC:-spconv==2.3.8}"
 .venv/bin/python -c "import torch, dspv2; print('dspv2', dspv2.__version__, 'torch', torch.__version__)"
 echo "dspv2 is installed in .venv: activate it with  source .venv/bin/activate  (or call .venv/bin/dspv2)"

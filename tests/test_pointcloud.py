@@ -369,3 +369,95 @@ def test_live_float_depth_gives_the_voxels_of_its_stored_millimetres():
     np.testing.assert_array_equal(live[0], cached[0])
     np.testing.assert_array_equal(live[1], cached[1])
     assert len(live[0]) > 100
+
+
+def _both_paths(monkeypatch, depth, intrinsics, T, cfg):
+    """(compiled, numpy) results of process_depth_to_voxels on the same input."""
+    monkeypatch.setenv("DSPV2_JIT", "1")
+    fast = process_depth_to_voxels(depth, intrinsics, T, cfg)
+    monkeypatch.setenv("DSPV2_JIT", "0")
+    slow = process_depth_to_voxels(depth, intrinsics, T, cfg)
+    return fast, slow
+
+
+def _assert_same_bits(a, b):
+    assert a[0].dtype == b[0].dtype == np.int32 and a[1].dtype == b[1].dtype == np.float32
+    assert a[0].shape == b[0].shape and a[1].shape == b[1].shape
+    assert a[0].tobytes() == b[0].tobytes()
+    assert a[1].tobytes() == b[1].tobytes()
+
+
+@pytest.mark.parametrize(
+    "voxel_size, stride, crop",
+    [
+        (0.02, 1, None),  # the small config: dense grid
+        (0.005, 1, None),  # the paper's 5 mm: the sparse-grid fallback
+        (0.01, 3, None),
+        (0.02, 2, ((0.9, -0.3, 0.7), (1.3, 0.3, 0.8))),  # a crop that cuts through the table top
+        (0.02, 1, ((5.0, 5.0, 5.0), (6.0, 6.0, 6.0))),  # nothing inside: empty
+    ],
+)
+def test_compiled_depth_voxels_give_the_numpy_bits(monkeypatch, voxel_size, stride, crop):
+    """The numba kernels (dspv2.pointcloud_jit) must reproduce the numpy path to the bit, or a cache
+    built on one machine and live inference on another would see different voxels."""
+    import sys
+    from pathlib import Path
+
+    from dspv2 import pointcloud_jit
+
+    if not pointcloud_jit.numba:
+        pytest.skip("numba is not installed (pip install dspv2[fast])")
+    sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
+    from common import synthetic_head_depth
+
+    scene = synthetic_head_depth(width=640, height=360, seed=3)
+    kw = {} if crop is None else {"crop_low": crop[0], "crop_high": crop[1]}
+    cfg = PointCloudConfig(voxel_size=voxel_size, pixel_stride=stride, **kw)
+    fast, slow = _both_paths(monkeypatch, scene["depth"], scene["intrinsics"], scene["T_base_cam"], cfg)
+    _assert_same_bits(fast, slow)
+    if crop is None:
+        assert len(fast[0]) > 1000
+
+
+def test_compiled_depth_voxels_on_noisy_depth_with_holes(monkeypatch):
+    """Random depth with zeros, values past max_depth and a random camera pose: still the same bits."""
+    from dspv2 import pointcloud_jit
+
+    if not pointcloud_jit.numba:
+        pytest.skip("numba is not installed (pip install dspv2[fast])")
+    rng = np.random.default_rng(11)
+    depth = rng.integers(0, 4500, (97, 131)).astype(np.uint16)
+    depth[rng.random(depth.shape) < 0.2] = 0
+    axis = rng.normal(size=3)
+    quat = quat_from_axis_angle(axis / np.linalg.norm(axis), 0.7)
+    T = pose_to_matrix(np.concatenate([rng.normal(0, 0.5, 3), quat]))
+    for voxel_size in (0.003, 0.05):
+        cfg = PointCloudConfig(voxel_size=voxel_size, crop_low=(-3, -3, -3), crop_high=(3, 3, 3))
+        fast, slow = _both_paths(monkeypatch, depth, (60.0, 61.0, 64.5, 48.2), T, cfg)
+        assert len(fast[0]) > 100
+        _assert_same_bits(fast, slow)
+
+
+def test_compiled_unprojection_gives_the_numpy_float64_bits():
+    """The kept points themselves (float64, before voxel means round them to float32) are bitwise
+    those of the numpy unprojection and crop, so no cell boundary can ever be crossed differently."""
+    import dspv2.pointcloud as pc
+    from dspv2 import pointcloud_jit
+
+    if not pointcloud_jit.numba:
+        pytest.skip("numba is not installed (pip install dspv2[fast])")
+    rng = np.random.default_rng(5)
+    depth = rng.integers(0, 3000, (60, 80)).astype(np.uint16)
+    T = _T_base_cam()
+    cfg = PointCloudConfig(crop_low=(-2, -2, -2), crop_high=(2, 2, 2))
+    xyz = pc._base_frame_columns(depth, K, T, cfg.max_depth, cfg.depth_scale, 1)[0]
+    keep = pc._box_mask(xyz, np.asarray(cfg.crop_low), np.asarray(cfg.crop_high))
+    a_u, b_v, t = pc._ray_tables(depth.shape, 1, K, T)
+    out = np.empty((3, depth.size))
+    n, _, _ = pointcloud_jit._kept_points(
+        depth, 1, pc._max_depth_units(cfg.max_depth, cfg.depth_scale, depth.dtype), cfg.depth_scale,
+        a_u, b_v, t, np.asarray(cfg.crop_low), np.asarray(cfg.crop_high), cfg.voxel_size, out,
+    )  # fmt: skip
+    assert 0 < n == keep.sum() < depth.size
+    for i in range(3):
+        assert out[i, :n].tobytes() == xyz[i][keep].tobytes()

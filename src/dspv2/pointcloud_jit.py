@@ -1,0 +1,149 @@
+"""Compiled depth -> voxels for integer depth images (numba), bit-identical to the numpy path.
+
+Why: a robot's 1280x720 head depth is ~0.9 M pixels, and the numpy pipeline in
+:mod:`dspv2.pointcloud` walks them about twenty times (mask, gathers, per-axis arithmetic, crop,
+cell keys, one ``bincount`` per channel): 27 ms on a 2-core EPYC before the network starts. Here the
+unprojection, the crop and the cell accumulation are two loops over the pixels.
+
+Equality with the numpy path is by construction, and tested: the same float64 operations in the
+same order (``x = (a_u[col] + b_v[row]) * z + t`` with the per-column / per-row tables built by
+numpy; ``floor(x / voxel_size)``; cell sums added in row-major pixel order, as ``bincount`` adds
+them; mean = sum / count), no fast-math, so no fused multiply-adds. Clouds whose bounding grid is
+too sparse for a dense accumulator go through :func:`dspv2.pointcloud._voxelize_columns` with the
+kept points, exactly as before.
+
+numba is an optional dependency (``pip install dspv2[fast]``); without it, or with
+``DSPV2_JIT=0`` in the environment, :func:`dspv2.pointcloud.process_depth_to_voxels` uses numpy.
+The first call compiles the kernels (a few seconds, then cached on disk next to this file).
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+try:  # optional: the numpy path is the reference and the fallback
+    import numba
+except ImportError:  # pragma: no cover - exercised where numba is absent
+    numba = None
+
+
+def available() -> bool:
+    """True when the compiled path will be used (numba importable and not disabled by DSPV2_JIT=0)."""
+    return numba is not None and os.environ.get("DSPV2_JIT", "1") != "0"
+
+
+if numba is not None:
+
+    @numba.njit(cache=True, nogil=True)
+    def _kept_points(depth, stride, max_units, depth_scale, a_u, b_v, t, low, high, voxel_size, out):
+        """Unproject and crop: fills out[:, :n] with the kept points' x, y, z (row-major pixel order).
+
+        Returns n and the min / max floor(x / voxel_size) per axis over the kept points (as floats).
+        """
+        rows = (depth.shape[0] + stride - 1) // stride
+        cols = (depth.shape[1] + stride - 1) // stride
+        n = 0
+        cmin = np.full(3, np.inf)
+        cmax = np.full(3, -np.inf)
+        p = np.empty(3)
+        for r in range(rows):
+            for c in range(cols):
+                d = depth[r * stride, c * stride]
+                if d <= 0 or d > max_units:
+                    continue
+                z = np.float64(d) / depth_scale
+                inside = True
+                for i in range(3):
+                    v = (a_u[i, c] + b_v[i, r]) * z + t[i]
+                    if not (v >= low[i] and v <= high[i]):
+                        inside = False
+                        break
+                    p[i] = v
+                if not inside:
+                    continue
+                for i in range(3):
+                    out[i, n] = p[i]
+                    cell = np.floor(p[i] / voxel_size)
+                    if cell < cmin[i]:
+                        cmin[i] = cell
+                    if cell > cmax[i]:
+                        cmax[i] = cell
+                n += 1
+        return n, cmin, cmax
+
+    @numba.njit(cache=True, nogil=True)
+    def _dense_voxels(points, n, voxel_size, lo, extent):
+        """Per-cell means over a dense (x, y, z)-lexicographic grid: coords (M, 3) int32, feats (M, 3) f32."""
+        num_cells = extent[0] * extent[1] * extent[2]
+        counts = np.zeros(num_cells, np.int64)
+        sums = np.zeros((num_cells, 3))
+        for k in range(n):
+            cx = np.int64(np.floor(points[0, k] / voxel_size)) - lo[0]
+            cy = np.int64(np.floor(points[1, k] / voxel_size)) - lo[1]
+            cz = np.int64(np.floor(points[2, k] / voxel_size)) - lo[2]
+            key = (cx * extent[1] + cy) * extent[2] + cz
+            counts[key] += 1
+            for i in range(3):
+                sums[key, i] += points[i, k]
+        m = 0
+        for key in range(num_cells):
+            if counts[key] > 0:
+                m += 1
+        coords = np.empty((m, 3), np.int32)
+        feats = np.empty((m, 3), np.float32)
+        j = 0
+        for key in range(num_cells):
+            cnt = counts[key]
+            if cnt == 0:
+                continue
+            xy = key // extent[2]
+            coords[j, 0] = xy // extent[1] + lo[0]
+            coords[j, 1] = xy % extent[1] + lo[1]
+            coords[j, 2] = key % extent[2] + lo[2]
+            for i in range(3):
+                feats[j, i] = np.float32(sums[key, i] / np.float64(cnt))
+            j += 1
+        return coords, feats
+
+
+def depth_voxels(
+    depth: np.ndarray,
+    stride: int,
+    max_units: int,
+    depth_scale: float,
+    a_u: np.ndarray,
+    b_v: np.ndarray,
+    t: np.ndarray,
+    low: np.ndarray,
+    high: np.ndarray,
+    voxel_size: float,
+    dense_cells_per_point: int,
+    dense_cells_min: int,
+    fallback,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Integer depth -> (coords (M, 3) int32, feats (M, 3) float32); see the module docstring.
+
+    ``a_u`` (3, W') / ``b_v`` (3, H') are the per-column / per-row tables of
+    :func:`dspv2.pointcloud._base_frame_columns`; ``fallback(columns, voxel_size)`` voxelizes kept
+    points whose grid is not dense (``_voxelize_columns``).
+    """
+    rows = (depth.shape[0] + stride - 1) // stride
+    cols = (depth.shape[1] + stride - 1) // stride
+    out = np.empty((3, rows * cols))
+    n, cmin, cmax = _kept_points(
+        depth, stride, max_units, float(depth_scale), a_u, b_v, t, low, high, float(voxel_size), out
+    )
+    if n == 0:
+        return np.zeros((0, 3), np.int32), np.zeros((0, 3), np.float32)
+    limit = np.iinfo(np.int32)
+    if cmin.min() < limit.min or cmax.max() > limit.max:
+        raise ValueError(f"points are too far out for int32 voxel coordinates at voxel_size {voxel_size}")
+    lo = cmin.astype(np.int64)
+    extent = cmax.astype(np.int64) - lo + 1
+    num_cells = int(extent[0]) * int(extent[1]) * int(extent[2])
+    index_bits = max(1, (n - 1).bit_length())
+    if num_cells < 2 ** (62 - index_bits) and num_cells <= dense_cells_per_point * n + dense_cells_min:
+        return _dense_voxels(out, n, float(voxel_size), lo, extent)
+    return fallback([out[0, :n], out[1, :n], out[2, :n]], voxel_size)
