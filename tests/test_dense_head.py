@@ -185,7 +185,7 @@ def test_head_can_overfit_fixed_targets(options):
     target = torch.rand(4, 8, A)
     opt = torch.optim.Adam(head.parameters(), lr=3e-3)
     first = None
-    for _ in range(400):
+    for _ in range(600):  # 400 was on the edge of a plateau: float rounding decided the outcome
         loss, _ = head.compute_loss(cond, target)
         first = first if first is not None else loss.item()
         opt.zero_grad()
@@ -232,3 +232,33 @@ def test_masked_mse_matches_plain_mse_without_padding():
     a, b = torch.randn(2, 4, 3), torch.randn(2, 4, 3)
     torch.testing.assert_close(masked_mse(a, b, None), F.mse_loss(a, b))
     torch.testing.assert_close(masked_mse(a, b, torch.ones(2, 4, dtype=torch.bool)), F.mse_loss(a, b))
+
+
+@pytest.mark.parametrize("norm_first", [False, True])
+def test_last_layer_computes_only_the_latents_and_changes_nothing(norm_first):
+    """The last layer skips the condition tokens' queries and FFN (their outputs are discarded):
+    actions and gradients equal those of running every row through every layer."""
+    torch.manual_seed(0)
+    k = 7
+    head = make_head(8, k=k, norm_first=norm_first)
+    cond = torch.randn(3, k, D, requires_grad=True)
+    mask = torch.zeros(3, k, dtype=torch.bool)
+    mask[1, 2:5] = True
+
+    def full_rows(self, h, level, c, key_padding_mask):  # the pre-change _refine
+        L = h.shape[1]
+        t = torch.arange(L) * (self.max_len // L)
+        x = self.input_norm(torch.cat([h + self.action_pos(t), c + self.cond_pos.weight], 1))
+        for layer in self.layers:
+            x = layer(x, padding_mask=key_padding_mask)
+        assert x.shape[1] == L + k
+        return self.final_norm(x)[:, :L]
+
+    out = head(cond, mask)
+    (grad,) = torch.autograd.grad(out.square().sum(), cond)
+    head._refine = full_rows.__get__(head)
+    ref = head(cond, mask)
+    (ref_grad,) = torch.autograd.grad(ref.square().sum(), cond)
+    torch.testing.assert_close(out, ref, rtol=0, atol=1e-6)
+    torch.testing.assert_close(grad, ref_grad, rtol=0, atol=1e-5)
+    assert out.abs().max() > 0.1

@@ -175,9 +175,11 @@ class DenseHead(nn.Module):
             x_act = x_act + self.level_embed.weight[level]
         x_cond = cond + self.cond_pos.weight
         x = self.input_dropout(self.input_norm(torch.cat([x_act, x_cond], dim=1)))
-        for layer in self.layers:
-            x = layer(x, padding_mask=key_padding_mask)
-        return self.final_norm(x)[:, :L]
+        last = len(self.layers) - 1
+        for i, layer in enumerate(self.layers):
+            # the condition tokens' outputs of the last layer are discarded: compute only the latents'
+            x = layer(x, padding_mask=key_padding_mask, num_outputs=L if i == last else None)
+        return self.final_norm(x)
 
     def decode_levels(self, cond: Tensor, cond_padding_mask: Tensor | None = None) -> list[Tensor]:
         """Latents after each pass: a list of P tensors, level n (1..P) of shape (B, 2^n, D)."""

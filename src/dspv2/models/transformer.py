@@ -274,16 +274,30 @@ class EncoderLayer(nn.Module):
         self.dropout1 = nn.Dropout(dropout)
         self.dropout2 = nn.Dropout(dropout)
 
-    def forward(self, x: Tensor, pos: Tensor | None = None, padding_mask: Tensor | None = None) -> Tensor:
-        """x (B, L, D), pos (B or 1, L, D) or None, padding_mask (B, L) True = pad → (B, L, D)."""
+    def forward(
+        self,
+        x: Tensor,
+        pos: Tensor | None = None,
+        padding_mask: Tensor | None = None,
+        num_outputs: int | None = None,
+    ) -> Tensor:
+        """x (B, L, D), pos (B or 1, L, D) or None, padding_mask (B, L) True = pad → (B, L, D).
+
+        ``num_outputs=n`` computes only the first n tokens' outputs → (B, n, D): every token is still
+        a key and a value, but the other rows' queries, output projection and FFN are skipped (the
+        same numbers for those n rows; for a last layer whose other outputs are discarded).
+        """
+        n = x.shape[1] if num_outputs is None else num_outputs
         if self.norm_first:
             h = self.norm1(x)
             qk = _with_pos(h, pos)
-            x = x + self.dropout1(self.self_attn(qk, qk, h, padding_mask))
+            q = qk if n == x.shape[1] else qk[:, :n]
+            x = x[:, :n] + self.dropout1(self.self_attn(q, qk, h, padding_mask))
             x = x + self.dropout2(self.ffn(self.norm2(x)))
         else:
             qk = _with_pos(x, pos)
-            x = self.norm1(x + self.dropout1(self.self_attn(qk, qk, x, padding_mask)))
+            q = qk if n == x.shape[1] else qk[:, :n]
+            x = self.norm1(x[:, :n] + self.dropout1(self.self_attn(q, qk, x, padding_mask)))
             x = self.norm2(x + self.dropout2(self.ffn(x)))
         return x
 
