@@ -127,3 +127,55 @@ def test_feature_layout_state_indices_and_names():
         FeatureLayout(get_embodiment("s1"), "euler")
     with pytest.raises(ValueError, match="expected last dimension 41"):
         layout.decode(np.zeros((2, 33)))
+
+
+@pytest.mark.parametrize("as_torch", [False, True])
+def test_decode_converts_every_pose_at_once_with_the_per_pose_numbers(as_torch):
+    """decode converts all poses' 6-D rotations in one batched call: the bits of one call per pose."""
+    emb = get_embodiment("s1")
+    layout = FeatureLayout(emb)
+    rng = np.random.default_rng(2)
+    feat = rng.normal(size=(3, 16, layout.dim))
+    feat = torch.from_numpy(feat).float() if as_torch else feat
+    parts = []
+    for c, s in zip(emb.components, layout.slices().values()):
+        v = feat[..., s]
+        if c.kind == "pose":
+            q = geometry.matrix_to_quat(geometry.rot6d_to_matrix(v[..., 3:9]))
+            v = geometry._cat([v[..., :3], q])
+        parts.append(v)
+    expected = emb.standardize(geometry._cat(parts))
+    got = layout.decode(feat)
+    assert got.shape == (3, 16, emb.dim)
+    if as_torch:
+        assert torch.equal(got, expected)
+    else:
+        assert got.tobytes() == expected.tobytes()
+
+
+@pytest.mark.parametrize("rotation", ["rot6d", "quat"])
+@pytest.mark.parametrize("as_torch", [False, True])
+def test_encode_converts_every_pose_at_once_with_the_per_pose_numbers(rotation, as_torch):
+    """encode, batched over the poses, gives the bits of one conversion per pose."""
+    emb = get_embodiment("s1")
+    layout = FeatureLayout(emb, rotation)
+    rng = np.random.default_rng(3)
+    vec = rng.normal(size=(4, 5, emb.dim))
+    for c in emb.components:
+        if c.kind == "pose":
+            s = emb.slice(c.name)
+            q = vec[..., s.start + 3 : s.start + 7]
+            vec[..., s.start + 3 : s.start + 7] = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    vec = torch.from_numpy(vec) if as_torch else vec
+    parts = []
+    for c in emb.components:
+        v = vec[..., emb.slice(c.name)]
+        if c.kind == "pose":
+            q = geometry.quat_standardize(v[..., 3:7])
+            rot = q if rotation == "quat" else geometry.matrix_to_rot6d(geometry.quat_to_matrix(q))
+            v = geometry._cat([v[..., :3], rot])
+        parts.append(v)
+    expected = geometry._cat(parts)
+    got = layout.encode(vec)
+    assert got.shape == expected.shape == (4, 5, layout.dim)
+    assert torch.equal(got, expected) if as_torch else got.tobytes() == expected.tobytes()

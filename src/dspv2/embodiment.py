@@ -384,14 +384,13 @@ class FeatureLayout:
         emb = self.embodiment
         emb.check_vector(vec)
         vec = vec if geometry._is_torch(vec) else np.asarray(vec, dtype=np.float64)
-        parts = []
-        for c in emb.components:
-            v = vec[..., emb.slice(c.name)]
-            if c.kind == "pose":
-                q = geometry.quat_standardize(v[..., 3:7])
-                rot = q if self.rotation == "quat" else geometry.matrix_to_rot6d(geometry.quat_to_matrix(q))
-                v = geometry._cat([v[..., :3], rot])
-            parts.append(v)
+        parts = [vec[..., emb.slice(c.name)] for c in emb.components]
+        poses = [i for i, c in enumerate(emb.components) if c.kind == "pose"]
+        if poses:  # every pose's rotation in one batched conversion (per-element: the same numbers)
+            q = geometry.quat_standardize(geometry._stack([parts[i][..., 3:7] for i in poses], axis=-2))
+            rot = q if self.rotation == "quat" else geometry.matrix_to_rot6d(geometry.quat_to_matrix(q))
+            for j, i in enumerate(poses):
+                parts[i] = geometry._cat([parts[i][..., :3], rot[..., j, :]])
         return geometry._cat(parts)
 
     def decode(self, feat: Any) -> Any:
@@ -403,13 +402,16 @@ class FeatureLayout:
                 f"rotation {self.rotation}), got shape {shape}"
             )
         feat = feat if geometry._is_torch(feat) else np.asarray(feat, dtype=np.float64)
-        parts = []
-        for c, s in zip(self.embodiment.components, self.slices().values()):
-            v = feat[..., s]
-            if c.kind == "pose" and self.rotation == "rot6d":
-                q = geometry.matrix_to_quat(geometry.rot6d_to_matrix(v[..., 3:9]))
-                v = geometry._cat([v[..., :3], q])
-            parts.append(v)
+        pairs = list(zip(self.embodiment.components, self.slices().values()))
+        parts = [feat[..., s] for _, s in pairs]
+        poses = [i for i, (c, _) in enumerate(pairs) if c.kind == "pose"]
+        if poses and self.rotation == "rot6d":
+            # every pose's 6-D rotation in one conversion (per-element arithmetic: the same numbers
+            # as one call per pose, without four times the small-op overhead at inference)
+            rot6d = geometry._stack([parts[i][..., 3:9] for i in poses], axis=-2)  # (..., P, 6)
+            quats = geometry.matrix_to_quat(geometry.rot6d_to_matrix(rot6d))  # (..., P, 4)
+            for j, i in enumerate(poses):
+                parts[i] = geometry._cat([parts[i][..., :3], quats[..., j, :]])
         return self.embodiment.standardize(geometry._cat(parts))
 
 
