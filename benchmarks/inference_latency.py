@@ -8,7 +8,10 @@ Usage::
 Per config and device (batch 1):
 
 - ``voxelize_ms``: the synthetic 1280x720 head depth (floor + table) -> base frame -> crop ->
-  voxels (:func:`dspv2.observation.cloud_voxels`, numpy on the CPU, the same for every precision);
+  voxels (:func:`dspv2.observation.cloud_voxels` on the CPU, the same for every precision), with
+  the compiled kernels when numba is installed (``voxelize_backend``; ``voxelize_numpy_ms`` is
+  the numpy path beside it, checked to give the same bits; ``voxelize_first_call_ms`` includes
+  compiling or loading the kernels);
 - per precision: each module (sparse encoder, vision, Q-former, readout, state, head), ``chunk``
   (``predict_action_chunk`` from prepared tensors) and ``chunk_with_voxelization`` (voxelization
   of the depth image plus the chunk: what a robot pays from a depth frame to actions; RGB arrives
@@ -26,6 +29,7 @@ a random init of the same architecture (ViT-B/14): same arithmetic, same latency
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -36,6 +40,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, sync, synthetic_head_depth, time_ms, write_result  # noqa: E402
+from dspv2 import pointcloud_jit  # noqa: E402
 from dspv2.models.vision import VisionEncoderConfig  # noqa: E402
 from dspv2.observation import cloud_voxels  # noqa: E402
 from dspv2.policies.dspv2 import DSPv2Policy  # noqa: E402
@@ -125,8 +130,20 @@ def bench(name: str, device: torch.device, precisions: list[str], repeats: int) 
     scene = synthetic_head_depth()
     spec = cfg.observation
     depth_args = (scene["depth"], scene["intrinsics"], scene["T_base_cam"], spec.pointcloud, None)
+    t0 = time.perf_counter()
+    coords, feats = cloud_voxels(*depth_args)  # the first call compiles the numba kernels (if any)
+    voxel_first_ms = 1000 * (time.perf_counter() - t0)
     voxel_time = time_ms(lambda: cloud_voxels(*depth_args), torch.device("cpu"), max(5, repeats), warmup=1)
-    coords, feats = cloud_voxels(*depth_args)
+    voxel_numpy = None
+    if pointcloud_jit.available():  # the numpy path beside it (same bits, checked here too)
+        os.environ["DSPV2_JIT"] = "0"
+        try:
+            ref = cloud_voxels(*depth_args)
+            if ref[0].tobytes() != coords.tobytes() or ref[1].tobytes() != feats.tobytes():
+                raise RuntimeError("compiled and numpy voxelization differ")
+            voxel_numpy = time_ms(lambda: cloud_voxels(*depth_args), torch.device("cpu"), max(5, repeats), 1)
+        finally:
+            os.environ.pop("DSPV2_JIT")
     h, w = spec.image_size
     g = torch.Generator().manual_seed(0)
     images = torch.randint(0, 256, (1, len(spec.views), 3, h, w), dtype=torch.uint8, generator=g).to(device)
@@ -180,6 +197,9 @@ def bench(name: str, device: torch.device, precisions: list[str], repeats: int) 
             "chunk": [cfg.chunk_size, 33],
         },
         "voxelize_ms": voxel_time,
+        "voxelize_backend": "numba" if pointcloud_jit.available() else "numpy",
+        "voxelize_first_call_ms": voxel_first_ms,
+        "voxelize_numpy_ms": voxel_numpy,
         "latency": per_precision,
         "params": {
             k: count(getattr(policy.model, k))
