@@ -45,6 +45,8 @@ if numba is not None:
         rows = (depth.shape[0] + stride - 1) // stride
         cols = (depth.shape[1] + stride - 1) // stride
         n = 0
+        pmin = np.full(3, np.inf)
+        pmax = np.full(3, -np.inf)
         cmin = np.full(3, np.inf)
         cmax = np.full(3, -np.inf)
         p = np.empty(3)
@@ -65,46 +67,61 @@ if numba is not None:
                     continue
                 for i in range(3):
                     out[i, n] = p[i]
-                    cell = np.floor(p[i] / voxel_size)
-                    if cell < cmin[i]:
-                        cmin[i] = cell
-                    if cell > cmax[i]:
-                        cmax[i] = cell
+                    if p[i] < pmin[i]:
+                        pmin[i] = p[i]
+                    if p[i] > pmax[i]:
+                        pmax[i] = p[i]
                 n += 1
+        # floor(x / s) never decreases as x grows (IEEE division and floor are monotonic), so the
+        # extreme cells are those of the extreme coordinates: one division per axis, not per point
+        for i in range(3):
+            cmin[i] = np.floor(pmin[i] / voxel_size)
+            cmax[i] = np.floor(pmax[i] / voxel_size)
         return n, cmin, cmax
 
     @numba.njit(cache=True, nogil=True)
     def _dense_voxels(points, n, voxel_size, lo, extent):
-        """Per-cell means over a dense (x, y, z)-lexicographic grid: coords (M, 3) int32, feats (M, 3) f32."""
+        """Per-cell means over a dense (x, y, z)-lexicographic grid: coords (M, 3) int32, feats (M, 3) f32.
+
+        Only an int32 count per grid cell is touched across the whole grid; the float64 sums live
+        in one row per occupied cell, filled in input order (the order ``bincount`` adds in).
+        """
         num_cells = extent[0] * extent[1] * extent[2]
-        counts = np.zeros(num_cells, np.int64)
-        sums = np.zeros((num_cells, 3))
+        counts = np.zeros(num_cells, np.int32)
+        keys = np.empty(n, np.int64)
         for k in range(n):
             cx = np.int64(np.floor(points[0, k] / voxel_size)) - lo[0]
             cy = np.int64(np.floor(points[1, k] / voxel_size)) - lo[1]
             cz = np.int64(np.floor(points[2, k] / voxel_size)) - lo[2]
             key = (cx * extent[1] + cy) * extent[2] + cz
+            keys[k] = key
             counts[key] += 1
-            for i in range(3):
-                sums[key, i] += points[i, k]
         m = 0
         for key in range(num_cells):
             if counts[key] > 0:
                 m += 1
         coords = np.empty((m, 3), np.int32)
-        feats = np.empty((m, 3), np.float32)
+        row_counts = np.empty(m, np.float64)
+        slot = np.empty(num_cells, np.int32)  # the output row of each occupied cell
         j = 0
         for key in range(num_cells):
-            cnt = counts[key]
-            if cnt == 0:
-                continue
-            xy = key // extent[2]
-            coords[j, 0] = xy // extent[1] + lo[0]
-            coords[j, 1] = xy % extent[1] + lo[1]
-            coords[j, 2] = key % extent[2] + lo[2]
+            if counts[key] > 0:
+                slot[key] = j
+                row_counts[j] = counts[key]
+                xy = key // extent[2]
+                coords[j, 0] = xy // extent[1] + lo[0]
+                coords[j, 1] = xy % extent[1] + lo[1]
+                coords[j, 2] = key % extent[2] + lo[2]
+                j += 1
+        sums = np.zeros((m, 3))
+        for k in range(n):
+            row = slot[keys[k]]
             for i in range(3):
-                feats[j, i] = np.float32(sums[key, i] / np.float64(cnt))
-            j += 1
+                sums[row, i] += points[i, k]
+        feats = np.empty((m, 3), np.float32)
+        for row in range(m):
+            for i in range(3):
+                feats[row, i] = np.float32(sums[row, i] / row_counts[row])
         return coords, feats
 
 
