@@ -526,3 +526,32 @@ def test_encoder_runs_on_cuda_like_on_cpu(backend):
         gpu = enc.cuda()(batch.coords.cuda(), batch.feats.cuda(), batch.batch_size)
     torch.testing.assert_close(gpu.tokens.cpu(), cpu.tokens, rtol=1e-4, atol=1e-4)
     assert torch.equal(gpu.padding_mask.cpu(), cpu.padding_mask)
+
+
+@pytest.mark.parametrize("kind", ["cells", "floats"])
+def test_cpu_farthest_point_indices_equal_the_torch_loop(kind):
+    """On the CPU the token cap's farthest point sampling runs in numpy; it must pick the indices
+    the torch loop (used on GPUs) picks, ties included (integer cells tie often)."""
+    from dspv2.models.sparse_encoder import farthest_point_indices
+
+    def torch_loop(points, k):
+        p = points.to(torch.float32)
+        chosen = torch.empty(k, dtype=torch.long)
+        dist = torch.full((p.shape[0],), float("inf"))
+        last = torch.zeros((), dtype=torch.long)
+        for j in range(k):
+            chosen[j] = last
+            dist = torch.minimum(dist, ((p - p[last]) ** 2).sum(1))
+            last = torch.argmax(dist)
+        return torch.sort(chosen).values
+
+    g = torch.Generator().manual_seed(0)
+    for trial in range(20):
+        n = int(torch.randint(70, 400, (1,), generator=g))
+        if kind == "cells":
+            pts = torch.randint(-6, 7, (n, 3), generator=g)
+        else:
+            pts = torch.randn(n, 3, generator=g) * 2.0
+        got = farthest_point_indices(pts, 64)
+        assert got.dtype == torch.long and got.shape == (64,)
+        assert torch.equal(got, torch_loop(pts, 64)), trial

@@ -45,6 +45,7 @@ import numbers
 import warnings
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -150,6 +151,8 @@ def farthest_point_indices(points: Tensor, k: int) -> Tensor:
     n = points.shape[0]
     if k >= n:
         return torch.arange(n, device=points.device)
+    if points.device.type == "cpu":  # the same loop in numpy: ~10x less per-iteration overhead
+        return torch.from_numpy(_farthest_point_indices_numpy(points.to(torch.float32).numpy(), k))
     p = points.to(torch.float32)
     chosen = torch.empty(k, dtype=torch.long, device=points.device)
     dist = torch.full((n,), float("inf"), device=points.device)
@@ -159,6 +162,20 @@ def farthest_point_indices(points: Tensor, k: int) -> Tensor:
         dist = torch.minimum(dist, ((p - p[last]) ** 2).sum(1))
         last = torch.argmax(dist)
     return torch.sort(chosen).values
+
+
+def _farthest_point_indices_numpy(p: np.ndarray, k: int) -> np.ndarray:
+    """:func:`farthest_point_indices` on a float32 (N, 3) array: the same float32 arithmetic and the
+    same first-maximum tie-break as ``torch.argmax``, so the same indices."""
+    chosen = np.empty(k, dtype=np.int64)
+    dist = np.full(p.shape[0], np.inf, dtype=np.float32)
+    last = 0
+    for j in range(k):
+        chosen[j] = last
+        d = p - p[last]
+        np.minimum(dist, (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) + d[:, 2] * d[:, 2], out=dist)
+        last = int(np.argmax(dist))
+    return np.sort(chosen)
 
 
 class DownBlock(nn.Module):
