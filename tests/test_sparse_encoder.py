@@ -528,11 +528,14 @@ def test_encoder_runs_on_cuda_like_on_cpu(backend):
     assert torch.equal(gpu.padding_mask.cpu(), cpu.padding_mask)
 
 
+@pytest.mark.parametrize("jit", ["1", "0"])
 @pytest.mark.parametrize("kind", ["cells", "floats"])
-def test_cpu_farthest_point_indices_equal_the_torch_loop(kind):
+def test_cpu_farthest_point_indices_equal_the_torch_loop(kind, jit, monkeypatch):
     """On the CPU the token cap's farthest point sampling runs in numpy; it must pick the indices
-    the torch loop (used on GPUs) picks, ties included (integer cells tie often)."""
+    the torch loop (used on GPUs) picks, ties included (integer cells tie often), compiled or not."""
     from dspv2.models.sparse_encoder import farthest_point_indices
+
+    monkeypatch.setenv("DSPV2_JIT", jit)
 
     def torch_loop(points, k):
         p = points.to(torch.float32)

@@ -1,4 +1,5 @@
-"""Compiled depth -> voxels for integer depth images (numba), bit-identical to the numpy path.
+"""Compiled point-cloud kernels (numba): depth -> voxels, bit-identical to the numpy path, and the
+sparse encoder's farthest point sampling of tokens, index-identical to its torch loop.
 
 Why: a robot's 1280x720 head depth is ~0.9 M pixels, and the numpy pipeline in
 :mod:`dspv2.pointcloud` walks them about twenty times (mask, gathers, per-axis arithmetic, crop,
@@ -123,6 +124,32 @@ if numba is not None:
             for i in range(3):
                 feats[row, i] = np.float32(sums[row, i] / row_counts[row])
         return coords, feats
+
+
+    @numba.njit(cache=True, nogil=True)
+    def farthest_point_indices(p, k):
+        """Farthest point sampling on float32 (N, 3) points from point 0: float32 squared distances
+        summed as (dx² + dy²) + dz², first maximum on ties (``torch.argmax``'s rule). Unsorted."""
+        n = p.shape[0]
+        chosen = np.empty(k, np.int64)
+        dist = np.full(n, np.inf, np.float32)
+        last = 0
+        for j in range(k):
+            chosen[j] = last
+            best = np.float32(-1.0)
+            nxt = 0
+            for i in range(n):
+                dx = p[i, 0] - p[last, 0]
+                dy = p[i, 1] - p[last, 1]
+                dz = p[i, 2] - p[last, 2]
+                d = (dx * dx + dy * dy) + dz * dz
+                if d < dist[i]:
+                    dist[i] = d
+                if dist[i] > best:
+                    best = dist[i]
+                    nxt = i
+            last = nxt
+        return chosen
 
 
 def depth_voxels(

@@ -50,6 +50,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from dspv2 import pointcloud_jit
 from dspv2.models.positional import SinCosPositionEmbedding3D, axis_widths
 from dspv2.models.sparse.layers import (
     BACKENDS,
@@ -151,8 +152,11 @@ def farthest_point_indices(points: Tensor, k: int) -> Tensor:
     n = points.shape[0]
     if k >= n:
         return torch.arange(n, device=points.device)
-    if points.device.type == "cpu":  # the same loop in numpy: ~10x less per-iteration overhead
-        return torch.from_numpy(_farthest_point_indices_numpy(points.to(torch.float32).numpy(), k))
+    if points.device.type == "cpu":  # the same loop compiled (or in numpy): no per-op overhead
+        p = np.ascontiguousarray(points.to(torch.float32).numpy())
+        if pointcloud_jit.available():
+            return torch.from_numpy(np.sort(pointcloud_jit.farthest_point_indices(p, k)))
+        return torch.from_numpy(_farthest_point_indices_numpy(p, k))
     p = points.to(torch.float32)
     chosen = torch.empty(k, dtype=torch.long, device=points.device)
     dist = torch.full((n,), float("inf"), device=points.device)
