@@ -125,7 +125,6 @@ if numba is not None:
                 feats[row, i] = np.float32(sums[row, i] / row_counts[row])
         return coords, feats
 
-
     @numba.njit(cache=True, nogil=True)
     def farthest_point_indices(p, k):
         """Farthest point sampling on float32 (N, 3) points from point 0: float32 squared distances
