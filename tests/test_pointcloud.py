@@ -405,7 +405,7 @@ def test_compiled_depth_voxels_give_the_numpy_bits(monkeypatch, voxel_size, stri
 
     from dspv2 import pointcloud_jit
 
-    if not pointcloud_jit.numba:
+    if not pointcloud_jit.HAVE_NUMBA:
         pytest.skip("numba is not installed (pip install dspv2[fast])")
     sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
     from common import synthetic_head_depth
@@ -423,7 +423,7 @@ def test_compiled_depth_voxels_on_noisy_depth_with_holes(monkeypatch):
     """Random depth with zeros, values past max_depth and a random camera pose: still the same bits."""
     from dspv2 import pointcloud_jit
 
-    if not pointcloud_jit.numba:
+    if not pointcloud_jit.HAVE_NUMBA:
         pytest.skip("numba is not installed (pip install dspv2[fast])")
     rng = np.random.default_rng(11)
     depth = rng.integers(0, 4500, (97, 131)).astype(np.uint16)
@@ -444,7 +444,7 @@ def test_compiled_unprojection_gives_the_numpy_float64_bits():
     import dspv2.pointcloud as pc
     from dspv2 import pointcloud_jit
 
-    if not pointcloud_jit.numba:
+    if not pointcloud_jit.HAVE_NUMBA:
         pytest.skip("numba is not installed (pip install dspv2[fast])")
     rng = np.random.default_rng(5)
     depth = rng.integers(0, 3000, (60, 80)).astype(np.uint16)
@@ -454,7 +454,7 @@ def test_compiled_unprojection_gives_the_numpy_float64_bits():
     keep = pc._box_mask(xyz, np.asarray(cfg.crop_low), np.asarray(cfg.crop_high))
     a_u, b_v, t = pc._ray_tables(depth.shape, 1, K, T)
     out = np.empty((3, depth.size))
-    n, _, _ = pointcloud_jit._kept_points(
+    n, _, _ = pointcloud_jit.kernels().kept_points(
         depth, 1, pc._max_depth_units(cfg.max_depth, cfg.depth_scale, depth.dtype), cfg.depth_scale,
         a_u, b_v, t, np.asarray(cfg.crop_low), np.asarray(cfg.crop_high), cfg.voxel_size, out,
     )  # fmt: skip

@@ -83,6 +83,10 @@ class PolicyRuntime:
             spec, device, embodiment=self.policy.embodiment, max_image_size=sizes
         )
         self.max_message_bytes = largest_message_bytes(spec, sizes, cfg.n_obs_steps)
+        if spec.needs_depth:  # compile the voxelization kernels now, not on the robot's first request
+            from dspv2 import pointcloud_jit
+
+            pointcloud_jit.warm_up()
         self.metadata = {
             "policy": self.policy.name,
             "checkpoint": str(self.path),
