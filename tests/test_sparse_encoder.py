@@ -558,3 +558,30 @@ def test_cpu_farthest_point_indices_equal_the_torch_loop(kind, jit, monkeypatch)
         got = farthest_point_indices(pts, 64)
         assert got.dtype == torch.long and got.shape == (64,)
         assert torch.equal(got, torch_loop(pts, 64)), trial
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_compiled_coordinate_maps_equal_the_torch_maps(seed, monkeypatch):
+    """The numba stride-2 map and 3x3x3 neighbour table (CPU inference) must be the torch code's
+    tensors exactly: same values, same dtypes, over several levels and a batch of clouds."""
+    from dspv2 import pointcloud_jit
+    from dspv2.models.sparse import torch_sparse as ts
+
+    if not pointcloud_jit.HAVE_NUMBA:
+        pytest.skip("numba is not installed (pip install dspv2[fast])")
+    sites = _random_sites(3000, batch=3, edge=40, seed=seed)
+    x = ts.SparseTensor.from_unsorted(torch.zeros(len(sites), 1), sites, (40, 40, 40), 3)
+    for _ in range(6):  # 40^3 -> 1 cell per sample
+        maps = {}
+        for jit in ("1", "0"):
+            monkeypatch.setenv("DSPV2_JIT", jit)
+            x.pair_cache.clear()
+            down = ts._down_map(x.indices, x.spatial_shape)
+            maps[jit] = (down, ts.subm_neighbors(x, 3))
+        (d1, n1), (d0, n0) = maps["1"], maps["0"]
+        for a, b in ((d1.out_indices, d0.out_indices), (d1.inverse, d0.inverse), (d1.children, d0.children)):
+            assert a.dtype == b.dtype and torch.equal(a, b)
+        assert d1.out_shape == d0.out_shape
+        assert n1.dtype == n0.dtype and torch.equal(n1, n0)
+        x = ts.SparseTensor(torch.zeros(len(d1.out_indices), 1), d1.out_indices, d1.out_shape, 3)
+    assert x.indices.shape[0] == 3  # one site per sample left

@@ -42,6 +42,8 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from dspv2 import pointcloud_jit
+
 
 @dataclass
 class SparseTensor:
@@ -178,8 +180,17 @@ class DownMap:
 
 def _down_map(indices: Tensor, spatial_shape: tuple[int, int, int]) -> DownMap:
     i = indices.long()
-    half = torch.cat([i[:, :1], i[:, 1:] >> 1], dim=1)  # floor(c / 2), also for c < 0
     out_shape = tuple((int(s) + 1) // 2 for s in spatial_shape)
+    if i.device.type == "cpu" and i.shape[0] and pointcloud_jit.available():
+        from dspv2.models.sparse import numba_maps
+
+        sx, sy, sz = (s + 2 for s in out_shape)
+        max_span = min(_DENSE_MAX, max(_DENSE_MIN, _DENSE_PER_SITE * i.shape[0]))
+        out, inverse, children = numba_maps.down_map(i.contiguous().numpy(), sx, sy, sz, max_span)
+        return DownMap(
+            torch.from_numpy(out), torch.from_numpy(inverse), torch.from_numpy(children), out_shape
+        )  # type: ignore[arg-type]
+    half = torch.cat([i[:, :1], i[:, 1:] >> 1], dim=1)  # floor(c / 2), also for c < 0
     half_key = linear_key(half, out_shape)  # type: ignore[arg-type]
     keys = _unique_sorted(half_key)
     inverse = KeyIndex(keys).rows(half_key).long()
@@ -210,7 +221,21 @@ def subm_neighbors(x: SparseTensor, kernel_size: int) -> Tensor:
     sy, sz = int(x.spatial_shape[1]) + 2, int(x.spatial_shape[2]) + 2
     off = kernel_offsets(kernel_size).to(keys.device)
     deltas = (off[:, 0] * sy + off[:, 1]) * sz + off[:, 2]
-    table = KeyIndex(keys, margin=int(deltas.abs().max())).neighbours(deltas)
+    margin = int(deltas.abs().max())
+    n = keys.numel()
+    if (
+        keys.device.type == "cpu"
+        and n
+        and _dense_range_ok(int(keys[-1]) - int(keys[0]) + 2 * margin + 1, n)
+        and pointcloud_jit.available()
+    ):
+        from dspv2.models.sparse import numba_maps
+
+        table = torch.from_numpy(
+            numba_maps.neighbour_table(keys.contiguous().numpy(), deltas.numpy(), margin)
+        )
+    else:
+        table = KeyIndex(keys, margin=margin).neighbours(deltas)
     x.pair_cache[name] = table
     return table
 
