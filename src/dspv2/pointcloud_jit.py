@@ -15,7 +15,7 @@ kept points, exactly as before.
 
 numba is an optional dependency (``pip install dspv2[fast]``); without it, or with
 ``DSPV2_JIT=0`` in the environment, :func:`dspv2.pointcloud.process_depth_to_voxels` uses numpy.
-The first call compiles the kernels (a few seconds, then cached on disk next to this file).
+The first call compiles the kernels (3-5 s; numba then caches them on disk, in `__pycache__`).
 """
 
 from __future__ import annotations
