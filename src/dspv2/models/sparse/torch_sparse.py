@@ -114,8 +114,13 @@ _DENSE_MIN, _DENSE_PER_SITE, _DENSE_MAX = 1 << 22, 256, 1 << 25
 _GATHER_CHUNK = 1 << 20  # elements of one gathered (rows, K * C_in) block of the gather-GEMM
 
 
+def _dense_span_limit(num_sites: int) -> int:
+    """The largest key range a dense table is built for, for ``num_sites`` keys."""
+    return min(_DENSE_MAX, max(_DENSE_MIN, _DENSE_PER_SITE * num_sites))
+
+
 def _dense_range_ok(span: int, num_sites: int) -> bool:
-    return span <= min(_DENSE_MAX, max(_DENSE_MIN, _DENSE_PER_SITE * num_sites))
+    return span <= _dense_span_limit(num_sites)
 
 
 class KeyIndex:
@@ -185,8 +190,9 @@ def _down_map(indices: Tensor, spatial_shape: tuple[int, int, int]) -> DownMap:
         from dspv2.models.sparse import numba_maps
 
         sx, sy, sz = (s + 2 for s in out_shape)
-        max_span = min(_DENSE_MAX, max(_DENSE_MIN, _DENSE_PER_SITE * i.shape[0]))
-        out, inverse, children = numba_maps.down_map(i.contiguous().numpy(), sx, sy, sz, max_span)
+        out, inverse, children = numba_maps.down_map(
+            i.contiguous().numpy(), sx, sy, sz, _dense_span_limit(i.shape[0])
+        )
         return DownMap(
             torch.from_numpy(out), torch.from_numpy(inverse), torch.from_numpy(children), out_shape
         )  # type: ignore[arg-type]
