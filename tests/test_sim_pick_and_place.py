@@ -59,6 +59,37 @@ def test_off_centre_stops_are_grasped_by_the_arms(env):
     assert lateral[-0.04] - lateral[0.04] == pytest.approx(0.08, abs=0.015)
 
 
+def test_hold_push_records_labels_that_lead_back_to_the_stance(env):
+    """With ``hold_push`` the executed chassis command is pushed off the stance while the recorded
+    (clean) one points back to it; the base returns, and the demonstration still succeeds."""
+    sl = env.sim.controller.slices["chassis"]
+    seen = []
+
+    def note(step, action, info, expert):
+        if np.any(expert._chassis_push != 0):
+            goal = expert.hold_goal
+            from dspv2 import geometry
+
+            err = geometry.se2_delta(expert.sim.base_world(), goal)  # stance in the base frame
+            seen.append((err.copy(), expert.clean_action[sl].copy(), action[sl].copy()))
+        return action
+
+    info, _ = rollout(env, 101, expert_kwargs={"hold_push": 0.05, "stop_spread": (0.08, 0.10)}, edit=note)
+    assert info["success"], info
+    assert len(seen) >= 10
+    errs = np.array([e for e, _, _ in seen])
+    labels = np.array([c for _, c, _ in seen])
+    executed = np.array([a for _, _, a in seen])
+    assert np.abs(executed - labels).max() > 0.01  # the push is executed, never recorded
+    off = np.linalg.norm(errs[:, :2], axis=1)
+    assert off.max() > 0.03  # the base was really pushed off the stance
+    far = off > 0.01
+    # every label points back to the stance: positive projection on the error towards the goal
+    assert np.all(np.sum(labels[far, :2] * errs[far, :2], axis=1) > 0)
+    with pytest.raises(ValueError, match="hold_push"):
+        env.make_expert(hold_push=0.2)
+
+
 def test_nothing_done_without_acting(env):
     obs, info = env.reset(seed=7)
     hold = obs["state"].copy()

@@ -200,6 +200,7 @@ class Expert(abc.ABC):
         }
         self._step = 0
         self._noise_chassis = np.zeros(3)
+        self._chassis_push = np.zeros(3)
         self._noise_arms = {"left_arm": np.zeros(3), "right_arm": np.zeros(3)}
         self.done = False
         self._script = self.script()
@@ -331,6 +332,42 @@ class Expert(abc.ABC):
             yield
         self.chassis_cmd = np.zeros(3)
 
+    def hold_stance(
+        self,
+        goal: np.ndarray,
+        duration: float,
+        push: float,
+        settle: float = 0.8,
+        gain: float = 0.3,
+        max_step: tuple[float, float] = (0.03, 0.05),
+    ) -> Iterator[None]:
+        """Stand at the world pose ``goal`` for ``duration`` s while being pushed off it: recovery
+        data for standing still (DART-style, with clean labels).
+
+        The recorded (clean) chassis command is a servo back to ``goal`` (``gain`` of the body-frame
+        error per step, clipped to ``max_step``); the executed one adds a push in one planar
+        direction drawn per call, of up to ``push`` m (and ``push`` rad / 0.3 m of yaw) per step
+        under a half-sine profile, released for the last ``settle`` s so the base returns. The base
+        then stands off the stance by up to ~push / gain while the labels lead back, where an
+        unperturbed expert stands exactly on it and commands exactly zero.
+        """
+        goal = np.asarray(goal, float)
+        self.hold_goal = goal
+        angle = float(self.rng.uniform(-math.pi, math.pi))
+        size = float(self.rng.uniform(0.3, 1.0)) * push
+        direction = np.array([math.cos(angle), math.sin(angle), float(self.rng.uniform(-1, 1))])
+        steps = max(1, round(duration / self.dt))
+        pushed = max(1, steps - round(settle / self.dt))
+        limit = np.array([max_step[0], max_step[0], max_step[1]])
+        for k in range(steps):
+            err = geometry.se2_delta(self.sim.base_world(), goal)
+            self.chassis_cmd = np.clip(gain * err, -limit, limit)
+            profile = math.sin(math.pi * (k + 0.5) / pushed) if k < pushed else 0.0
+            self._chassis_push = size * profile * direction
+            yield
+        self._chassis_push = np.zeros(3)
+        self.chassis_cmd = np.zeros(3)
+
     # ------------------------------------------------------------------------------- helpers
     def torso_pose(self, crouch: float = 0.0, lean: float = 0.0, yaw: float = 0.0) -> np.ndarray:
         return R.torso_pose_for(self.kin, crouch, lean, yaw)
@@ -388,6 +425,7 @@ class Expert(abc.ABC):
         noisy[self.slices["chassis"]] = self.chassis_cmd
         if np.any(self.chassis_cmd != 0):
             noisy[self.slices["chassis"]] += self._noise_chassis
+        noisy[self.slices["chassis"]] += self._chassis_push  # hold_stance's push, never in the label
         for c in POSE_COMPONENTS:
             T = self.cmd[c]
             clean[self.slices[c]] = geometry.matrix_to_pose(T)

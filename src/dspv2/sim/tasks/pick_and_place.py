@@ -299,6 +299,11 @@ class PickAndPlaceExpert(Expert):
         stop_spread: (lateral m, yaw rad) half-ranges of where the base stops relative to the
             centred stance, drawn per episode; (0, 0) = always centred (the default).
         stop_offset: a fixed (lateral m, yaw rad) stop offset instead of a drawn one.
+        hold_push: after driving up, stand at the stance for ``hold_time`` s while the executed
+            chassis command is pushed off it by up to this many metres per step and the recorded
+            command leads back (:meth:`~dspv2.sim.expert.Expert.hold_stance`; recovery data for the
+            stop, used with clean labels). 0 = no hold (the default).
+        hold_time: duration (s) of that hold.
     """
 
     def __init__(
@@ -312,8 +317,15 @@ class PickAndPlaceExpert(Expert):
         standoff: tuple[float, float] = (0.50, 0.55),
         stop_spread: tuple[float, float] = (0.0, 0.0),
         stop_offset: tuple[float, float] | None = None,
+        hold_push: float = 0.0,
+        hold_time: float = 2.0,
     ) -> None:
         super().__init__(env, rng, noise, jitter)
+        if not (0 <= hold_push <= 0.05 and hold_time > 0):
+            raise ValueError(
+                f"hold_push must be in [0, 0.05] m per step and hold_time > 0, got {hold_push}, {hold_time}"
+            )
+        self.hold_push, self.hold_time = float(hold_push), float(hold_time)
         if not 0.3 <= standoff[0] <= standoff[1] <= 0.7:
             raise ValueError(f"standoff must be a range (lo, hi) within [0.3, 0.7] m, got {standoff}")
         if not (0 <= stop_spread[0] <= 0.10 and 0 <= stop_spread[1] <= 0.15):
@@ -390,6 +402,8 @@ class PickAndPlaceExpert(Expert):
         self.plan(2.0, left=pre["left"], right=pre["right"], torso=self.torso_pose(lean=self.grasp_lean))
         yield from self.wait(0.5)
         yield from self.drive_to(goal, max_speed=self.speed)
+        if self.hold_push > 0:
+            yield from self.hold_stance(goal, self.hold_time, self.hold_push)
         yield from self.wait_motions()
         # re-plan from the measured base pose: pre-grasp, descend, close
         pre = self._grasp_poses(self._basket_base(), back=0.10, up=0.06)
