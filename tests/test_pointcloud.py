@@ -454,10 +454,39 @@ def test_compiled_unprojection_gives_the_numpy_float64_bits():
     keep = pc._box_mask(xyz, np.asarray(cfg.crop_low), np.asarray(cfg.crop_high))
     a_u, b_v, t = pc._ray_tables(depth.shape, 1, K, T)
     out = np.empty((3, depth.size))
+    units = pc._max_depth_units(cfg.max_depth, cfg.depth_scale, depth.dtype)
     n, _, _ = pointcloud_jit.kernels().kept_points(
-        depth, 1, pc._max_depth_units(cfg.max_depth, cfg.depth_scale, depth.dtype), cfg.depth_scale,
+        depth, 1, units, pointcloud_jit.depth_table(units, cfg.depth_scale),
         a_u, b_v, t, np.asarray(cfg.crop_low), np.asarray(cfg.crop_high), cfg.voxel_size, out,
     )  # fmt: skip
     assert 0 < n == keep.sum() < depth.size
     for i in range(3):
         assert out[i, :n].tobytes() == xyz[i][keep].tobytes()
+
+
+def test_compiled_cell_index_is_floor_of_the_quotient():
+    """The kernels' multiply-first cell index equals ``floor(x / voxel_size)`` everywhere, also on
+    and next to cell boundaries, far out, for negative values and -0.0."""
+    from dspv2 import pointcloud_jit
+
+    if not pointcloud_jit.HAVE_NUMBA:
+        pytest.skip("numba is not installed (pip install dspv2[fast])")
+    cell_index = pointcloud_jit.kernels().cell_index
+    rng = np.random.default_rng(2)
+    for s in (0.005, 0.01, 0.02, 0.03, 0.1, 0.32, 1 / 3):
+        k = np.concatenate([np.arange(-3000, 3000), rng.integers(-(2**40), 2**40, 2000)]).astype(np.float64)
+        on = k * s
+        xs = np.concatenate(
+            [on, np.nextafter(on, np.inf), np.nextafter(on, -np.inf), rng.uniform(-50, 50, 5000), [0.0, -0.0]]
+        )
+        want = np.floor(xs / s)
+        got = np.array([cell_index(float(x), s, 1.0 / s) for x in xs])
+        assert np.array_equal(got, want), s
+
+
+def test_depth_table_is_the_per_pixel_quotient():
+    from dspv2 import pointcloud_jit
+
+    table = pointcloud_jit.depth_table(5000, 1000.0)
+    assert not table.flags.writeable
+    assert all(table[d] == np.float64(d) / 1000.0 for d in range(5001))

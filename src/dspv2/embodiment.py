@@ -271,8 +271,13 @@ class Embodiment:
         """Normalize + sign-canonicalize every quaternion, wrap chassis yaw, clip bounded scalars."""
         self.check_vector(vec)
         out = vec.clone() if geometry._is_torch(vec) else np.array(vec, dtype=np.float64, copy=True)
-        for s in self.quaternion_slices():
-            out[..., s] = geometry.quat_standardize(out[..., s])
+        slices = self.quaternion_slices()
+        if slices:  # every quaternion in one batched call (per-element arithmetic: the same bits)
+            idx = np.concatenate([np.arange(s.start, s.stop) for s in slices])
+            if geometry._is_torch(out):
+                idx = geometry.torch.as_tensor(idx, device=out.device)
+            q = out[..., idx].reshape(*out.shape[:-1], len(slices), 4)
+            out[..., idx] = geometry.quat_standardize(q).reshape(*out.shape[:-1], 4 * len(slices))
         for c in self.components:
             s = self.slice(c.name)
             if c.kind == "se2_delta":

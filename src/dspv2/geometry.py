@@ -107,8 +107,7 @@ def quat_normalize(q: Array, eps: float = 1e-12) -> Array:
 def quat_canonicalize(q: Array) -> Array:
     """Pick the representative with w >= 0 (q and -q are the same rotation)."""
     q = _asarray(q)
-    sign = _where(q[..., 3:4] < 0, -1.0 + 0 * q[..., 3:4], 1.0 + 0 * q[..., 3:4])
-    return q * sign
+    return _where(q[..., 3:4] < 0, -q, q)  # the same bits as q * (+-1), in one op
 
 
 def quat_standardize(q: Array) -> Array:

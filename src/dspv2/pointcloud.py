@@ -504,14 +504,16 @@ def process_depth_to_voxels(
     """
     cfg = cfg or PointCloudConfig()
     depth, _ = _check_depth_args(depth, cfg.max_depth, cfg.depth_scale, cfg.pixel_stride, None)
-    if np.issubdtype(depth.dtype, np.integer) and pointcloud_jit.available():
+    integer = np.issubdtype(depth.dtype, np.integer)
+    max_units = _max_depth_units(cfg.max_depth, cfg.depth_scale, depth.dtype) if integer else 0
+    if integer and pointcloud_jit.available() and max_units <= pointcloud_jit.MAX_TABLE_UNITS:
         stride = cfg.pixel_stride
         shape = ((depth.shape[0] + stride - 1) // stride, (depth.shape[1] + stride - 1) // stride)
         a_u, b_v, t = _ray_tables(shape, stride, intrinsics, T_base_cam)
         return pointcloud_jit.depth_voxels(
             np.ascontiguousarray(depth),
             stride,
-            _max_depth_units(cfg.max_depth, cfg.depth_scale, depth.dtype),
+            max_units,
             cfg.depth_scale,
             a_u,
             b_v,

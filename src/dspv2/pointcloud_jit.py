@@ -20,12 +20,16 @@ The first call compiles the kernels (3-5 s; numba then caches them on disk, in `
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import os
 
 import numpy as np
 
 HAVE_NUMBA = importlib.util.find_spec("numba") is not None
+# the largest depth value the kernels' per-value depth table covers (32 MB of float64); deeper
+# integer depth (e.g. micrometres out to kilometres) goes through numpy
+MAX_TABLE_UNITS = 1 << 22
 
 
 def available() -> bool:
@@ -43,6 +47,15 @@ def kernels():
 def farthest_point_indices(p: np.ndarray, k: int) -> np.ndarray:
     """Compiled farthest point sampling of float32 (N, 3) points (unsorted indices; see the kernel)."""
     return kernels().farthest_point_indices(p, k)
+
+
+@functools.lru_cache(maxsize=8)
+def depth_table(max_units: int, depth_scale: float) -> np.ndarray:
+    """Read-only float64 ``d / depth_scale`` for d = 0 .. max_units (each quotient correctly rounded,
+    as the per-pixel division it replaces)."""
+    table = np.arange(max_units + 1, dtype=np.float64) / depth_scale
+    table.flags.writeable = False
+    return table
 
 
 def depth_voxels(
@@ -70,8 +83,9 @@ def depth_voxels(
     cols = (depth.shape[1] + stride - 1) // stride
     out = np.empty((3, rows * cols))
     n, cmin, cmax = kernels().kept_points(
-        depth, stride, max_units, float(depth_scale), a_u, b_v, t, low, high, float(voxel_size), out
-    )
+        depth, stride, max_units, depth_table(max_units, float(depth_scale)), a_u, b_v, t, low, high,
+        float(voxel_size), out,
+    )  # fmt: skip
     if n == 0:
         return np.zeros((0, 3), np.int32), np.zeros((0, 3), np.float32)
     limit = np.iinfo(np.int32)

@@ -8,10 +8,12 @@ import numpy as np
 
 
 @numba.njit(cache=True, nogil=True)
-def kept_points(depth, stride, max_units, depth_scale, a_u, b_v, t, low, high, voxel_size, out):
+def kept_points(depth, stride, max_units, z_of, a_u, b_v, t, low, high, voxel_size, out):
     """Unproject and crop: fills out[:, :n] with the kept points' x, y, z (row-major pixel order).
 
-    Returns n and the min / max floor(x / voxel_size) per axis over the kept points (as floats).
+    ``z_of[d]`` is ``float64(d) / depth_scale`` for every valid depth value d (the division made
+    once per value instead of once per pixel: the same correctly rounded quotient). Returns n and
+    the min / max floor(x / voxel_size) per axis over the kept points (as floats).
     """
     rows = (depth.shape[0] + stride - 1) // stride
     cols = (depth.shape[1] + stride - 1) // stride
@@ -20,28 +22,31 @@ def kept_points(depth, stride, max_units, depth_scale, a_u, b_v, t, low, high, v
     pmax = np.full(3, -np.inf)
     cmin = np.full(3, np.inf)
     cmax = np.full(3, -np.inf)
-    p = np.empty(3)
     for r in range(rows):
+        b0, b1, b2 = b_v[0, r], b_v[1, r], b_v[2, r]
         for c in range(cols):
             d = depth[r * stride, c * stride]
             if d <= 0 or d > max_units:
                 continue
-            z = np.float64(d) / depth_scale
-            inside = True
-            for i in range(3):
-                v = (a_u[i, c] + b_v[i, r]) * z + t[i]
-                if not (v >= low[i] and v <= high[i]):
-                    inside = False
-                    break
-                p[i] = v
-            if not inside:
+            z = z_of[d]
+            x = (a_u[0, c] + b0) * z + t[0]
+            if not (x >= low[0] and x <= high[0]):
                 continue
-            for i in range(3):
-                out[i, n] = p[i]
-                if p[i] < pmin[i]:
-                    pmin[i] = p[i]
-                if p[i] > pmax[i]:
-                    pmax[i] = p[i]
+            y = (a_u[1, c] + b1) * z + t[1]
+            if not (y >= low[1] and y <= high[1]):
+                continue
+            w = (a_u[2, c] + b2) * z + t[2]
+            if not (w >= low[2] and w <= high[2]):
+                continue
+            out[0, n] = x
+            out[1, n] = y
+            out[2, n] = w
+            pmin[0] = min(pmin[0], x)
+            pmax[0] = max(pmax[0], x)
+            pmin[1] = min(pmin[1], y)
+            pmax[1] = max(pmax[1], y)
+            pmin[2] = min(pmin[2], w)
+            pmax[2] = max(pmax[2], w)
             n += 1
     # floor(x / s) never decreases as x grows (IEEE division and floor are monotonic), so the
     # extreme cells are those of the extreme coordinates: one division per axis, not per point
@@ -52,48 +57,72 @@ def kept_points(depth, stride, max_units, depth_scale, a_u, b_v, t, low, high, v
 
 
 @numba.njit(cache=True, nogil=True)
+def cell_index(x, voxel_size, inverse):
+    """``floor(x / voxel_size)`` exactly, mostly without the division.
+
+    ``x * inverse`` is within ~2 ulp of the correctly rounded quotient, so where it lies further
+    than 4 ulp (plus 1e-12) from an integer both have the same floor; only values near a cell
+    boundary pay for the division.
+    """
+    a = x * inverse
+    q = np.floor(a)
+    f = a - q
+    tol = 1e-12 + 8.9e-16 * abs(a)
+    if f > tol and f < 1.0 - tol:
+        return q
+    return np.floor(x / voxel_size)
+
+
+@numba.njit(cache=True, nogil=True)
 def dense_voxels(points, n, voxel_size, lo, extent):
     """Per-cell means over a dense (x, y, z)-lexicographic grid: coords (M, 3) int32, feats (M, 3) f32.
 
-    Only an int32 count per grid cell is touched across the whole grid; the float64 sums live
-    in one row per occupied cell, filled in input order (the order ``bincount`` adds in).
+    One pass over the points: a cell gets a row of float64 sums when its first point arrives and
+    every later point of that cell is added to it in input order (the order ``bincount`` adds in;
+    the first sum is ``0.0 + x``, as bincount's). A pass over the grid's int32 row table then
+    writes the occupied cells in lexicographic order.
     """
     num_cells = extent[0] * extent[1] * extent[2]
-    counts = np.zeros(num_cells, np.int32)
-    keys = np.empty(n, np.int64)
-    for k in range(n):
-        cx = np.int64(np.floor(points[0, k] / voxel_size)) - lo[0]
-        cy = np.int64(np.floor(points[1, k] / voxel_size)) - lo[1]
-        cz = np.int64(np.floor(points[2, k] / voxel_size)) - lo[2]
-        key = (cx * extent[1] + cy) * extent[2] + cz
-        keys[k] = key
-        counts[key] += 1
+    row_of = np.full(num_cells, -1, np.int32)
+    capacity = min(n, num_cells)
+    sums = np.empty((capacity, 3))
+    counts = np.empty(capacity, np.int64)
+    inverse = 1.0 / voxel_size
     m = 0
-    for key in range(num_cells):
-        if counts[key] > 0:
+    for k in range(n):
+        x, y, z = points[0, k], points[1, k], points[2, k]
+        cx = np.int64(cell_index(x, voxel_size, inverse)) - lo[0]
+        cy = np.int64(cell_index(y, voxel_size, inverse)) - lo[1]
+        cz = np.int64(cell_index(z, voxel_size, inverse)) - lo[2]
+        key = (cx * extent[1] + cy) * extent[2] + cz
+        row = row_of[key]
+        if row < 0:
+            row = m
+            row_of[key] = m
+            sums[row, 0] = 0.0 + x
+            sums[row, 1] = 0.0 + y
+            sums[row, 2] = 0.0 + z
+            counts[row] = 1
             m += 1
+        else:
+            sums[row, 0] += x
+            sums[row, 1] += y
+            sums[row, 2] += z
+            counts[row] += 1
     coords = np.empty((m, 3), np.int32)
-    row_counts = np.empty(m, np.float64)
-    slot = np.empty(num_cells, np.int32)  # the output row of each occupied cell
+    feats = np.empty((m, 3), np.float32)
     j = 0
     for key in range(num_cells):
-        if counts[key] > 0:
-            slot[key] = j
-            row_counts[j] = counts[key]
+        row = row_of[key]
+        if row >= 0:
             xy = key // extent[2]
             coords[j, 0] = xy // extent[1] + lo[0]
             coords[j, 1] = xy % extent[1] + lo[1]
             coords[j, 2] = key % extent[2] + lo[2]
+            c = np.float64(counts[row])
+            for i in range(3):
+                feats[j, i] = np.float32(sums[row, i] / c)
             j += 1
-    sums = np.zeros((m, 3))
-    for k in range(n):
-        row = slot[keys[k]]
-        for i in range(3):
-            sums[row, i] += points[i, k]
-    feats = np.empty((m, 3), np.float32)
-    for row in range(m):
-        for i in range(3):
-            feats[row, i] = np.float32(sums[row, i] / row_counts[row])
     return coords, feats
 
 
