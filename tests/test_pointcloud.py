@@ -457,7 +457,7 @@ def test_compiled_unprojection_gives_the_numpy_float64_bits():
     units = pc._max_depth_units(cfg.max_depth, cfg.depth_scale, depth.dtype)
     n, _, _ = pointcloud_jit.kernels().kept_points(
         depth, 1, units, pointcloud_jit.depth_table(units, cfg.depth_scale),
-        a_u, b_v, t, np.asarray(cfg.crop_low), np.asarray(cfg.crop_high), out, 0, depth.shape[0], 0,
+        a_u, b_v, t, np.asarray(cfg.crop_low), np.asarray(cfg.crop_high), cfg.voxel_size, out,
     )  # fmt: skip
     assert 0 < n == keep.sum() < depth.size
     for i in range(3):
@@ -490,50 +490,3 @@ def test_depth_table_is_the_per_pixel_quotient():
     table = pointcloud_jit.depth_table(5000, 1000.0)
     assert not table.flags.writeable
     assert all(table[d] == np.float64(d) / 1000.0 for d in range(5001))
-
-
-def _voxelize_in_child(queue):
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
-    from common import synthetic_head_depth
-
-    scene = synthetic_head_depth(width=640, height=360, seed=3)
-    coords, _ = process_depth_to_voxels(
-        scene["depth"], scene["intrinsics"], scene["T_base_cam"], PointCloudConfig(voxel_size=0.02)
-    )
-    queue.put(len(coords))
-
-
-def test_compiled_voxelization_in_threads_and_after_fork(monkeypatch):
-    """Row blocks run in two threads: the same bits as one thread, and a process forked after the
-    parent used the thread pool still voxelizes (it gets a pool of its own instead of hanging)."""
-    import multiprocessing
-    import sys
-    from pathlib import Path
-
-    from dspv2 import pointcloud_jit
-
-    if not pointcloud_jit.HAVE_NUMBA:
-        pytest.skip("numba is not installed (pip install dspv2[fast])")
-    sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
-    from common import synthetic_head_depth
-
-    scene = synthetic_head_depth(width=640, height=360, seed=3)
-    args = scene["depth"], scene["intrinsics"], scene["T_base_cam"], PointCloudConfig(voxel_size=0.02)
-    out = {}
-    for threads in ("1", "2"):
-        monkeypatch.setenv("DSPV2_JIT_THREADS", threads)
-        assert len(pointcloud_jit._blocks(360, 640 * 360)) == int(threads)
-        out[threads] = process_depth_to_voxels(*args)
-    _assert_same_bits(out["1"], out["2"])
-    ctx = multiprocessing.get_context("fork")
-    queue = ctx.Queue()
-    child = ctx.Process(target=_voxelize_in_child, args=(queue,))
-    child.start()
-    child.join(60)
-    if child.is_alive():
-        child.terminate()
-    assert child.exitcode == 0, "voxelizing in a forked child hung or failed"
-    assert queue.get(timeout=5) == len(out["2"][0])

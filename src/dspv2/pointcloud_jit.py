@@ -16,13 +16,6 @@ kept points, exactly as before.
 numba is an optional dependency (``pip install dspv2[fast]``); without it, or with
 ``DSPV2_JIT=0`` in the environment, :func:`dspv2.pointcloud.process_depth_to_voxels` uses numpy.
 The first call compiles the kernels (3-5 s; numba then caches them on disk, in `__pycache__`).
-
-On images of 100 k pixels or more the unprojection runs as two row blocks and the cell keys as two
-point blocks, one of each in a one-thread pool beside the caller (the kernels release the GIL; the
-blocks' results are joined in order, so the bits do not depend on the thread count).
-``DSPV2_JIT_THREADS=1`` keeps everything in the calling thread. numba's own ``parallel=True`` is
-not used: its only threading layer in the PyPI wheels (workqueue) must not be entered from two
-threads at once, which a policy server may do.
 """
 
 from __future__ import annotations
@@ -88,33 +81,13 @@ def depth_voxels(
     """
     rows = (depth.shape[0] + stride - 1) // stride
     cols = (depth.shape[1] + stride - 1) // stride
-    k = kernels()
-    table = depth_table(max_units, float(depth_scale))
     out = np.empty((3, rows * cols))
-    # row blocks side by side (the kernels hold no GIL); the kept points are then moved together in
-    # block order, which is the row-major order of one pass
-    blocks = _blocks(rows, rows * cols)
-    offsets = [r0 * cols for r0, _ in blocks]
-    found = _run(
-        [
-            functools.partial(
-                k.kept_points, depth, stride, max_units, table, a_u, b_v, t, low, high, out, r0, r1, off
-            )
-            for (r0, r1), off in zip(blocks, offsets)
-        ]
-    )
-    n = 0
-    for (count, _, _), off in zip(found, offsets):
-        if off != n:
-            out[:, n : n + count] = out[:, off : off + count]
-        n += count
+    n, cmin, cmax = kernels().kept_points(
+        depth, stride, max_units, depth_table(max_units, float(depth_scale)), a_u, b_v, t, low, high,
+        float(voxel_size), out,
+    )  # fmt: skip
     if n == 0:
         return np.zeros((0, 3), np.int32), np.zeros((0, 3), np.float32)
-    pmin = np.min([f[1] for f in found], axis=0)
-    pmax = np.max([f[2] for f in found], axis=0)
-    # floor(x / s) never decreases as x grows (IEEE division and floor are monotonic), so the
-    # extreme cells are those of the extreme coordinates: one division per axis, not per point
-    cmin, cmax = np.floor(pmin / voxel_size), np.floor(pmax / voxel_size)
     limit = np.iinfo(np.int32)
     if cmin.min() < limit.min or cmax.max() > limit.max:
         raise ValueError(f"points are too far out for int32 voxel coordinates at voxel_size {voxel_size}")
@@ -123,51 +96,8 @@ def depth_voxels(
     num_cells = int(extent[0]) * int(extent[1]) * int(extent[2])
     index_bits = max(1, (n - 1).bit_length())
     if num_cells < 2 ** (62 - index_bits) and num_cells <= dense_cells_per_point * n + dense_cells_min:
-        keys = np.empty(n, np.int64)
-        size = float(voxel_size)
-        _run([functools.partial(k.cell_keys, out, a, b, size, lo, extent, keys) for a, b in _blocks(n, n)])
-        return k.dense_voxels(out, keys, n, lo, extent)
+        return kernels().dense_voxels(out, n, float(voxel_size), lo, extent)
     return fallback([out[0, :n], out[1, :n], out[2, :n]], voxel_size)
-
-
-# below this many items a second thread costs more than it saves
-_PARALLEL_MIN = 100_000
-_pool = None
-
-
-def _threads() -> int:
-    return max(1, min(2, os.cpu_count() or 1, int(os.environ.get("DSPV2_JIT_THREADS", "2"))))
-
-
-def _blocks(length: int, work: int) -> list[tuple[int, int]]:
-    """``range(length)`` split into one block per thread (one block for small work)."""
-    parts = _threads() if work >= _PARALLEL_MIN and length > 1 else 1
-    edges = [length * i // parts for i in range(parts + 1)]
-    return [(edges[i], edges[i + 1]) for i in range(parts)]
-
-
-def _forget_pool() -> None:
-    """A forked child has no pool thread (only the parent's object): start a new pool on demand."""
-    global _pool
-    _pool = None
-
-
-if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_forget_pool)
-
-
-def _run(calls: list) -> list:
-    """Run the calls, all but the first in a small thread pool, the first in this thread."""
-    global _pool
-    if len(calls) == 1:
-        return [calls[0]()]
-    if _pool is None:
-        from concurrent.futures import ThreadPoolExecutor
-
-        _pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dspv2-voxelize")
-    futures = [_pool.submit(c) for c in calls[1:]]
-    first = calls[0]()
-    return [first, *(f.result() for f in futures)]
 
 
 def warm_up() -> float:

@@ -8,20 +8,21 @@ import numpy as np
 
 
 @numba.njit(cache=True, nogil=True)
-def kept_points(depth, stride, max_units, z_of, a_u, b_v, t, low, high, out, first_row, end_row, offset):
-    """Unproject and crop rows ``first_row:end_row`` of the strided image: writes the kept points'
-    x, y, z to ``out[:, offset:offset + n]`` in row-major pixel order.
+def kept_points(depth, stride, max_units, z_of, a_u, b_v, t, low, high, voxel_size, out):
+    """Unproject and crop: fills out[:, :n] with the kept points' x, y, z (row-major pixel order).
 
     ``z_of[d]`` is ``float64(d) / depth_scale`` for every valid depth value d (the division made
     once per value instead of once per pixel: the same correctly rounded quotient). Returns n and
-    the min / max coordinate per axis over the kept points. Holds no GIL, so row blocks can run in
-    threads side by side.
+    the min / max floor(x / voxel_size) per axis over the kept points (as floats).
     """
+    rows = (depth.shape[0] + stride - 1) // stride
     cols = (depth.shape[1] + stride - 1) // stride
-    n = offset
+    n = 0
     pmin = np.full(3, np.inf)
     pmax = np.full(3, -np.inf)
-    for r in range(first_row, end_row):
+    cmin = np.full(3, np.inf)
+    cmax = np.full(3, -np.inf)
+    for r in range(rows):
         b0, b1, b2 = b_v[0, r], b_v[1, r], b_v[2, r]
         for c in range(cols):
             d = depth[r * stride, c * stride]
@@ -47,7 +48,12 @@ def kept_points(depth, stride, max_units, z_of, a_u, b_v, t, low, high, out, fir
             pmin[2] = min(pmin[2], w)
             pmax[2] = max(pmax[2], w)
             n += 1
-    return n - offset, pmin, pmax
+    # floor(x / s) never decreases as x grows (IEEE division and floor are monotonic), so the
+    # extreme cells are those of the extreme coordinates: one division per axis, not per point
+    for i in range(3):
+        cmin[i] = np.floor(pmin[i] / voxel_size)
+        cmax[i] = np.floor(pmax[i] / voxel_size)
+    return n, cmin, cmax
 
 
 @numba.njit(cache=True, nogil=True)
@@ -68,47 +74,40 @@ def cell_index(x, voxel_size, inverse):
 
 
 @numba.njit(cache=True, nogil=True)
-def cell_keys(points, first, end, voxel_size, lo, extent, keys):
-    """keys[k] = the (x, y, z)-lexicographic index of point k's cell in the dense grid, for
-    k in ``first:end`` (no GIL: blocks of points can run in threads)."""
-    inverse = 1.0 / voxel_size
-    for k in range(first, end):
-        cx = np.int64(cell_index(points[0, k], voxel_size, inverse)) - lo[0]
-        cy = np.int64(cell_index(points[1, k], voxel_size, inverse)) - lo[1]
-        cz = np.int64(cell_index(points[2, k], voxel_size, inverse)) - lo[2]
-        keys[k] = (cx * extent[1] + cy) * extent[2] + cz
-
-
-@numba.njit(cache=True, nogil=True)
-def dense_voxels(points, keys, n, lo, extent):
+def dense_voxels(points, n, voxel_size, lo, extent):
     """Per-cell means over a dense (x, y, z)-lexicographic grid: coords (M, 3) int32, feats (M, 3) f32.
 
-    One pass over the points (their cells' ``keys`` from :func:`cell_keys`): a cell gets a row of
-    float64 sums when its first point arrives and every later point of that cell is added to it in
-    input order (the order ``bincount`` adds in; the first sum is ``0.0 + x``, as bincount's). A
-    pass over the grid's int32 row table then writes the occupied cells in lexicographic order.
+    One pass over the points: a cell gets a row of float64 sums when its first point arrives and
+    every later point of that cell is added to it in input order (the order ``bincount`` adds in;
+    the first sum is ``0.0 + x``, as bincount's). A pass over the grid's int32 row table then
+    writes the occupied cells in lexicographic order.
     """
     num_cells = extent[0] * extent[1] * extent[2]
     row_of = np.full(num_cells, -1, np.int32)
     capacity = min(n, num_cells)
     sums = np.empty((capacity, 3))
     counts = np.empty(capacity, np.int64)
+    inverse = 1.0 / voxel_size
     m = 0
     for k in range(n):
-        key = keys[k]
+        x, y, z = points[0, k], points[1, k], points[2, k]
+        cx = np.int64(cell_index(x, voxel_size, inverse)) - lo[0]
+        cy = np.int64(cell_index(y, voxel_size, inverse)) - lo[1]
+        cz = np.int64(cell_index(z, voxel_size, inverse)) - lo[2]
+        key = (cx * extent[1] + cy) * extent[2] + cz
         row = row_of[key]
         if row < 0:
             row = m
             row_of[key] = m
-            sums[row, 0] = 0.0 + points[0, k]
-            sums[row, 1] = 0.0 + points[1, k]
-            sums[row, 2] = 0.0 + points[2, k]
+            sums[row, 0] = 0.0 + x
+            sums[row, 1] = 0.0 + y
+            sums[row, 2] = 0.0 + z
             counts[row] = 1
             m += 1
         else:
-            sums[row, 0] += points[0, k]
-            sums[row, 1] += points[1, k]
-            sums[row, 2] += points[2, k]
+            sums[row, 0] += x
+            sums[row, 1] += y
+            sums[row, 2] += z
             counts[row] += 1
     coords = np.empty((m, 3), np.int32)
     feats = np.empty((m, 3), np.float32)
