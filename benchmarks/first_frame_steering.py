@@ -45,8 +45,9 @@ def expert_motion(seed: int, steps: int) -> np.ndarray:
 
 
 def fit(x: np.ndarray, y: np.ndarray) -> dict[str, float]:
+    """Least-squares line y = slope * x + intercept (intercept in y's unit) and the correlation."""
     slope, intercept = np.polyfit(x, y, 1)
-    return {"slope": round(float(slope), 3), "intercept_m": round(float(intercept), 4),
+    return {"slope": round(float(slope), 3), "intercept": round(float(intercept), 4),
             "correlation": round(float(np.corrcoef(x, y)[0, 1]), 3)}  # fmt: skip
 
 
@@ -96,7 +97,6 @@ def main() -> None:
             row["estimate_x"], row["estimate_y"] = round(x, 4), round(y, 4)
             row["estimate_yaw_rad"] = round(yaw, 4)
         rows.append(row)
-    y = np.array([r["basket_y"] for r in rows])
     col = lambda k: np.array([r[k] for r in rows])  # noqa: E731
     summary = {
         "policy_vs_expert_lateral": fit(col("expert_lateral_m"), col("policy_lateral_m")),
@@ -108,7 +108,7 @@ def main() -> None:
         est = np.array([[r["estimate_x"], r["estimate_y"]] for r in rows])
         truth = np.array([[r["basket_x"], r["basket_y"]] for r in rows])
         summary["estimate_abs_error_m"] = [round(float(v), 4) for v in np.abs(est - truth).mean(0)]
-        summary["estimate_y_vs_basket_y"] = fit(y, est[:, 1])
+        summary["estimate_y_vs_basket_y"] = fit(col("basket_y"), est[:, 1])
         summary["estimate_yaw_vs_basket_yaw"] = fit(col("basket_yaw_rad"), col("estimate_yaw_rad"))
     result = {
         "benchmark": "first_frame_steering",

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 import dspv2.sim  # noqa: F401
+from dspv2 import geometry
 from sim_helpers import env_fixture, rollout
 
 env = env_fixture("PickAndPlace")
@@ -67,10 +68,7 @@ def test_hold_push_records_labels_that_lead_back_to_the_stance(env):
 
     def note(step, action, info, expert):
         if np.any(expert._chassis_push != 0):
-            goal = expert.hold_goal
-            from dspv2 import geometry
-
-            err = geometry.se2_delta(expert.sim.base_world(), goal)  # stance in the base frame
+            err = geometry.se2_delta(expert.sim.base_world(), expert.hold_goal)  # stance, base frame
             seen.append((err.copy(), expert.clean_action[sl].copy(), action[sl].copy()))
         return action
 

@@ -500,7 +500,7 @@ def process_depth_to_voxels(
     Returns coords (M, 3) int32 voxel indices and feats (M, 3) float32 mean xyz in metres (see
     :func:`voxelize`); M may be 0 (an empty crop), which the encoder handles. Integer depth goes
     through the compiled kernels of :mod:`dspv2.pointcloud_jit` when numba is installed (the same
-    bits; 24 -> 10 ms for a 1280x720 image at 2 cm on a 2-core EPYC).
+    bits; 24 -> 7 ms for a 1280x720 image at 2 cm on a 2-core EPYC).
     """
     cfg = cfg or PointCloudConfig()
     depth, _ = _check_depth_args(depth, cfg.max_depth, cfg.depth_scale, cfg.pixel_stride, None)

@@ -201,6 +201,7 @@ class Expert(abc.ABC):
         self._step = 0
         self._noise_chassis = np.zeros(3)
         self._chassis_push = np.zeros(3)
+        self.hold_goal: np.ndarray | None = None  # the stance of the running hold_stance
         self._noise_arms = {"left_arm": np.zeros(3), "right_arm": np.zeros(3)}
         self.done = False
         self._script = self.script()
@@ -346,7 +347,7 @@ class Expert(abc.ABC):
 
         The recorded (clean) chassis command is a servo back to ``goal`` (``gain`` of the body-frame
         error per step, clipped to ``max_step``); the executed one adds a push in one planar
-        direction drawn per call, of up to ``push`` m (and ``push`` rad / 0.3 m of yaw) per step
+        direction drawn per call, of up to ``push`` m (and up to ``push`` rad of yaw) per step
         under a half-sine profile, released for the last ``settle`` s so the base returns. The base
         then stands off the stance by up to ~push / gain while the labels lead back, where an
         unperturbed expert stands exactly on it and commands exactly zero.
