@@ -234,6 +234,35 @@ def test_masked_mse_matches_plain_mse_without_padding():
     torch.testing.assert_close(masked_mse(a, b, torch.ones(2, 4, dtype=torch.bool)), F.mse_loss(a, b))
 
 
+@pytest.mark.parametrize("loss", ["final", "per_level"])
+def test_loss_weights_scale_each_entrys_error_and_gradient(loss):
+    """Weight w_i multiplies entry i's squared error, so the gradient reaching its output bias is
+    w_i times the unweighted one, and a zero weight leaves the entry untrained."""
+    torch.manual_seed(0)
+    weights = [4.0, 1.0, 0.0, 0.5, 1.0]
+    plain = make_head(8, loss=loss)
+    weighted = DenseHead(
+        D, A, 8, K, DenseHeadConfig(num_layers=2, num_heads=4, dropout=0.0, loss=loss), weights
+    )
+    weighted.load_state_dict(plain.state_dict())  # the weights are config, not state
+    assert "loss_weights" not in weighted.state_dict()
+    cond, target = torch.randn(3, K, D), torch.randn(3, 8, A)
+    grads = []
+    for head in (plain, weighted):
+        head.zero_grad()
+        head.compute_loss(cond, target)[0].backward()
+        grads.append(head.action_proj.bias.grad.clone())
+    torch.testing.assert_close(grads[1], grads[0] * torch.tensor(weights))
+    pred = weighted(cond)
+    manual = ((pred - target).pow(2) * torch.tensor(weights)).mean()
+    if loss == "final":
+        torch.testing.assert_close(weighted.compute_loss(cond, target)[0], manual)
+    with pytest.raises(ValueError, match="loss_weights: expected 5 finite values >= 0"):
+        DenseHead(D, A, 8, K, DenseHeadConfig(num_layers=2, num_heads=4), [1.0, 2.0])
+    with pytest.raises(ValueError, match="loss_weights"):
+        DenseHead(D, A, 8, K, DenseHeadConfig(num_layers=2, num_heads=4), [1.0, 1.0, -1.0, 1.0, 1.0])
+
+
 @pytest.mark.parametrize("norm_first", [False, True])
 def test_last_layer_computes_only_the_latents_and_changes_nothing(norm_first):
     """The last layer skips the condition tokens' queries and FFN (their outputs are discarded):

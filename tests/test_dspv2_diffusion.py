@@ -184,3 +184,5 @@ def test_configs():
         from_dict(PolicyConfig, {"type": "dspv2_diffusion", "normalization": "min_max_01"})
     with pytest.raises(ConfigError, match="multiple of 2"):
         from_dict(PolicyConfig, {"type": "dspv2_diffusion", "chunk_size": 10, "n_action_steps": 10})
+    with pytest.raises(ConfigError, match="not weighted per entry"):
+        from_dict(PolicyConfig, {"type": "dspv2_diffusion", "action_loss_weights": {"chassis": 5}})

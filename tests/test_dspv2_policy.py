@@ -258,6 +258,27 @@ def test_configs_paper_small_yaml_and_validation(tmp_path):
         load_config(PolicyConfig, "configs/policy/dspv2_small.yaml", ["head.num_heads=7"])
 
 
+def test_action_loss_weights_from_the_command_line_reach_the_head():
+    cfg = load_config(
+        PolicyConfig,
+        "configs/policy/dspv2_small.yaml",
+        ["action_loss_weights={chassis.dyaw: 30, chassis: 10}"],
+    )
+    assert cfg.action_loss_weights == {"chassis.dyaw": 30, "chassis": 10}
+    vec = cfg.action_loss_weight_vector()
+    assert vec[:3] == [10.0, 10.0, 30.0] and set(vec[3:]) == {1.0}
+    assert from_dict(PolicyConfig, to_dict(cfg)) == cfg
+    cfg = load_config(PolicyConfig, "configs/policy/dspv2_small.yaml", ["action_loss_weights.chassis=10"])
+    assert cfg.action_loss_weight_vector()[:3] == [10.0, 10.0, 10.0]
+    assert small_config().action_loss_weight_vector() is None  # the paper weighs every entry 1
+    policy = DSPv2Policy(tiny_config(action_loss_weights={"chassis": 10}), stats_for(make_batch(2)))
+    assert policy.model.head.loss_weights.tolist()[:4] == [10.0, 10.0, 10.0, 1.0]
+    with pytest.raises(ConfigError, match="action_loss_weights.*'torso_camera'"):
+        load_config(PolicyConfig, "configs/policy/dspv2_small.yaml", ["action_loss_weights.torso_camera=2"])
+    with pytest.raises(ConfigError, match="action_loss_weights.*'chassis' must be finite and >= 0"):
+        load_config(PolicyConfig, "configs/policy/dspv2_small.yaml", ["action_loss_weights.chassis=-1"])
+
+
 def test_small_cpu_train_yaml_is_the_quickstart_recipe():
     from dspv2.quickstart import cpu_dataset
     from dspv2.training.config import TrainConfig

@@ -129,6 +129,23 @@ def test_feature_layout_state_indices_and_names():
         layout.decode(np.zeros((2, 33)))
 
 
+def test_entry_weights_by_component_and_by_entry():
+    layout = FeatureLayout(get_embodiment("s1"))
+    names = layout.entry_names()
+    w = layout.entry_weights({"chassis.dyaw": 8.0, "chassis": 3.0, "left_gripper": 0.0})
+    assert len(w) == layout.dim
+    assert w[:3] == [3.0, 3.0, 8.0], "an entry's weight wins over its component's, whatever the order"
+    assert w[names.index("left_gripper")] == 0.0
+    assert sum(w) == 3 + 3 + 8 + 0 + (layout.dim - 4)
+    assert layout.entry_weights({}) == [1.0] * layout.dim
+    with pytest.raises(KeyError, match="'chasis'.*chassis.dyaw"):
+        layout.entry_weights({"chasis": 2.0})
+    with pytest.raises(ValueError, match="'head.x' must be finite and >= 0"):
+        layout.entry_weights({"head.x": -1.0})
+    with pytest.raises(ValueError, match="'head' must be finite"):
+        layout.entry_weights({"head": float("nan")})
+
+
 @pytest.mark.parametrize("as_torch", [False, True])
 def test_decode_converts_every_pose_at_once_with_the_per_pose_numbers(as_torch):
     """decode converts all poses' 6-D rotations in one batched call: the bits of one call per pose."""

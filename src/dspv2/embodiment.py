@@ -13,6 +13,8 @@ authors use (33 dims). A custom robot is a YAML block with the same fields.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -383,6 +385,32 @@ class FeatureLayout:
             else:
                 names.append(c.name)
         return names
+
+    def entry_weights(self, weights: Mapping[str, float]) -> list[float]:
+        """One weight per feature entry from ``{name: weight}``; unnamed entries weigh 1.
+
+        A name is a component (``chassis``: all its entries) or one entry (``chassis.dyaw``, see
+        :meth:`entry_names`); an entry's own weight wins over its component's.
+        """
+        names = self.entry_names()
+        components = {c.name: self.slices()[c.name] for c in self.embodiment.components}
+        out = [1.0] * len(names)
+        for key, value in weights.items():
+            if key not in components and key not in names:
+                raise KeyError(
+                    f"weight for {key!r}: not a component {sorted(components)} nor an entry of "
+                    f"embodiment {self.embodiment.name!r} (entries: {names})"
+                )
+            value = float(value)
+            if not math.isfinite(value) or value < 0:
+                raise ValueError(f"weight for {key!r} must be finite and >= 0, got {value}")
+        for key, value in weights.items():  # components first, then entries override
+            if key in components:
+                out[components[key]] = [float(value)] * len(out[components[key]])
+        for key, value in weights.items():
+            if key not in components:
+                out[names.index(key)] = float(value)
+        return out
 
     def encode(self, vec: Any) -> Any:
         """Robot vectors (..., D) -> features (..., F)."""

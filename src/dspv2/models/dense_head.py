@@ -37,6 +37,7 @@ Differences from the authors' BERT-based head (each documented where it is imple
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -96,14 +97,16 @@ def keyframe_indices(horizon: int, level: int) -> list[int]:
     return [t for t in level_timesteps(horizon, level) if t < horizon]
 
 
-def masked_mse(pred: Tensor, target: Tensor, valid: Tensor | None) -> Tensor:
+def masked_mse(pred: Tensor, target: Tensor, valid: Tensor | None, weights: Tensor | None = None) -> Tensor:
     """Mean squared error over the valid steps: pred/target (B, n, A), valid (B, n) bool (None = all).
 
     Averaged per sample first, then over the batch, so every sample weighs the same however many of
     its steps are padding; that also makes the loss of a batch split across DDP ranks equal the
     mean of the ranks' losses (and the averaged gradients equal the single-process gradients).
+    ``weights`` (A,) scales each action entry's squared error before the mean over entries.
     """
-    err = (pred - target).pow(2).mean(dim=-1)  # (B, n)
+    sq = (pred - target).pow(2)
+    err = (sq if weights is None else sq * weights).mean(dim=-1)  # (B, n)
     if valid is None:
         return err.mean()
     w = valid.to(err.dtype)
@@ -123,7 +126,9 @@ class DenseHead(nn.Module):
         horizon: int,
         num_condition_tokens: int,
         cfg: DenseHeadConfig | None = None,
+        loss_weights: Sequence[float] | None = None,
     ) -> None:
+        """``loss_weights`` (action_dim,): per-entry weights of the training MSE (None: all 1)."""
         super().__init__()
         cfg = cfg or DenseHeadConfig()
         cfg.check_dim(dim_model)
@@ -141,6 +146,15 @@ class DenseHead(nn.Module):
         self.action_dim = action_dim
         self.horizon = horizon
         self.num_condition_tokens = num_condition_tokens
+        if loss_weights is not None:
+            w = torch.as_tensor(loss_weights, dtype=torch.float32)
+            if tuple(w.shape) != (action_dim,) or not bool(torch.isfinite(w).all()) or bool((w < 0).any()):
+                raise ValueError(
+                    f"loss_weights: expected {action_dim} finite values >= 0, got {list(loss_weights)}"
+                )
+            self.register_buffer("loss_weights", w, persistent=False)  # rebuilt from the config
+        else:
+            self.register_buffer("loss_weights", None, persistent=False)
         self.passes = num_passes(horizon)
         self.max_len = 2**self.passes  # Tmax >= T
         self.last_num_passes = 0  # passes run by the latest forward (for tests and logging)
@@ -239,7 +253,7 @@ class DenseHead(nn.Module):
             )
         valid = None if action_is_pad is None else ~action_is_pad
         levels = self.decode_levels(cond, cond_padding_mask)
-        final = masked_mse(self.action_proj(levels[-1][:, :T]), target, valid)
+        final = masked_mse(self.action_proj(levels[-1][:, :T]), target, valid, self.loss_weights)
         metrics = {"mse_final": float(final.detach())}
         if self.cfg.loss == "final":
             return final, metrics
@@ -248,7 +262,9 @@ class DenseHead(nn.Module):
             idx = keyframe_indices(T, level)
             pred = self.action_proj(h[:, : len(idx)])  # latent j ↔ timestep idx[j]
             idx_t = torch.tensor(idx, device=target.device)
-            lv = masked_mse(pred, target[:, idx_t], None if valid is None else valid[:, idx_t])
+            lv = masked_mse(
+                pred, target[:, idx_t], None if valid is None else valid[:, idx_t], self.loss_weights
+            )
             metrics[f"mse_level{level}"] = float(lv.detach())
             per_level.append(lv)
         return torch.stack(per_level).mean(), metrics

@@ -42,6 +42,10 @@ class DSPv2Config(PolicyConfig):
         head: the Dense Head (coarse-to-fine, ceil(log2 T) passes).
         object_aux: an auxiliary training loss (not in the paper; off by default): regress the tracked
             objects' base-frame poses from the condition tokens (:mod:`dspv2.models.object_head`).
+        action_loss_weights: per-entry weights of the action MSE (not in the paper, which weighs every
+            entry 1; empty by default), keyed by component (``chassis``) or feature entry
+            (``chassis.dyaw``, :meth:`~dspv2.embodiment.FeatureLayout.entry_names`). The chassis entries
+            are deltas that the robot integrates, so their errors compound where a pose's do not.
         vision_backbone: the DINOv2 architecture (``Dinov2Config.to_dict()``), recorded when the policy
             is first built so that a saved checkpoint is rebuilt offline, without the hub.
     """
@@ -55,6 +59,7 @@ class DSPv2Config(PolicyConfig):
     head: DenseHeadConfig = field(default_factory=DenseHeadConfig)
     optimizer: OptimizerPreset = field(default_factory=_paper_optimizer)
     object_aux: ObjectPoseConfig = field(default_factory=ObjectPoseConfig)
+    action_loss_weights: dict[str, float] = field(default_factory=dict)
     vision_backbone: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
@@ -85,6 +90,16 @@ class DSPv2Config(PolicyConfig):
             getattr(self, name).check_dim(self.dim_model)
         if self.chunk_size < 2:
             raise ValueError("dspv2: chunk_size must be >= 2 (the Dense Head needs at least one pass)")
+        try:
+            self.action_loss_weight_vector()
+        except (KeyError, ValueError) as err:
+            raise ValueError(f"dspv2: action_loss_weights: {err}") from None
+
+    def action_loss_weight_vector(self) -> list[float] | None:
+        """One MSE weight per action feature entry, or None when ``action_loss_weights`` is empty."""
+        if not self.action_loss_weights:
+            return None
+        return self.features.entry_weights(self.action_loss_weights)
 
     @property
     def training_targets(self) -> tuple[str, ...]:

@@ -108,7 +108,12 @@ class DSPv2Model(DSPv2Encoder):
         self.object_head = ObjectPoseHead(cfg.dim_model, aux) if aux.enabled else None
         extra = len(aux.names) if aux.enabled and aux.as_condition else 0
         self.head = DenseHead(
-            cfg.dim_model, action_dim, cfg.chunk_size, self.num_condition_tokens + extra, cfg.head
+            cfg.dim_model,
+            action_dim,
+            cfg.chunk_size,
+            self.num_condition_tokens + extra,
+            cfg.head,
+            cfg.action_loss_weight_vector(),
         )
 
     def condition(self, obs: dict[str, Any], state: Tensor) -> tuple[Tensor, Tensor | None, Tensor | None]:

@@ -72,6 +72,11 @@ class DSPv2DiffusionConfig(DSPv2Config):
         self.head.unet.check_horizon(self.chunk_size)
         if self.object_aux.enabled:
             raise ValueError("dspv2_diffusion has no auxiliary object-pose head; set object_aux.weight=0")
+        if self.action_loss_weights:
+            raise ValueError(
+                "dspv2_diffusion's noise-prediction loss is not weighted per entry; "
+                f"action_loss_weights must be empty, got {self.action_loss_weights}"
+            )
 
     @property
     def num_condition_tokens(self) -> int:
