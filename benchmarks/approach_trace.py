@@ -30,13 +30,17 @@ def trace(env, seed: int, make_actor, steps: int) -> list[dict]:
     rows = []
     for step in range(steps):
         action = act(obs)
-        b = basket_geometry(env)["basket_in_base"]
+        geom = basket_geometry(env)
+        b = geom["basket_in_base"]
         rows.append(
             {
                 "step": step,
                 "basket_x": round(b["x"], 4),
                 "basket_y": round(b["y"], 4),
                 "chassis_step": [round(float(v), 5) for v in action[sl["chassis"]]],
+                # where the left tool is: does the arm progress towards the rim, or stand still?
+                "left_tool_in_basket": geom["left_tool_in_basket"],
+                "left_arm_command_xyz": [round(float(v), 4) for v in action[sl["left_arm"]][:3]],
             }
         )
         if action[sl["left_gripper"]][0] < 0.5:

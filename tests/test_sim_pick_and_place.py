@@ -62,14 +62,18 @@ def test_off_centre_stops_are_grasped_by_the_arms(env):
 
 def test_hold_push_records_labels_that_lead_back_to_the_stance(env):
     """With ``hold_push`` the executed chassis command is pushed off the stance while the recorded
-    (clean) one points back to it; the base returns, and the demonstration still succeeds."""
+    (clean) one points back to it; the base returns, and the demonstration still succeeds. The arms
+    reach for the pre-grasp meanwhile, so the hold is not a pause (a one-frame policy trained on a
+    pause stays in it)."""
     sl = env.sim.controller.slices["chassis"]
-    seen = []
+    arm = env.sim.controller.slices["left_arm"]
+    seen, arm_labels = [], []
 
     def note(step, action, info, expert):
         if np.any(expert._chassis_push != 0):
             err = geometry.se2_delta(expert.sim.base_world(), expert.hold_goal)  # stance, base frame
             seen.append((err.copy(), expert.clean_action[sl].copy(), action[sl].copy()))
+            arm_labels.append(expert.clean_action[arm][:3].copy())
         return action
 
     info, _ = rollout(env, 101, expert_kwargs={"hold_push": 0.05, "stop_spread": (0.08, 0.10)}, edit=note)
@@ -84,6 +88,8 @@ def test_hold_push_records_labels_that_lead_back_to_the_stance(env):
     far = off > 0.01
     # every label points back to the stance: positive projection on the error towards the goal
     assert np.all(np.sum(labels[far, :2] * errs[far, :2], axis=1) > 0)
+    steps = np.linalg.norm(np.diff(np.array(arm_labels), axis=0), axis=1)
+    assert steps.sum() > 0.03 and np.median(steps) > 0.002, "the arms stood still through the hold"
     with pytest.raises(ValueError, match="hold_push"):
         env.make_expert(hold_push=0.2)
 

@@ -304,6 +304,11 @@ class PickAndPlaceExpert(Expert):
             command leads back (:meth:`~dspv2.sim.expert.Expert.hold_stance`; recovery data for the
             stop, used with clean labels). 0 = no hold (the default).
         hold_time: duration (s) of that hold.
+        hold_reach: during the hold the arms move from their tucked posture to the pre-grasp
+            (they stay tucked while driving), so no frame of the hold shows the whole robot standing
+            still (the default). False = the first version: the arms reach the pre-grasp while
+            driving and stand still through the hold; a one-frame policy trained on that pause
+            learns to stay in it (docs/dspv2.md, "Third session of 2026-12-23").
     """
 
     def __init__(
@@ -319,13 +324,14 @@ class PickAndPlaceExpert(Expert):
         stop_offset: tuple[float, float] | None = None,
         hold_push: float = 0.0,
         hold_time: float = 2.0,
+        hold_reach: bool = True,
     ) -> None:
         super().__init__(env, rng, noise, jitter)
         if not (0 <= hold_push <= 0.05 and hold_time > 0):
             raise ValueError(
                 f"hold_push must be in [0, 0.05] m per step and hold_time > 0, got {hold_push}, {hold_time}"
             )
-        self.hold_push, self.hold_time = float(hold_push), float(hold_time)
+        self.hold_push, self.hold_time, self.hold_reach = float(hold_push), float(hold_time), bool(hold_reach)
         if not 0.3 <= standoff[0] <= standoff[1] <= 0.7:
             raise ValueError(f"standoff must be a range (lo, hi) within [0.3, 0.7] m, got {standoff}")
         if not (0 <= stop_spread[0] <= 0.10 and 0 <= stop_spread[1] <= 0.15):
@@ -399,10 +405,19 @@ class PickAndPlaceExpert(Expert):
         )
         T_goal_basket = planar_frame(goal, self.kin.base_height, inverse=True) @ T_wb
         pre = self._grasp_poses(T_goal_basket, back=0.10, up=0.06)
-        self.plan(2.0, left=pre["left"], right=pre["right"], torso=self.torso_pose(lean=self.grasp_lean))
+        reach_in_hold = self.hold_push > 0 and self.hold_reach
+        torso = self.torso_pose(lean=self.grasp_lean)
+        if reach_in_hold:
+            self.plan(2.0, torso=torso)
+        else:
+            self.plan(2.0, left=pre["left"], right=pre["right"], torso=torso)
         yield from self.wait(0.5)
         yield from self.drive_to(goal, max_speed=self.speed)
         if self.hold_push > 0:
+            if reach_in_hold:  # the arms' motion tells the hold's frames apart
+                yield from self.wait_motions()
+                pre = self._grasp_poses(self._basket_base(), back=0.10, up=0.06)
+                self.plan(self.hold_time, left=pre["left"], right=pre["right"])
             yield from self.hold_stance(goal, self.hold_time, self.hold_push)
         yield from self.wait_motions()
         # re-plan from the measured base pose: pre-grasp, descend, close
