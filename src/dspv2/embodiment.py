@@ -393,23 +393,21 @@ class FeatureLayout:
         :meth:`entry_names`); an entry's own weight wins over its component's.
         """
         names = self.entry_names()
-        components = {c.name: self.slices()[c.name] for c in self.embodiment.components}
+        slices = self.slices()
         out = [1.0] * len(names)
-        for key, value in weights.items():
-            if key not in components and key not in names:
+        for key, value in sorted(weights.items(), key=lambda kv: kv[0] not in slices):  # components first
+            if key not in slices and key not in names:
                 raise KeyError(
-                    f"weight for {key!r}: not a component {sorted(components)} nor an entry of "
+                    f"weight for {key!r}: not a component {sorted(slices)} nor an entry of "
                     f"embodiment {self.embodiment.name!r} (entries: {names})"
                 )
             value = float(value)
             if not math.isfinite(value) or value < 0:
                 raise ValueError(f"weight for {key!r} must be finite and >= 0, got {value}")
-        for key, value in weights.items():  # components first, then entries override
-            if key in components:
-                out[components[key]] = [float(value)] * len(out[components[key]])
-        for key, value in weights.items():
-            if key not in components:
-                out[names.index(key)] = float(value)
+            if key in slices:
+                out[slices[key]] = [value] * (slices[key].stop - slices[key].start)
+            else:
+                out[names.index(key)] = value
         return out
 
     def encode(self, vec: Any) -> Any:

@@ -404,13 +404,9 @@ class PickAndPlaceExpert(Expert):
             ]
         )
         T_goal_basket = planar_frame(goal, self.kin.base_height, inverse=True) @ T_wb
-        pre = self._grasp_poses(T_goal_basket, back=0.10, up=0.06)
         reach_in_hold = self.hold_push > 0 and self.hold_reach
-        torso = self.torso_pose(lean=self.grasp_lean)
-        if reach_in_hold:
-            self.plan(2.0, torso=torso)
-        else:
-            self.plan(2.0, left=pre["left"], right=pre["right"], torso=torso)
+        arms = {} if reach_in_hold else self._grasp_poses(T_goal_basket, back=0.10, up=0.06)
+        self.plan(2.0, torso=self.torso_pose(lean=self.grasp_lean), **arms)
         yield from self.wait(0.5)
         yield from self.drive_to(goal, max_speed=self.speed)
         if self.hold_push > 0:
