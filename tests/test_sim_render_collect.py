@@ -104,3 +104,34 @@ def test_expert_options_are_recorded_and_checked_on_reuse(tmp_path):
     assert again["skipped"] == 1
     with pytest.raises(ValueError, match="expert kwargs"):
         collect.collect("PickAndPlace", 1, tmp_path, image_size=24, progress=False)
+
+
+def test_recording_to_the_script_end_keeps_the_release(tmp_path):
+    """By default a PickAndPlace demonstration stops when the place is scored, three frames into
+    the grippers' opening; ``to_script_end`` records the opening and withdrawal to the end of the
+    expert's script, is stored with the episode and checked when a folder is reused."""
+    env = make_env("PickAndPlace", image_size=24)
+    with pytest.raises(ValueError, match="end_on_success"):
+        collect.record_episode(env, seed=3, to_script_end=True)
+    short = collect.record_episode(env, seed=3, clean_labels=True)
+    env.close()
+    env = make_env("PickAndPlace", image_size=24, end_on_success=False)
+    full = collect.record_episode(env, seed=3, clean_labels=True, to_script_end=True)
+    env.close()
+    grip = slice(17, 18)  # left gripper in the s1 action vector (1 = open)
+    assert short.success and full.success
+    assert short.action[-1, grip].item() < 0.5, "the default episode ends before the grippers are open"
+    n = short.num_frames
+    assert full.num_frames >= n + 20
+    np.testing.assert_array_equal(full.action[:n], short.action[:n])  # the same demonstration, longer
+    assert (full.action[n:, grip] > 0.99).sum() >= 10, "the tail holds the open grippers"
+    assert full.extras["stage_place"][n:].all()  # the place stays scored while the arms withdraw
+    # the option is stored only when on (older folders still match) and refused on a mismatch
+    done = collect.collect(
+        "PickAndPlace", 1, tmp_path, seed_start=3, image_size=24, progress=False, to_script_end=True
+    )
+    assert done["written"] == 1
+    settings = json.loads(read_episode(tmp_path / "episode_000003.hdf5").metadata["collect_settings"])
+    assert settings["to_script_end"] is True
+    with pytest.raises(ValueError, match="to script end"):
+        collect.collect("PickAndPlace", 1, tmp_path, seed_start=3, image_size=24, progress=False)

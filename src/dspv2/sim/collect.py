@@ -48,13 +48,25 @@ def depth_to_mm(depth: np.ndarray) -> np.ndarray:
 
 
 def record_episode(
-    env: Any, seed: int, expert_kwargs: dict[str, Any] | None = None, clean_labels: bool = False
+    env: Any,
+    seed: int,
+    expert_kwargs: dict[str, Any] | None = None,
+    clean_labels: bool = False,
+    to_script_end: bool = False,
 ) -> Episode:
     """Roll out the task's expert for one seed and return the episode (rendering must be on).
 
     ``clean_labels``: record the expert's noise-free command as the action while the noisy one is
     executed (DART-style recovery data); by default the executed action is recorded.
+    ``to_script_end``: go on recording after the task is done until the expert's script ends (the
+    environment must be built with ``end_on_success=False``). By default the episode stops at the
+    step its last stage is scored, which in PickAndPlace is the moment the opening grippers let go
+    of the basket: the demonstrations then hold about three frames of opening and none of the
+    withdrawal, and a policy trained on them does not learn to let go. An episode in which a failure
+    follows the success counts as unsuccessful.
     """
+    if to_script_end and env.config.end_on_success:
+        raise ValueError("to_script_end needs an environment built with end_on_success=False")
     obs, info = env.reset(seed=seed)
     expert = env.make_expert(**(expert_kwargs or {}))
     expert.reset(obs)
@@ -78,7 +90,7 @@ def record_episode(
         for c in env.depth_cameras:
             depth[c].append(depth_to_mm(obs["depth"][c]))
         obs, _, terminated, truncated, info = env.step(action)
-        if terminated or truncated:
+        if terminated or truncated or (to_script_end and expert.done and info["success"]):
             break
     cameras = {
         c: CameraData(
@@ -103,7 +115,7 @@ def record_episode(
         cameras=cameras,
         task=env.task.name,
         variant=env.variant or "",
-        success=bool(info["success"]),
+        success=bool(info["success"]) and not info["failure"],
         seed=int(seed),
         source="sim",
         extras=extras,
@@ -128,7 +140,13 @@ def _init_worker(base: dict[str, Any]) -> None:
 
     _WORKER.clear()
     _WORKER.update(base)
-    _WORKER["env"] = make_env(base["task"], base["variant"], image_size=base["image_size"], render=True)
+    _WORKER["env"] = make_env(
+        base["task"],
+        base["variant"],
+        image_size=base["image_size"],
+        render=True,
+        end_on_success=not base.get("to_script_end", False),
+    )
 
 
 def _record_seed(seed: int) -> dict[str, Any]:
@@ -146,7 +164,9 @@ def _record_seed(seed: int) -> dict[str, Any]:
         except EpisodeError as err:
             return {"seed": seed, "status": "damaged", "error": str(err)}
         return {"seed": seed, "status": "skipped"}
-    episode = record_episode(job["env"], seed, job["expert_kwargs"], job["clean_labels"])
+    episode = record_episode(
+        job["env"], seed, job["expert_kwargs"], job["clean_labels"], job.get("to_script_end", False)
+    )
     if not episode.success and not job["keep_failures"]:
         return {"seed": seed, "status": "unsuccessful"}
     episode.metadata["collect_settings"] = json.dumps(recorded_settings(job), sort_keys=True)
@@ -225,11 +245,13 @@ def collect(
     workers: int = 1,
     progress: bool = True,
     expert_kwargs: dict[str, Any] | None = None,
+    to_script_end: bool = False,
 ) -> dict[str, Any]:
     """Record ``episodes`` seeds (``seed_start + i``) of ``task``'s expert into ``out``.
 
     ``expert_kwargs`` go to the task's expert (e.g. PickAndPlace's ``stop_spread``); ``noise``
-    overrides theirs. Both are recorded in each episode's metadata.
+    overrides theirs. Both are recorded in each episode's metadata. ``to_script_end``: record past
+    the success until the expert's script ends (:func:`record_episode`).
 
     Existing files are skipped (resumable) unless ``overwrite``; unsuccessful demonstrations are
     dropped unless ``keep_failures``. ``workers`` processes each build one environment and take
@@ -259,6 +281,8 @@ def collect(
         "keep_failures": keep_failures,
         "overwrite": overwrite,
     }
+    if to_script_end:  # only when on, so that files recorded before the option still match
+        base["to_script_end"] = True
     if not overwrite:  # existing files are reused: they must be what this call would have written
         for seed in seeds:
             path = out / episode_filename(seed)
@@ -310,6 +334,11 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="record the expert's noise-free command as the action (DART-style recovery data)",
     )
+    parser.add_argument(
+        "--to-script-end",
+        action="store_true",
+        help="record past the success until the expert's script ends (the release and withdrawal)",
+    )
     parser.add_argument("--keep-failures", action="store_true", help="also write unsuccessful episodes")
     parser.add_argument("--overwrite", action="store_true", help="replace existing episode files")
     parser.add_argument("--workers", type=int, default=1, help="parallel processes (one environment each)")
@@ -341,6 +370,7 @@ def main(argv: list[str] | None = None) -> int:
             overwrite=args.overwrite,
             workers=args.workers,
             expert_kwargs=expert_kwargs or None,
+            to_script_end=args.to_script_end,
         )
     except EpisodeError:
         raise  # damaged files found: one line from the command line's error handler, exit 1

@@ -26,7 +26,8 @@ Observation (exactly this layout; the evaluation and collection code rely on it)
 
 With ``render=False`` there are no ``rgb`` / ``depth`` entries (everything else is unchanged).
 Reward: sparse, the fraction of the task's stages achieved so far. ``terminated``: all stages
-done or an unrecoverable failure (``info["failure"]`` says which); ``truncated``: ``max_steps``.
+done (unless ``EnvConfig.end_on_success`` is off) or an unrecoverable failure (``info["failure"]``
+says which); ``truncated``: ``max_steps``.
 ``info = {"stages": {name: bool}, "success": bool, "failure": str | None, "step": int}``.
 """
 
@@ -65,6 +66,9 @@ class EnvConfig:
         cameras: cameras to render, in observation order.
         depth_max: head depth beyond this (m) is reported as 0.
         settle_time: seconds of physics after reset so objects come to rest before step 0.
+        end_on_success: an episode ends (``terminated``) as soon as every stage is done. False: it
+            goes on until a failure or ``max_steps`` (the stages stay done), so that a collector can
+            record the expert's motion to its end (the release and withdrawal after a place).
         controller: whole-body controller settings.
     """
 
@@ -76,6 +80,7 @@ class EnvConfig:
     cameras: tuple[str, ...] = R.CAMERAS
     depth_max: float = 10.0
     settle_time: float = 0.4
+    end_on_success: bool = True
     controller: ControllerConfig = field(default_factory=ControllerConfig)
 
     def __post_init__(self) -> None:
@@ -228,7 +233,7 @@ class SimEnv(gym.Env):
             self._failure = status.failure
         success = all(self._stages.values())
         reward = sum(self._stages.values()) / len(self._stages)
-        terminated = success or self._failure is not None
+        terminated = (success and self.config.end_on_success) or self._failure is not None
         truncated = not terminated and self.sim.step_count >= self.max_steps
         if terminated or truncated:
             self._needs_reset = True
