@@ -15,11 +15,9 @@ import json
 import sys
 from pathlib import Path
 
-import torch
-
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine  # noqa: E402
-from grasp_alignment import basket_geometry, policy_actor  # noqa: E402
+from grasp_alignment import basket_geometry, expert_actor, load_policy_env, policy_actor  # noqa: E402
 
 
 def trace(env, seed: int, make_actor, steps: int) -> list[dict]:
@@ -50,12 +48,7 @@ def trace(env, seed: int, make_actor, steps: int) -> list[dict]:
 
 
 def main() -> None:
-    import gymnasium as gym
-
-    import dspv2.sim  # noqa: F401
-    from dspv2.evaluation.rollout import EvalConfig, sim_render_width
-    from dspv2.observation import ObservationProcessor
-    from dspv2.policies.base import Policy
+    from dspv2.evaluation.rollout import EvalConfig
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", required=True)
@@ -64,18 +57,9 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--out")
     args = p.parse_args()
-    torch.set_num_threads(args.threads)
-    policy = Policy.from_pretrained(args.checkpoint)
-    policy.eval()
-    processor = ObservationProcessor(policy.config.observation, torch.device("cpu"))
-    env = gym.make("dspv2/PickAndPlace-v0", image_size=sim_render_width(policy.config.observation))
+    policy, processor, env = load_policy_env(args.checkpoint, args.threads)
 
-    def expert_actor(obs):
-        expert = env.unwrapped.make_expert()
-        expert.reset(obs)
-        return expert.act
-
-    expert_rows = trace(env, args.seed, expert_actor, args.steps)
+    expert_rows = trace(env, args.seed, expert_actor(env), args.steps)
     cfg = EvalConfig(checkpoint=args.checkpoint, execution="ensemble", ensemble_decay=0.01)
     policy_rows = trace(env, args.seed, lambda obs: policy_actor(policy, processor, cfg), args.steps)
     env.close()

@@ -79,6 +79,34 @@ def policy_actor(policy, processor, cfg):
     return act
 
 
+def load_policy_env(checkpoint: str, threads: int):
+    """(policy, observation processor, rendering PickAndPlace env) for a checkpoint, on the CPU."""
+    import gymnasium as gym
+
+    import dspv2.sim  # noqa: F401
+    from dspv2.evaluation.rollout import sim_render_width
+    from dspv2.observation import ObservationProcessor
+    from dspv2.policies.base import Policy
+
+    torch.set_num_threads(threads)
+    policy = Policy.from_pretrained(checkpoint, device=torch.device("cpu"))
+    policy.eval()
+    processor = ObservationProcessor(policy.config.observation, torch.device("cpu"))
+    env = gym.make("dspv2/PickAndPlace-v0", image_size=sim_render_width(policy.config.observation))
+    return policy, processor, env
+
+
+def expert_actor(env):
+    """``make_actor`` for the task's scripted expert: ``obs -> action`` for one episode."""
+
+    def make(obs):
+        expert = env.unwrapped.make_expert()
+        expert.reset(obs)
+        return expert.act
+
+    return make
+
+
 def run_policy(seed: int, policy, processor, cfg) -> dict:
     import gymnasium as gym
 

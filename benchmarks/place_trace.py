@@ -19,11 +19,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine  # noqa: E402
-from grasp_alignment import policy_actor  # noqa: E402
+from grasp_alignment import expert_actor, load_policy_env, policy_actor  # noqa: E402
 
 
 def trace(env, seed: int, make_actor) -> dict:
@@ -87,12 +86,7 @@ def summary(result: dict) -> dict:
 
 
 def main() -> None:
-    import gymnasium as gym
-
-    import dspv2.sim  # noqa: F401
-    from dspv2.evaluation.rollout import EvalConfig, sim_render_width
-    from dspv2.observation import ObservationProcessor
-    from dspv2.policies.base import Policy
+    from dspv2.evaluation.rollout import EvalConfig
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", required=True)
@@ -100,21 +94,12 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--out")
     args = p.parse_args()
-    torch.set_num_threads(args.threads)
-    policy = Policy.from_pretrained(args.checkpoint)
-    policy.eval()
-    processor = ObservationProcessor(policy.config.observation, torch.device("cpu"))
-    env = gym.make("dspv2/PickAndPlace-v0", image_size=sim_render_width(policy.config.observation))
-
-    def expert_actor(obs):
-        expert = env.unwrapped.make_expert()
-        expert.reset(obs)
-        return expert.act
+    policy, processor, env = load_policy_env(args.checkpoint, args.threads)
 
     cfg = EvalConfig(checkpoint=args.checkpoint, execution="ensemble", ensemble_decay=0.01)
     seeds = {}
     for seed in args.seed:
-        expert = trace(env, seed, expert_actor)
+        expert = trace(env, seed, expert_actor(env))
         pol = trace(env, seed, lambda obs: policy_actor(policy, processor, cfg))
         seeds[str(seed)] = {
             "summary": {"expert": summary(expert), "policy": summary(pol)},
