@@ -117,6 +117,9 @@ def test_recording_to_the_script_end_keeps_the_release(tmp_path):
     env.close()
     env = make_env("PickAndPlace", image_size=24, end_on_success=False)
     full = collect.record_episode(env, seed=3, clean_labels=True, to_script_end=True)
+    some = collect.record_episode(env, seed=3, clean_labels=True, after_success_steps=8)
+    with pytest.raises(ValueError, match="not both"):
+        collect.record_episode(env, seed=3, to_script_end=True, after_success_steps=8)
     env.close()
     grip = slice(17, 18)  # left gripper in the s1 action vector (1 = open)
     assert short.success and full.success
@@ -126,6 +129,10 @@ def test_recording_to_the_script_end_keeps_the_release(tmp_path):
     np.testing.assert_array_equal(full.action[:n], short.action[:n])  # the same demonstration, longer
     assert (full.action[n:, grip] > 0.99).sum() >= 10, "the tail holds the open grippers"
     assert full.extras["stage_place"][n:].all()  # the place stays scored while the arms withdraw
+    # after_success_steps stops that many frames past the scoring step: the opening, then the wait
+    assert some.success and some.num_frames == n + 8
+    np.testing.assert_array_equal(some.action, full.action[: n + 8])
+    assert some.action[-1, grip].item() > 0.99 and some.extras["stage_place"][n:].all()
     # the option is stored only when on (older folders still match) and refused on a mismatch
     done = collect.collect(
         "PickAndPlace", 1, tmp_path, seed_start=3, image_size=24, progress=False, to_script_end=True
@@ -135,3 +142,7 @@ def test_recording_to_the_script_end_keeps_the_release(tmp_path):
     assert settings["to_script_end"] is True
     with pytest.raises(ValueError, match="to script end"):
         collect.collect("PickAndPlace", 1, tmp_path, seed_start=3, image_size=24, progress=False)
+    with pytest.raises(ValueError, match="after success steps"):
+        collect.collect(
+            "PickAndPlace", 1, tmp_path, seed_start=3, image_size=24, progress=False, after_success_steps=8
+        )

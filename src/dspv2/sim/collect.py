@@ -53,6 +53,7 @@ def record_episode(
     expert_kwargs: dict[str, Any] | None = None,
     clean_labels: bool = False,
     to_script_end: bool = False,
+    after_success_steps: int = 0,
 ) -> Episode:
     """Roll out the task's expert for one seed and return the episode (rendering must be on).
 
@@ -62,11 +63,17 @@ def record_episode(
     environment must be built with ``end_on_success=False``). By default the episode stops at the
     step its last stage is scored, which in PickAndPlace is the moment the opening grippers let go
     of the basket: the demonstrations then hold about three frames of opening and none of the
-    withdrawal, and a policy trained on them does not learn to let go. An episode in which a failure
-    follows the success counts as unsuccessful.
+    withdrawal, and a policy trained on them does not learn to let go. ``after_success_steps``: go
+    on recording this many frames after the success is scored, then stop (or earlier, when the
+    expert's script ends); PickAndPlace's opening completes 4 frames after it, its wait 3 later.
+    Either way an episode in which a failure follows the success counts as unsuccessful.
     """
-    if to_script_end and env.config.end_on_success:
-        raise ValueError("to_script_end needs an environment built with end_on_success=False")
+    if to_script_end and after_success_steps:
+        raise ValueError("give either to_script_end or after_success_steps, not both")
+    if after_success_steps < 0:
+        raise ValueError(f"after_success_steps must be >= 0, got {after_success_steps}")
+    if (to_script_end or after_success_steps) and env.config.end_on_success:
+        raise ValueError("recording past the success needs an environment built with end_on_success=False")
     obs, info = env.reset(seed=seed)
     expert = env.make_expert(**(expert_kwargs or {}))
     expert.reset(obs)
@@ -76,6 +83,7 @@ def record_episode(
     extr: dict[str, list[np.ndarray]] = {c: [] for c in env.cameras}
     intrinsics = {c: obs["intrinsics"][c] for c in env.cameras}
     objects: dict[str, list[np.ndarray]] = {o: [] for o in env.task.tracked_objects}
+    since_success = None  # frames recorded after the step that scored the success
     for _ in range(env.max_steps):
         action = expert.act(obs)
         states.append(obs["state"])
@@ -89,8 +97,16 @@ def record_episode(
             extr[c].append(obs["T_base_cam"][c])
         for c in env.depth_cameras:
             depth[c].append(depth_to_mm(obs["depth"][c]))
+        if since_success is not None:
+            since_success += 1
         obs, _, terminated, truncated, info = env.step(action)
-        if terminated or truncated or (to_script_end and expert.done and info["success"]):
+        if since_success is None and info["success"]:
+            since_success = 0
+        if terminated or truncated:
+            break
+        if since_success is not None and (
+            expert.done or (not to_script_end and since_success >= after_success_steps)
+        ):
             break
     cameras = {
         c: CameraData(
@@ -145,7 +161,7 @@ def _init_worker(base: dict[str, Any]) -> None:
         base["variant"],
         image_size=base["image_size"],
         render=True,
-        end_on_success=not base.get("to_script_end", False),
+        end_on_success=not (base.get("to_script_end", False) or base.get("after_success_steps", 0)),
     )
 
 
@@ -165,7 +181,12 @@ def _record_seed(seed: int) -> dict[str, Any]:
             return {"seed": seed, "status": "damaged", "error": str(err)}
         return {"seed": seed, "status": "skipped"}
     episode = record_episode(
-        job["env"], seed, job["expert_kwargs"], job["clean_labels"], job.get("to_script_end", False)
+        job["env"],
+        seed,
+        job["expert_kwargs"],
+        job["clean_labels"],
+        job.get("to_script_end", False),
+        job.get("after_success_steps", 0),
     )
     if not episode.success and not job["keep_failures"]:
         return {"seed": seed, "status": "unsuccessful"}
@@ -246,12 +267,14 @@ def collect(
     progress: bool = True,
     expert_kwargs: dict[str, Any] | None = None,
     to_script_end: bool = False,
+    after_success_steps: int = 0,
 ) -> dict[str, Any]:
     """Record ``episodes`` seeds (``seed_start + i``) of ``task``'s expert into ``out``.
 
     ``expert_kwargs`` go to the task's expert (e.g. PickAndPlace's ``stop_spread``); ``noise``
     overrides theirs. Both are recorded in each episode's metadata. ``to_script_end``: record past
-    the success until the expert's script ends (:func:`record_episode`).
+    the success until the expert's script ends; ``after_success_steps``: record that many frames
+    past it (:func:`record_episode`).
 
     Existing files are skipped (resumable) unless ``overwrite``; unsuccessful demonstrations are
     dropped unless ``keep_failures``. ``workers`` processes each build one environment and take
@@ -281,8 +304,14 @@ def collect(
         "keep_failures": keep_failures,
         "overwrite": overwrite,
     }
+    if to_script_end and after_success_steps:
+        raise ValueError("give either to_script_end or after_success_steps, not both")
+    if after_success_steps < 0:
+        raise ValueError(f"after_success_steps must be >= 0, got {after_success_steps}")
     if to_script_end:  # only when on, so that files recorded before the option still match
         base["to_script_end"] = True
+    if after_success_steps:
+        base["after_success_steps"] = int(after_success_steps)
     if not overwrite:  # existing files are reused: they must be what this call would have written
         for seed in seeds:
             path = out / episode_filename(seed)
@@ -339,6 +368,13 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="record past the success until the expert's script ends (the release and withdrawal)",
     )
+    parser.add_argument(
+        "--after-success-steps",
+        type=int,
+        default=0,
+        metavar="N",
+        help="record N more frames after the success is scored (e.g. the grippers' full opening)",
+    )
     parser.add_argument("--keep-failures", action="store_true", help="also write unsuccessful episodes")
     parser.add_argument("--overwrite", action="store_true", help="replace existing episode files")
     parser.add_argument("--workers", type=int, default=1, help="parallel processes (one environment each)")
@@ -371,6 +407,7 @@ def main(argv: list[str] | None = None) -> int:
             workers=args.workers,
             expert_kwargs=expert_kwargs or None,
             to_script_end=args.to_script_end,
+            after_success_steps=args.after_success_steps,
         )
     except EpisodeError:
         raise  # damaged files found: one line from the command line's error handler, exit 1
