@@ -78,6 +78,9 @@ class QuickstartConfig:
             executed (DART-style; every cell of the CPU study was trained on such data).
         expert_kwargs: options of the task's scripted expert (default: PickAndPlace's off-centre
             stops, :data:`PICK_AND_PLACE_EXPERT`; ``{}`` for other tasks).
+        after_success_steps: frames recorded past the scored success (``dspv2 collect
+            --after-success-steps``): a demonstration that ends as the grippers start to open
+            teaches a policy that never lets go (docs/simulator.md).
         policy: the DSPv2 configuration to train (default: :func:`cpu_policy`, whose auxiliary loss
             regresses PickAndPlace's basket: for another task set ``policy.object_aux.names`` to its
             tracked objects, or ``policy.object_aux.weight=0``).
@@ -95,6 +98,7 @@ class QuickstartConfig:
     workers: int = 2
     clean_labels: bool = True
     expert_kwargs: dict[str, Any] = field(default_factory=lambda: dict(PICK_AND_PLACE_EXPERT))
+    after_success_steps: int = 0
     policy: DSPv2Config = field(default_factory=cpu_policy)
     image_augmentation: bool = False
     steps: int = 1500
@@ -110,6 +114,8 @@ class QuickstartConfig:
             raise ValueError(f"episodes must be >= 2 (one is held out for validation), got {self.episodes}")
         if self.steps < 1 or self.batch_size < 1 or self.eval_episodes < 1 or self.workers < 1:
             raise ValueError("steps, batch_size, eval_episodes and workers must be >= 1")
+        if self.after_success_steps < 0:
+            raise ValueError(f"after_success_steps must be >= 0, got {self.after_success_steps}")
         if self.policy.object_aux.enabled:
             from dspv2.sim.tasks import get_task
 
@@ -162,6 +168,7 @@ def _run(cfg: QuickstartConfig) -> dict:
         workers=cfg.workers,
         clean_labels=cfg.clean_labels,
         expert_kwargs=cfg.expert_kwargs,
+        after_success_steps=cfg.after_success_steps,
     )
     timings["collect_s"] = time.perf_counter() - t
     worked["collect_s"] = got["skipped"] < cfg.episodes
