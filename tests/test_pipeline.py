@@ -184,6 +184,62 @@ def test_windows_padding_and_sparse_collate(cache):
     assert len(stats.features[ACTION].low) == 41
 
 
+def test_label_only_tail_keeps_the_tail_as_labels_not_anchors(cache):
+    """The last frames of an episode stop anchoring samples but stay the later rows of earlier
+    chunks (real actions, not padding); a tail as long as an episode is refused by name."""
+    tmp_path, _, _ = cache
+    ds_cfg = DatasetConfig(cache_dir=str(tmp_path / "cache"), val_fraction=0.0, label_only_tail=3)
+    train_ds, _, _ = build_datasets(ds_cfg, ToyConfig(), seed=0)
+    assert len(train_ds) == 3 * 7
+    assert train_ds.episode_of(6) == ("episode_000000", 6) and train_ds.episode_of(7)[1] == 0
+    ep = make_synthetic_episode(10, IMG, seed=0)
+    last = train_ds[6]  # the last anchor: its chunk reaches the episode's last frame, unpadded
+    assert not last[ACTION_IS_PAD].any()
+    np.testing.assert_allclose(last[ACTION], ep.action[6:10], rtol=1e-6)
+    with pytest.raises(ConfigError, match=r"label_only_tail=10 leaves no frame.*episode_000000"):
+        build_datasets(
+            DatasetConfig(cache_dir=str(tmp_path / "cache"), label_only_tail=10), ToyConfig(), seed=0
+        )
+    with pytest.raises(ValueError, match="label_only_tail"):
+        DatasetConfig(label_only_tail=-1)
+
+
+def test_init_from_fine_tunes_the_checkpoints_weights_with_its_statistics(cache):
+    """``init_from`` starts from another run's weights and normalization (not fresh ones, not
+    statistics recomputed from this run's split) with a fresh schedule; another network is refused."""
+    from safetensors.torch import load_file
+
+    tmp_path, _, _ = cache
+    base = last_checkpoint(train(_train_cfg(tmp_path, 3, "base"))) / "pretrained"
+    fine_cfg = _train_cfg(tmp_path, 2, "fine")
+    fine_cfg.dataset.val_fraction = 0.0  # another split: recomputed statistics would differ
+    fine_cfg.seed = 7  # another seed: a fresh initialization would differ
+    fine_cfg.init_from = str(tmp_path / "runs" / "base")  # a run folder: its last checkpoint
+    fine = last_checkpoint(train(fine_cfg)) / "pretrained"
+    fresh_cfg = _train_cfg(tmp_path, 2, "fresh")
+    fresh_cfg.dataset.val_fraction, fresh_cfg.seed = 0.0, 7
+    fresh = last_checkpoint(train(fresh_cfg)) / "pretrained"
+    assert json.loads((fine / "normalization.json").read_text()) == json.loads(
+        (base / "normalization.json").read_text()
+    )
+    assert json.loads((fresh / "normalization.json").read_text()) != json.loads(
+        (base / "normalization.json").read_text()
+    )
+    w_base, w_fine, w_fresh = (load_file(str(d / "model.safetensors")) for d in (base, fine, fresh))
+    lr, steps = ToyConfig().optimizer.lr, 2
+    moved = max(float((w_fine[k] - w_base[k]).abs().max()) for k in w_base)
+    assert moved <= 1.5 * lr * steps, "two Adam steps move each weight by about lr at most"
+    assert max(float((w_fresh[k] - w_base[k]).abs().max()) for k in w_base) > 10 * lr * steps
+    wider = _train_cfg(tmp_path, 2, "wider")
+    wider.policy = ToyConfig(hidden=48)
+    wider.init_from = str(base)
+    with pytest.raises(ConfigError, match="network differs.*other shapes"):
+        train(wider)
+    wider.init_from = str(tmp_path / "nowhere")
+    with pytest.raises(FileNotFoundError, match="init_from"):
+        train(wider)
+
+
 def test_dataset_rejects_incompatible_cache(cache):
     tmp_path, _, _ = cache
     cfg = ToyConfig(

@@ -114,6 +114,11 @@ class DatasetConfig:
         max_episodes: use only the first N episodes (sorted by name), as the authors' NUM_DEMO.
         stats_range_floor: minimum normalization range per dimension (robot units); the quantiles
             themselves are the policy's ``normalization_quantiles``.
+        label_only_tail: the last N frames of every episode anchor no sample; their actions are
+            still the later rows of earlier frames' chunks (instead of masked padding). For episodes
+            recorded past their success (``dspv2 collect --after-success-steps N``): the chunks
+            before the release learn the opening without adding frames of open hands around a
+            resting object, which look like the moment before a grasp.
     """
 
     cache_dir: str = "data/cache"
@@ -125,6 +130,7 @@ class DatasetConfig:
         default_factory=PointCloudAugmentationConfig
     )
     stats_range_floor: float = 1e-3
+    label_only_tail: int = 0
 
     def __post_init__(self) -> None:
         if not 0 <= self.val_fraction < 1:
@@ -133,6 +139,8 @@ class DatasetConfig:
             raise ValueError(f"max_episodes must be >= 1, got {self.max_episodes}")
         if self.stats_range_floor <= 0:
             raise ValueError(f"stats_range_floor must be > 0, got {self.stats_range_floor}")
+        if self.label_only_tail < 0:
+            raise ValueError(f"label_only_tail must be >= 0, got {self.label_only_tail}")
 
 
 class CacheIndex:
@@ -229,7 +237,13 @@ class ChunkDataset(torch.utils.data.Dataset):
             tuple(policy_config.object_aux.names) if OBS_OBJECT_POSES in targets else ()
         )
         self._check_compatible()
-        lengths = [cache.frames(n) for n in self.episodes]
+        lengths = [cache.frames(n) - cfg.label_only_tail for n in self.episodes]  # anchor frames
+        short = [n for n, k in zip(self.episodes, lengths) if k < 1]
+        if short:
+            raise ConfigError(
+                f"{cache.root}: dataset.label_only_tail={cfg.label_only_tail} leaves no frame to anchor a "
+                f"sample in episode(s) {short[:5]} (they have <= {cfg.label_only_tail} frames)"
+            )
         self._ep_of = np.repeat(np.arange(len(self.episodes)), lengths)
         self._t_of = np.concatenate([np.arange(n) for n in lengths]) if lengths else np.zeros(0, np.int64)
         self._low = {

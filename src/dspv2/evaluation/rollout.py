@@ -44,6 +44,7 @@ from dspv2.execution import (
 )
 from dspv2.observation import ObservationProcessor, ObservationSpec
 from dspv2.policies.base import Policy
+from dspv2.training.checkpoint import resolve_checkpoint
 
 
 @dataclass
@@ -101,21 +102,6 @@ class EvalConfig:
 
 # EvalConfig fields that do not change an episode's outcome (a campaign may resume across them)
 _NOT_RESULTS = frozenset({"episodes", "videos", "progress", "out", "checkpoint"})
-
-
-def resolve_checkpoint(path: str | Path) -> Path:
-    """Accept a pretrained folder, a checkpoint step folder, or a run folder; the real path."""
-    p = Path(path)
-    if (p / "config.json").is_file() and (p / "model.safetensors").is_file():
-        return p.resolve()
-    if (p / "pretrained" / "config.json").is_file():
-        return (p / "pretrained").resolve()
-    if (p / "checkpoints" / "last" / "pretrained").is_dir():
-        return (p / "checkpoints" / "last" / "pretrained").resolve()
-    hint = ""
-    if (p / "run" / "checkpoints").is_dir():
-        hint = f" (a quickstart folder? its run is {p / 'run'})"
-    raise FileNotFoundError(f"{p}: not a pretrained folder, checkpoint folder or run folder{hint}")
 
 
 def default_output_dir(ckpt: Path) -> Path:

@@ -50,6 +50,21 @@ class CheckpointError(UserError, RuntimeError):
     """A checkpoint is damaged or missing; the message names the file."""
 
 
+def resolve_checkpoint(path: str | Path) -> Path:
+    """Accept a pretrained folder, a checkpoint step folder, or a run folder; the real path."""
+    p = Path(path)
+    if (p / "config.json").is_file() and (p / "model.safetensors").is_file():
+        return p.resolve()
+    if (p / "pretrained" / "config.json").is_file():
+        return (p / "pretrained").resolve()
+    if (p / "checkpoints" / "last" / "pretrained").is_dir():
+        return (p / "checkpoints" / "last" / "pretrained").resolve()
+    hint = ""
+    if (p / "run" / "checkpoints").is_dir():
+        hint = f" (a quickstart folder? its run is {p / 'run'})"
+    raise FileNotFoundError(f"{p}: not a pretrained folder, checkpoint folder or run folder{hint}")
+
+
 def checkpoint_dir(run_dir: Path, step: int) -> Path:
     return run_dir / CHECKPOINTS / f"{step:06d}"
 

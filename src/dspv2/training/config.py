@@ -51,6 +51,9 @@ class TrainConfig:
         keep_last: keep only the newest N checkpoints (None = all).
         stop_at_step: end this invocation (with a checkpoint) once this step is reached, e.g. to fit
             a job's time slot; ``--resume`` continues to ``steps`` on the same schedule.
+        init_from: fine-tune: a pretrained policy folder (or a checkpoint or run folder) whose
+            weights and normalization statistics start this run; the optimizer, the learning-rate
+            schedule and the step count start afresh. ``policy`` must describe the same network.
     """
 
     policy: PolicyConfig = field(default_factory=_default_policy)
@@ -72,6 +75,7 @@ class TrainConfig:
     keep_last: int | None = 3
     find_unused_parameters: bool = False
     stop_at_step: int | None = None
+    init_from: str | None = None
     progress: bool = True
 
     def __post_init__(self) -> None:

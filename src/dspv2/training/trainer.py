@@ -31,16 +31,17 @@ from torch.utils.data import DataLoader, Sampler
 from tqdm.auto import tqdm
 
 from dspv2.configs import ConfigError, load_config, save_config, to_dict
-from dspv2.constants import NORMALIZATION_NAME
+from dspv2.constants import NORMALIZATION_NAME, WEIGHTS_NAME
 from dspv2.data.dataset import build_datasets, collate_samples
 from dspv2.errors import UserError
 from dspv2.normalization import NormalizationStats
-from dspv2.policies.base import make_policy
+from dspv2.policies.base import get_policy_class, make_policy
 from dspv2.training.checkpoint import (
     CheckpointError,
     last_checkpoint,
     load_training_state,
     newest_intact,
+    resolve_checkpoint,
     rng_state,
     save_checkpoint,
     set_aside,
@@ -211,6 +212,40 @@ def check_same_run(run_dir: Path, cfg: TrainConfig) -> None:
         )
 
 
+def resolve_init_from(path: str | Path) -> Path:
+    """The pretrained folder that ``init_from`` names (itself, a checkpoint's or a run's last)."""
+    try:
+        return resolve_checkpoint(path)
+    except FileNotFoundError as err:
+        raise FileNotFoundError(f"init_from: {err}") from None
+
+
+def load_init_weights(policy: torch.nn.Module, pretrained: Path) -> None:
+    """Load ``pretrained``'s weights into ``policy``; a network that differs is named, not half-loaded."""
+    from safetensors import safe_open
+    from safetensors.torch import load_model
+
+    path = pretrained / WEIGHTS_NAME
+    with safe_open(str(path), "pt") as f:
+        shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}  # noqa: SIM118 (a safetensors handle)
+    own = policy.state_dict()
+    other = [k for k in own if k in shapes and tuple(own[k].shape) != shapes[k]]
+    unexpected = sorted(set(shapes) - set(own))
+    if other or unexpected:
+        parts = [
+            f"{label} {names[:3]}{' ...' if len(names) > 3 else ''}"
+            for label, names in (("other shapes", other), ("unexpected", unexpected))
+            if names
+        ]
+        raise ConfigError(
+            f"init_from {pretrained}: its network differs from this run's policy ({'; '.join(parts)}); "
+            "give the policy settings it was trained with (its config.json)"
+        )
+    missing, _ = load_model(policy, str(path), strict=False)
+    if missing:  # tied weights are stored once; a key absent for another reason is an error
+        raise ConfigError(f"init_from {pretrained}: weights missing for {sorted(missing)[:3]}")
+
+
 def train(cfg: TrainConfig, resume: bool = False) -> Path:
     """Train ``cfg.policy`` on ``cfg.dataset``; returns the run folder."""
     d = DistInfo.from_env()
@@ -239,7 +274,17 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
                 )
         # the statistics the weights were trained with, not ones recomputed from a changed cache
         stats = NormalizationStats.load(ckpt / "pretrained" / NORMALIZATION_NAME)
-    policy = make_policy(cfg.policy, stats).to(device)
+    init = resolve_init_from(cfg.init_from) if cfg.init_from and not resume else None
+    if init is not None:  # fine-tuning: the weights' own statistics, as on resume
+        stats = NormalizationStats.load(init / NORMALIZATION_NAME)
+    if init is None:
+        policy = make_policy(cfg.policy, stats)
+    else:  # built without fetching pretrained backbones: every weight comes from ``init``
+        policy = get_policy_class(cfg.policy.type_name).build_for_loading(cfg.policy, stats)
+        load_init_weights(policy, init)
+        if d.is_main:
+            log.info("initialized from %s", init)
+    policy = policy.to(device)
     if train_ds.source_size is not None:  # recorded in the checkpoint: evaluation renders at it
         policy.config.observation.render_size = tuple(train_ds.source_size)
     model: torch.nn.Module = policy
