@@ -47,6 +47,13 @@ def depth_to_mm(depth: np.ndarray) -> np.ndarray:
     return quantize_depth(depth, 1000.0)
 
 
+def _check_past_success(to_script_end: bool, after_success_steps: int) -> None:
+    if to_script_end and after_success_steps:
+        raise ValueError("give either to_script_end or after_success_steps, not both")
+    if after_success_steps < 0:
+        raise ValueError(f"after_success_steps must be >= 0, got {after_success_steps}")
+
+
 def record_episode(
     env: Any,
     seed: int,
@@ -68,10 +75,7 @@ def record_episode(
     expert's script ends); PickAndPlace's opening completes 4 frames after it, its wait 3 later.
     Either way an episode in which a failure follows the success counts as unsuccessful.
     """
-    if to_script_end and after_success_steps:
-        raise ValueError("give either to_script_end or after_success_steps, not both")
-    if after_success_steps < 0:
-        raise ValueError(f"after_success_steps must be >= 0, got {after_success_steps}")
+    _check_past_success(to_script_end, after_success_steps)
     if (to_script_end or after_success_steps) and env.config.end_on_success:
         raise ValueError("recording past the success needs an environment built with end_on_success=False")
     obs, info = env.reset(seed=seed)
@@ -83,7 +87,7 @@ def record_episode(
     extr: dict[str, list[np.ndarray]] = {c: [] for c in env.cameras}
     intrinsics = {c: obs["intrinsics"][c] for c in env.cameras}
     objects: dict[str, list[np.ndarray]] = {o: [] for o in env.task.tracked_objects}
-    since_success = None  # frames recorded after the step that scored the success
+    scored_at = None  # frames recorded when the step that scored the success was taken
     for _ in range(env.max_steps):
         action = expert.act(obs)
         states.append(obs["state"])
@@ -97,15 +101,13 @@ def record_episode(
             extr[c].append(obs["T_base_cam"][c])
         for c in env.depth_cameras:
             depth[c].append(depth_to_mm(obs["depth"][c]))
-        if since_success is not None:
-            since_success += 1
         obs, _, terminated, truncated, info = env.step(action)
-        if since_success is None and info["success"]:
-            since_success = 0
+        if scored_at is None and info["success"]:
+            scored_at = len(states)
         if terminated or truncated:
             break
-        if since_success is not None and (
-            expert.done or (not to_script_end and since_success >= after_success_steps)
+        if scored_at is not None and (
+            expert.done or (not to_script_end and len(states) - scored_at >= after_success_steps)
         ):
             break
     cameras = {
@@ -304,10 +306,7 @@ def collect(
         "keep_failures": keep_failures,
         "overwrite": overwrite,
     }
-    if to_script_end and after_success_steps:
-        raise ValueError("give either to_script_end or after_success_steps, not both")
-    if after_success_steps < 0:
-        raise ValueError(f"after_success_steps must be >= 0, got {after_success_steps}")
+    _check_past_success(to_script_end, after_success_steps)
     if to_script_end:  # only when on, so that files recorded before the option still match
         base["to_script_end"] = True
     if after_success_steps:
