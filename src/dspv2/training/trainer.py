@@ -275,11 +275,10 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
         # the statistics the weights were trained with, not ones recomputed from a changed cache
         stats = NormalizationStats.load(ckpt / "pretrained" / NORMALIZATION_NAME)
     init = resolve_init_from(cfg.init_from) if cfg.init_from and not resume else None
-    if init is not None:  # fine-tuning: the weights' own statistics, as on resume
-        stats = NormalizationStats.load(init / NORMALIZATION_NAME)
     if init is None:
         policy = make_policy(cfg.policy, stats)
-    else:  # built without fetching pretrained backbones: every weight comes from ``init``
+    else:  # fine-tuning: the weights' own statistics (as on resume); no backbone fetched from the hub
+        stats = NormalizationStats.load(init / NORMALIZATION_NAME)
         policy = get_policy_class(cfg.policy.type_name).build_for_loading(cfg.policy, stats)
         load_init_weights(policy, init)
         if d.is_main:
