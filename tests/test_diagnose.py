@@ -122,3 +122,33 @@ def test_a_policy_blind_to_its_cameras_is_flagged_by_the_scene_effect(tmp_path, 
     blind = diagnose(cfg)
     assert blind["scene_effect"] == 0 and blind["ignores_scene"] and blind["flagged"]
     assert "barely change with the scene" in format_report(blind)
+
+
+def test_the_runs_label_only_tail_is_not_scored(tmp_path):
+    """Frames trained as labels only were never inputs: diagnose skips them, taking the number from
+    the run's config unless told, so its error is over the frames the policy learnt to act from."""
+    run = tmp_path / "run"
+    ckpt = tiny_dspv2_policy(image=28).save_pretrained(run / "checkpoints" / "000001" / "pretrained")
+    (run / "config.yaml").write_text("dataset:\n  label_only_tail: 3\n")
+    episodes = tmp_path / "episodes"
+    for i in range(2):
+        write_episode(episodes / f"episode_{i:06d}.hdf5", make_synthetic_episode(12, (28, 28), seed=i))
+
+    def run_diagnose(**kw):
+        cfg = DiagnoseConfig(
+            checkpoint=str(ckpt),
+            episodes=str(episodes),
+            out=str(tmp_path / "d"),
+            frame_stride=1,
+            blind_steps=0,
+            progress=False,
+            **kw,
+        )
+        return diagnose(cfg)
+
+    from_run = run_diagnose()
+    assert from_run["label_only_tail"] == 3 and from_run["frames"] == 2 * (12 - 3)
+    told = run_diagnose(label_only_tail=0)
+    assert told["label_only_tail"] == 0 and told["frames"] == 2 * 12
+    with pytest.raises(ValueError, match="label_only_tail must be >= 0"):
+        DiagnoseConfig(checkpoint=str(ckpt), episodes=str(episodes), label_only_tail=-1)

@@ -314,3 +314,13 @@ def test_quickstart_refuses_an_auxiliary_object_the_task_does_not_track():
         QuickstartConfig, None, ["task=Bowling", "expert_kwargs={}", "policy.object_aux.names=[ball]"]
     )
     assert cfg.policy.object_aux.names == ("ball",)
+
+
+def test_quickstart_refuses_a_variant_the_task_does_not_have():
+    from dspv2.quickstart import QuickstartConfig
+
+    assert QuickstartConfig(eval_variants=["light", "spatial"]).eval_variants == ["light", "spatial"]
+    with pytest.raises(ValueError, match=r"unknown \['dark'\].*'PickAndPlace' has the variants"):
+        QuickstartConfig(eval_variants=["light", "dark"])
+    with pytest.raises(ValueError, match="listed twice"):
+        QuickstartConfig(eval_variants=["light", "light"])

@@ -31,6 +31,7 @@ def test_quickstart_two_episodes_few_steps(tmp_path, capsys, fault_observed):
         batch_size=4,
         num_workers=0,
         eval_episodes=1,
+        eval_variants=["light"],
         eval_max_steps=10,
         videos=0,
     )
@@ -41,6 +42,9 @@ def test_quickstart_two_episodes_few_steps(tmp_path, capsys, fault_observed):
     policy = Policy.from_pretrained(ckpt)
     assert policy.name == "dspv2" and report["frames"] > 100
     assert set(report["eval"]["stages"]) == {"pick", "place"}
+    light = json.loads((qs / "eval-light" / "eval.json").read_text())
+    assert light["variant"] == "light" and len(light["episodes"]) == 1
+    assert report["eval_variants"]["light"]["stages"]["pick"]["trials"] == 1
     saved = json.loads((qs / "quickstart.json").read_text())
     assert saved["config"]["steps"] == 3
     assert "held-out loss" in capsys.readouterr().out and saved["val_loss"]["step"] == 3

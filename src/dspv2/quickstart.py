@@ -40,7 +40,7 @@ from dspv2.training.config import TrainConfig
 PICK_AND_PLACE_EXPERT: dict[str, Any] = {"stop_spread": [0.08, 0.10], "standoff": [0.45, 0.57]}
 
 
-def cpu_dataset(cache_dir: str, image_augmentation: bool = True) -> DatasetConfig:
+def cpu_dataset(cache_dir: str, image_augmentation: bool = True, label_only_tail: int = 0) -> DatasetConfig:
     """The dataset side of the CPU configuration: a 2 cm floor on every normalization range (a
     dimension that barely moves in the demos is not blown up to full scale) and no hue jitter (a tenth
     of a CPU step in kornia's HSV round trip, for no measured gain); the quickstart also turns the
@@ -50,6 +50,7 @@ def cpu_dataset(cache_dir: str, image_augmentation: bool = True) -> DatasetConfi
         val_fraction=0.1,
         stats_range_floor=0.02,
         image_augmentation=ImageAugmentationConfig(hue=0.0, enabled=image_augmentation),
+        label_only_tail=label_only_tail,
     )
 
 
@@ -81,12 +82,18 @@ class QuickstartConfig:
         after_success_steps: frames recorded past the scored success (``dspv2 collect
             --after-success-steps``): a demonstration that ends as the grippers start to open
             teaches a policy that never lets go (docs/simulator.md).
+        label_only_tail: the last N frames of every demonstration are training labels only
+            (``dataset.label_only_tail``): with ``after_success_steps`` the same N, the policy learns
+            the release from the chunks that run into it, while it acts from the same frames as on
+            the default data (docs/training.md).
         policy: the DSPv2 configuration to train (default: :func:`cpu_policy`, whose auxiliary loss
             regresses PickAndPlace's basket: for another task set ``policy.object_aux.names`` to its
             tracked objects, or ``policy.object_aux.weight=0``).
         image_augmentation: colour/crop augmentation of the training images.
         steps / batch_size: training length.
         eval_episodes: evaluation rollouts (seeds 100000+, disjoint from the demonstrations).
+        eval_variants: generalization variants of the task to evaluate on as well, each with
+            ``eval_episodes`` rollouts into ``eval-<variant>/`` (e.g. ``[light, spatial]``).
         eval_max_steps: cut evaluation episodes short (default: the task's time limit).
         torch_threads: intra-op threads for training and evaluation (None = dspv2's default: 1 on
             CPU, which cannot collapse on a busy machine; ``--threads N`` sets it too).
@@ -99,12 +106,14 @@ class QuickstartConfig:
     clean_labels: bool = True
     expert_kwargs: dict[str, Any] = field(default_factory=lambda: dict(PICK_AND_PLACE_EXPERT))
     after_success_steps: int = 0
+    label_only_tail: int = 0
     policy: DSPv2Config = field(default_factory=cpu_policy)
     image_augmentation: bool = False
     steps: int = 1500
     batch_size: int = 16
     num_workers: int = 1
     eval_episodes: int = 20
+    eval_variants: list[str] = field(default_factory=list)
     eval_max_steps: int | None = None
     videos: int = 2
     torch_threads: int | None = None
@@ -116,9 +125,20 @@ class QuickstartConfig:
             raise ValueError("steps, batch_size, eval_episodes and workers must be >= 1")
         if self.after_success_steps < 0:
             raise ValueError(f"after_success_steps must be >= 0, got {self.after_success_steps}")
-        if self.policy.object_aux.enabled:
-            from dspv2.sim.tasks import get_task
+        if self.label_only_tail < 0:
+            raise ValueError(f"label_only_tail must be >= 0, got {self.label_only_tail}")
+        from dspv2.sim.tasks import get_task
 
+        self.eval_variants = list(self.eval_variants)
+        known = get_task(self.task).variants
+        unknown = [v for v in self.eval_variants if v not in known]
+        if unknown or len(set(self.eval_variants)) != len(self.eval_variants):
+            what = f"unknown {unknown}" if unknown else "listed twice"
+            raise ValueError(
+                f"eval_variants {self.eval_variants}: {what} "
+                f"(task {self.task!r} has the variants {list(known)})"
+            )
+        if self.policy.object_aux.enabled:
             tracked = get_task(self.task).tracked_objects
             unknown = [n for n in self.policy.object_aux.names if n not in tracked]
             if unknown:
@@ -193,7 +213,9 @@ def _run(cfg: QuickstartConfig) -> dict:
     run_dir = out / "run"
     train_cfg = TrainConfig(
         policy=cfg.policy,
-        dataset=cpu_dataset(str(out / "cache"), image_augmentation=cfg.image_augmentation),
+        dataset=cpu_dataset(
+            str(out / "cache"), image_augmentation=cfg.image_augmentation, label_only_tail=cfg.label_only_tail
+        ),
         output_dir=str(out),
         run_name="run",
         steps=cfg.steps,
@@ -225,20 +247,27 @@ def _run(cfg: QuickstartConfig) -> dict:
     worked["diagnose_s"] = True  # computed afresh every time
 
     t = time.perf_counter()
-    print(f"[5/5] evaluating on {cfg.eval_episodes} unseen {cfg.task} scenes -> {out / 'eval'}")
-    evaluated_before = _episodes_evaluated(out / "eval" / "eval.json")
-    summary = evaluate(
-        EvalConfig(
-            checkpoint=str(run_dir),
-            task=cfg.task,
-            episodes=cfg.eval_episodes,
-            max_steps=cfg.eval_max_steps,
-            videos=cfg.videos,
-            out=str(out / "eval"),
+    worked["eval_s"] = False
+    summaries = {}
+    for variant in [None, *cfg.eval_variants]:
+        folder = out / ("eval" if variant is None else f"eval-{variant}")
+        setting = f"{cfg.task} ({variant})" if variant else cfg.task
+        print(f"[5/5] evaluating on {cfg.eval_episodes} unseen {setting} scenes -> {folder}")
+        evaluated_before = _episodes_evaluated(folder / "eval.json")
+        summaries[variant] = evaluate(
+            EvalConfig(
+                checkpoint=str(run_dir),
+                task=cfg.task,
+                variant=variant,
+                episodes=cfg.eval_episodes,
+                max_steps=cfg.eval_max_steps,
+                videos=cfg.videos,
+                out=str(folder),
+            )
         )
-    )
+        worked["eval_s"] |= len(summaries[variant]["episodes"]) > evaluated_before
+    summary = summaries[None]
     timings["eval_s"] = time.perf_counter() - t
-    worked["eval_s"] = len(summary["episodes"]) > evaluated_before
     previous = _previous_timings(out / "quickstart.json")
     reused = [k for k in timings if not worked[k] and k in previous]
     timings.update({k: previous[k] for k in reused})  # a skipped stage keeps its real timing
@@ -249,9 +278,11 @@ def _run(cfg: QuickstartConfig) -> dict:
         "val_loss": val,
         "open_loop": {"normalized_mse": diag["normalized_mse"], "flagged": diag["flagged"]},
         "eval": {k: summary[k] for k in ("stages", "success")},
+        "eval_variants": {v: {k: summaries[v][k] for k in ("stages", "success")} for v in cfg.eval_variants},
     }
     (out / "quickstart.json").write_text(json.dumps({"config": to_dict(cfg), **report}, indent=2))
-    print((Path(summary["out"]) / "eval.md").read_text())
+    for done in summaries.values():
+        print((Path(done["out"]) / "eval.md").read_text())
     note = f" ({', '.join(reused)} from the run that did them)" if reused else ""
     print("timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()) + note)
     if val is not None:

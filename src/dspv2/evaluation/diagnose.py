@@ -64,6 +64,9 @@ class DiagnoseConfig:
         max_episodes: evaluate at most this many held-out episodes.
         frame_stride: evaluate every k-th frame (the grasp window is always evaluated densely).
         blind_steps: optimizer steps of the blind baseline (0 = no blind baseline).
+        label_only_tail: skip the last N frames of each episode, as training did with
+            ``dataset.label_only_tail`` (those frames were never inputs, only later rows of earlier
+            chunks); None = the run's own setting (0 when the run's config is not found).
         device: ``auto``, ``cpu`` or ``cuda``.
     """
 
@@ -73,12 +76,15 @@ class DiagnoseConfig:
     max_episodes: int = 10
     frame_stride: int = 4
     blind_steps: int = 1500
+    label_only_tail: int | None = None
     device: str = "auto"
     progress: bool = True
 
     def __post_init__(self) -> None:
         if self.max_episodes < 1 or self.frame_stride < 1 or self.blind_steps < 0:
             raise ValueError("max_episodes and frame_stride must be >= 1, blind_steps >= 0")
+        if self.label_only_tail is not None and self.label_only_tail < 0:
+            raise ValueError(f"label_only_tail must be >= 0, got {self.label_only_tail}")
 
 
 # ----------------------------------------------------------------------------- errors in robot units
@@ -146,11 +152,14 @@ def target_chunk(action: np.ndarray, t: int, horizon: int, embodiment: Any) -> t
 
 
 # ----------------------------------------------------------------------------- the blind baseline
-def fit_blind_baseline(policy: Any, episodes: list[tuple[np.ndarray, np.ndarray]], steps: int) -> Any:
+def fit_blind_baseline(
+    policy: Any, episodes: list[tuple[np.ndarray, np.ndarray]], steps: int, label_only_tail: int = 0
+) -> Any:
     """A state-only MLP: normalized state features (no chassis) -> the normalized action chunk.
 
-    Trained with the policy's own normalization on the given (state, action) episodes; returns a
-    function state (D,) -> (chunk (T, D) in robot units, its normalized features (T, F)).
+    Trained with the policy's own normalization on the given (state, action) episodes, anchored on
+    the same frames as the policy (not the last ``label_only_tail``); returns a function
+    state (D,) -> (chunk (T, D) in robot units, its normalized features (T, F)).
     """
     import torch
     from torch import nn
@@ -160,7 +169,7 @@ def fit_blind_baseline(policy: Any, episodes: list[tuple[np.ndarray, np.ndarray]
     emb = policy.embodiment
     xs, ys = [], []
     for state, action in episodes:
-        for t in range(len(state)):
+        for t in range(len(state) - label_only_tail):
             xs.append(state[t])
             ys.append(target_chunk(action, t, horizon, emb)[0])
     x = policy.policy_state(policy.normalize("state", torch.as_tensor(np.stack(xs))))
@@ -214,6 +223,17 @@ def _run_dir(ckpt: Path) -> Path | None:
     if ckpt.name == "pretrained" and ckpt.parent.parent.name == "checkpoints":
         return ckpt.parents[2]
     return None
+
+
+def _trained_label_only_tail(run: Path | None) -> int:
+    """``dataset.label_only_tail`` of the run that wrote the checkpoint (0 if unknown)."""
+    import yaml
+
+    path = run / "config.yaml" if run is not None else None
+    if path is None or not path.is_file():
+        return 0
+    data = yaml.safe_load(path.read_text()) or {}
+    return int((data.get("dataset") or {}).get("label_only_tail") or 0)
 
 
 def _split(ckpt: Path) -> tuple[list[str], list[str]]:
@@ -283,6 +303,8 @@ def diagnose(cfg: DiagnoseConfig) -> dict[str, Any]:
     held_out = (held_out or sorted(files))[: cfg.max_episodes]
     horizon = policy.config.chunk_size - policy.config.first_executed
     processor = ObservationProcessor(spec, device)
+    # the run's label-only tail: those frames were never inputs, only later rows of earlier chunks
+    tail = cfg.label_only_tail if cfg.label_only_tail is not None else _trained_label_only_tail(run)
 
     blind = None
     fit_names = [n for n in train_names if n in files]
@@ -292,7 +314,7 @@ def diagnose(cfg: DiagnoseConfig) -> dict[str, Any]:
         for n in fit_names:
             with EpisodeReader(files[n]) as r:
                 data.append((np.asarray(r.state), np.asarray(r.action)))
-        blind = fit_blind_baseline(policy.cpu(), data, cfg.blind_steps)
+        blind = fit_blind_baseline(policy.cpu(), data, cfg.blind_steps, tail)
         policy.to(device)
     blind_s = time.perf_counter() - t0
 
@@ -309,7 +331,7 @@ def diagnose(cfg: DiagnoseConfig) -> dict[str, Any]:
         with EpisodeReader(files[name]) as reader, _maybe_reader(files, other_name) as other:
             state, action = np.asarray(reader.state), np.asarray(reader.action)
             grasp = grasp_frames(action, emb, float(reader.fps))
-            for t in range(len(state)):
+            for t in range(len(state) - tail):
                 if t % cfg.frame_stride and not grasp[t]:
                     continue
                 target, valid = target_chunk(action, t, horizon, emb)
@@ -346,6 +368,7 @@ def diagnose(cfg: DiagnoseConfig) -> dict[str, Any]:
         "which_episodes": which,
         "frames": frames_done,
         "frame_stride": cfg.frame_stride,
+        "label_only_tail": tail,
         "blind_fit_episodes": len(fit_names) if blind else 0,
         "blind_fit_s": blind_s,
         "normalized_mse": {m: float(np.mean(v)) for m, v in norm_mse.items()},
