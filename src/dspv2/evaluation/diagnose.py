@@ -16,7 +16,9 @@ space, rotations as 6-D vectors), so it matches the validation loss. Errors are 
 frames and over the **grasp window** (from 2 s before to 0.5 s after
 each recorded gripper closing), where a few cm decide success, each for the whole chunk and for its
 first step alone (``all_next``, ``grasp_next``: the action executed next; the whole chunk's error
-also contains how uncertain the demonstrations' timing is over the horizon). Two references sit
+also contains how uncertain the demonstrations' timing is over the horizon). The last
+``dataset.label_only_tail`` frames of a run trained with one are not scored: they were labels only,
+never inputs. Two references sit
 beside the policy:
 
 - ``hold``: predict the current state for every step (the chassis stands still), which a policy
