@@ -91,6 +91,7 @@ class QuickstartConfig:
             tracked objects, or ``policy.object_aux.weight=0``).
         image_augmentation: colour/crop augmentation of the training images.
         steps / batch_size: training length.
+        seed: training seed (None = ``TrainConfig``'s default); the learning-curve cells used 0.
         eval_episodes: evaluation rollouts (seeds 100000+, disjoint from the demonstrations).
         eval_variants: generalization variants of the task to evaluate on as well, each with
             ``eval_episodes`` rollouts into ``eval-<variant>/`` (e.g. ``[light, spatial]``).
@@ -111,6 +112,7 @@ class QuickstartConfig:
     image_augmentation: bool = False
     steps: int = 1500
     batch_size: int = 16
+    seed: int | None = None
     num_workers: int = 1
     eval_episodes: int = 20
     eval_variants: list[str] = field(default_factory=list)
@@ -146,6 +148,27 @@ class QuickstartConfig:
                     f"policy.object_aux.names {unknown} are not tracked by task {self.task!r} (it tracks "
                     f"{list(tracked)}): set policy.object_aux.names to those, or policy.object_aux.weight=0"
                 )
+
+
+def train_config(cfg: QuickstartConfig) -> TrainConfig:
+    """The training run of the quickstart: ``<out>/run`` on ``<out>/cache``."""
+    out = Path(cfg.out)
+    return TrainConfig(
+        policy=cfg.policy,
+        dataset=cpu_dataset(
+            str(out / "cache"), image_augmentation=cfg.image_augmentation, label_only_tail=cfg.label_only_tail
+        ),
+        output_dir=str(out),
+        run_name="run",
+        steps=cfg.steps,
+        batch_size=cfg.batch_size,
+        num_workers=cfg.num_workers,
+        save_freq=max(50, cfg.steps // 4),
+        val_freq=max(50, cfg.steps // 4),
+        val_batches=5,
+        log_freq=10,
+        **({} if cfg.seed is None else {"seed": cfg.seed}),
+    )
 
 
 def run(cfg: QuickstartConfig) -> dict:
@@ -211,21 +234,7 @@ def _run(cfg: QuickstartConfig) -> dict:
 
     t = time.perf_counter()
     run_dir = out / "run"
-    train_cfg = TrainConfig(
-        policy=cfg.policy,
-        dataset=cpu_dataset(
-            str(out / "cache"), image_augmentation=cfg.image_augmentation, label_only_tail=cfg.label_only_tail
-        ),
-        output_dir=str(out),
-        run_name="run",
-        steps=cfg.steps,
-        batch_size=cfg.batch_size,
-        num_workers=cfg.num_workers,
-        save_freq=max(50, cfg.steps // 4),
-        val_freq=max(50, cfg.steps // 4),
-        val_batches=5,
-        log_freq=10,
-    )
+    train_cfg = train_config(cfg)
     ckpt = last_checkpoint(run_dir)
     if ckpt is not None:
         check_same_run(run_dir, train_cfg)  # never report a run trained with other settings
