@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -324,3 +326,68 @@ def test_quickstart_refuses_a_variant_the_task_does_not_have():
         QuickstartConfig(eval_variants=["light", "dark"])
     with pytest.raises(ValueError, match="listed twice"):
         QuickstartConfig(eval_variants=["light", "light"])
+
+
+def test_cpu_benchmark_yaml_is_the_measured_learning_curve_cell():
+    """The one-command recipe trains exactly what benchmarks/learning_curve.py measured (cell lo8_s0)."""
+    from dspv2.quickstart import QuickstartConfig, cpu_policy, train_config
+
+    cfg = load_config(QuickstartConfig, "configs/quickstart/cpu_benchmark.yaml")
+    assert to_dict(cfg.policy) == to_dict(cpu_policy()) and not cfg.image_augmentation
+    assert (cfg.episodes, cfg.steps, cfg.batch_size, cfg.torch_threads) == (200, 6000, 16, 2)
+    assert cfg.after_success_steps == cfg.label_only_tail == 8 and cfg.clean_labels
+    assert cfg.eval_episodes == 50 and cfg.eval_variants == ["light", "spatial"]
+    sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
+    import learning_curve
+
+    measured = learning_curve.train_config(
+        [*learning_curve.VARIANTS["conv_noaug_objaux"], "seed=0", "dataset.label_only_tail=8"],
+        "runs/cpu_benchmark/cache",
+        200,
+        6000,
+        Path("runs/cpu_benchmark/run"),
+    )
+    ours = train_config(cfg)
+    bookkeeping = ("log_freq", "progress", "dataset")
+    assert {k: v for k, v in to_dict(ours).items() if k not in bookkeeping} == {
+        k: v for k, v in to_dict(measured).items() if k not in bookkeeping
+    }
+    assert to_dict(ours.dataset) == {**to_dict(measured.dataset), "max_episodes": None}
+
+
+def test_init_from_new_channels_starts_a_coloured_cloud_policy_as_the_xyz_one(tmp_path):
+    """Fine-tuning a checkpoint trained on xyz voxels with voxel colours on: the stem's colour inputs
+    start at zero, so the widened network predicts exactly what the checkpoint did, whatever the
+    colours are; without the option the stem's other shape is refused, naming the option."""
+    from dataclasses import replace
+
+    from dspv2.training.trainer import load_init_weights
+
+    batch = make_batch(2, seed=3)
+    base = DSPv2Policy(tiny_config(), stats_for(batch)).eval()
+    with torch.no_grad():  # move the weights off their initialization so that they are told apart
+        for p in base.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    base.save_pretrained(tmp_path / "xyz")
+    cfg = tiny_config()
+    cfg = replace(
+        cfg,
+        observation=replace(cfg.observation, voxel_colors=True),
+        sparse=replace(cfg.sparse, in_channels=6),
+    )
+    coloured = DSPv2Policy(cfg, stats_for(batch)).eval()
+    with pytest.raises(ConfigError, match=r"other shapes \['model\.sparse.*init_from_new_channels=true"):
+        load_init_weights(coloured, tmp_path / "xyz")
+    widened = load_init_weights(coloured, tmp_path / "xyz", new_channels=True)
+    assert len(widened) == 1 and "stem" in widened[0]
+    obs = obs_of(batch)
+    rgb = torch.rand(len(obs[OBS_VOXEL_FEATS]), 3)
+    with torch.no_grad():
+        want = base.predict_action_features(obs)
+        got = coloured.predict_action_features(
+            {**obs, OBS_VOXEL_FEATS: torch.cat([obs[OBS_VOXEL_FEATS], rgb], 1)}
+        )
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    wider = replace(tiny_config(), dim_model=64)
+    with pytest.raises(ConfigError, match="network differs"):  # other widths are not "new channels"
+        load_init_weights(DSPv2Policy(wider, stats_for(batch)), tmp_path / "xyz", new_channels=True)

@@ -54,6 +54,10 @@ class TrainConfig:
         init_from: fine-tune: a pretrained policy folder (or a checkpoint or run folder) whose
             weights and normalization statistics start this run; the optimizer, the learning-rate
             schedule and the step count start afresh. ``policy`` must describe the same network.
+        init_from_new_channels: with ``init_from``, a layer that now reads more inputs than the
+            checkpoint's (the sparse stem once ``observation.voxel_colors`` is on) keeps its weights
+            for the old ones and starts the new ones at zero: training begins from the
+            checkpoint's behaviour and learns to use the new channels.
     """
 
     policy: PolicyConfig = field(default_factory=_default_policy)
@@ -76,6 +80,7 @@ class TrainConfig:
     find_unused_parameters: bool = False
     stop_at_step: int | None = None
     init_from: str | None = None
+    init_from_new_channels: bool = False
     progress: bool = True
 
     def __post_init__(self) -> None:

@@ -220,17 +220,23 @@ def resolve_init_from(path: str | Path) -> Path:
         raise FileNotFoundError(f"init_from: {err}") from None
 
 
-def load_init_weights(policy: torch.nn.Module, pretrained: Path) -> None:
-    """Load ``pretrained``'s weights into ``policy``; a network that differs is named, not half-loaded."""
-    from safetensors import safe_open
-    from safetensors.torch import load_model
+def load_init_weights(policy: torch.nn.Module, pretrained: Path, new_channels: bool = False) -> list[str]:
+    """Load ``pretrained``'s weights into ``policy``; a network that differs is named, not half-loaded.
+
+    ``new_channels``: a tensor larger than the checkpoint's along exactly one dimension (a layer that
+    now reads more input channels, e.g. the sparse stem with ``observation.voxel_colors`` on) takes
+    the checkpoint's values in its leading slice and zeros elsewhere, so the network computes what
+    the checkpoint did whatever the new channels hold. Returns the names of the widened tensors.
+    """
+    from safetensors.torch import load_file
 
     path = pretrained / WEIGHTS_NAME
-    with safe_open(str(path), "pt") as f:
-        shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}  # noqa: SIM118 (a safetensors handle)
+    saved = load_file(str(path))
     own = policy.state_dict()
-    other = [k for k in own if k in shapes and tuple(own[k].shape) != shapes[k]]
-    unexpected = sorted(set(shapes) - set(own))
+    other = [k for k in own if k in saved and tuple(own[k].shape) != tuple(saved[k].shape)]
+    widened = [k for k in other if new_channels and _widens(tuple(saved[k].shape), tuple(own[k].shape))]
+    other = [k for k in other if k not in widened]
+    unexpected = sorted(set(saved) - set(own))
     if other or unexpected:
         parts = [
             f"{label} {names[:3]}{' ...' if len(names) > 3 else ''}"
@@ -240,10 +246,24 @@ def load_init_weights(policy: torch.nn.Module, pretrained: Path) -> None:
         raise ConfigError(
             f"init_from {pretrained}: its network differs from this run's policy ({'; '.join(parts)}); "
             "give the policy settings it was trained with (its config.json)"
+            + ("" if new_channels else ", or init_from_new_channels=true if a layer only gained inputs")
         )
-    missing, _ = load_model(policy, str(path), strict=False)
+    for k in widened:
+        grown = torch.zeros_like(own[k])
+        grown[tuple(slice(0, n) for n in saved[k].shape)] = saved[k]
+        saved[k] = grown
+    policy.load_state_dict(saved, strict=False)
+    loaded = {own[k].data_ptr() for k in saved}
+    missing = [k for k in own if k not in saved and own[k].data_ptr() not in loaded]
     if missing:  # tied weights are stored once; a key absent for another reason is an error
         raise ConfigError(f"init_from {pretrained}: weights missing for {sorted(missing)[:3]}")
+    return widened
+
+
+def _widens(old: tuple[int, ...], new: tuple[int, ...]) -> bool:
+    """``new`` is ``old`` grown along exactly one dimension."""
+    grown = [i for i, (a, b) in enumerate(zip(old, new)) if a != b]
+    return len(old) == len(new) and len(grown) == 1 and new[grown[0]] > old[grown[0]]
 
 
 def train(cfg: TrainConfig, resume: bool = False) -> Path:
@@ -280,9 +300,10 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
     else:  # fine-tuning: the weights' own statistics (as on resume); no backbone fetched from the hub
         stats = NormalizationStats.load(init / NORMALIZATION_NAME)
         policy = get_policy_class(cfg.policy.type_name).build_for_loading(cfg.policy, stats)
-        load_init_weights(policy, init)
+        widened = load_init_weights(policy, init, cfg.init_from_new_channels)
         if d.is_main:
-            log.info("initialized from %s", init)
+            grown = f" (new input channels at zero: {widened})" if widened else ""
+            log.info("initialized from %s%s", init, grown)
     policy = policy.to(device)
     if train_ds.source_size is not None:  # recorded in the checkpoint: evaluation renders at it
         policy.config.observation.render_size = tuple(train_ds.source_size)
