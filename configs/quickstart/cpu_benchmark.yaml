@@ -3,8 +3,10 @@
 # The quickstart's policy (quickstart.cpu_policy) on 200 PickAndPlace demonstrations recorded 8 frames
 # past the success, whose last 8 frames are labels only, trained 6000 steps on two threads, then
 # evaluated on 50 unseen scenes of the original setting and of each variant. It is the cell
-# lo8_s0:200:6000 of benchmarks/learning_curve.py (same data, configuration and seed); its measured
-# figures are in benchmarks/results/learning_curve_2026-12-24_pnp_200demos/README.md.
+# lo8_s0:200:6000 of benchmarks/learning_curve.py (same data, configuration and seed), measured on
+# 2 CPU cores (2026-12-24): 40/50 picks, 5/50 places on the original setting, 85 min of training;
+# benchmarks/results/learning_curve_2026-12-24_pnp_200demos/README.md. The two-stage recipe there
+# (this training on the default data, then a 1000-step fine-tune with the label-only tail) placed 19/50.
 out: runs/cpu_benchmark
 task: PickAndPlace
 episodes: 200
