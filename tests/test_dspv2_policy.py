@@ -361,7 +361,7 @@ def test_init_from_new_channels_starts_a_coloured_cloud_policy_as_the_xyz_one(tm
     colours are; without the option the stem's other shape is refused, naming the option."""
     from dataclasses import replace
 
-    from dspv2.training.trainer import load_init_weights
+    from dspv2.training.trainer import _widens, load_init_weights
 
     batch = make_batch(2, seed=3)
     base = DSPv2Policy(tiny_config(), stats_for(batch)).eval()
@@ -388,6 +388,7 @@ def test_init_from_new_channels_starts_a_coloured_cloud_policy_as_the_xyz_one(tm
             {**obs, OBS_VOXEL_FEATS: torch.cat([obs[OBS_VOXEL_FEATS], rgb], 1)}
         )
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    assert _widens((8, 3), (8, 6)) and not _widens((8, 3), (9, 3)) and not _widens((3,), (6,))  # inputs only
     wider = replace(tiny_config(), dim_model=64)
     with pytest.raises(ConfigError, match="network differs"):  # other widths are not "new channels"
         load_init_weights(DSPv2Policy(wider, stats_for(batch)), tmp_path / "xyz", new_channels=True)

@@ -223,10 +223,11 @@ def resolve_init_from(path: str | Path) -> Path:
 def load_init_weights(policy: torch.nn.Module, pretrained: Path, new_channels: bool = False) -> list[str]:
     """Load ``pretrained``'s weights into ``policy``; a network that differs is named, not half-loaded.
 
-    ``new_channels``: a tensor larger than the checkpoint's along exactly one dimension (a layer that
-    now reads more input channels, e.g. the sparse stem with ``observation.voxel_colors`` on) takes
-    the checkpoint's values in its leading slice and zeros elsewhere, so the network computes what
-    the checkpoint did whatever the new channels hold. Returns the names of the widened tensors.
+    ``new_channels``: a weight larger than the checkpoint's only in its last (input) dimension (a
+    layer that now reads more input channels, e.g. the sparse stem with ``observation.voxel_colors``
+    on; linear and sparse-conv weights keep their inputs last) takes the checkpoint's values for the
+    old inputs and zeros for the new ones, so the network computes what the checkpoint did whatever
+    the new channels hold. Returns the names of the widened tensors.
     """
     from safetensors.torch import load_file
 
@@ -250,7 +251,7 @@ def load_init_weights(policy: torch.nn.Module, pretrained: Path, new_channels: b
         )
     for k in widened:
         grown = torch.zeros_like(own[k])
-        grown[tuple(slice(0, n) for n in saved[k].shape)] = saved[k]
+        grown[..., : saved[k].shape[-1]] = saved[k]
         saved[k] = grown
     policy.load_state_dict(saved, strict=False)
     loaded = {own[k].data_ptr() for k in saved}
@@ -261,9 +262,8 @@ def load_init_weights(policy: torch.nn.Module, pretrained: Path, new_channels: b
 
 
 def _widens(old: tuple[int, ...], new: tuple[int, ...]) -> bool:
-    """``new`` is ``old`` grown along exactly one dimension."""
-    grown = [i for i, (a, b) in enumerate(zip(old, new)) if a != b]
-    return len(old) == len(new) and len(grown) == 1 and new[grown[0]] > old[grown[0]]
+    """``new`` is ``old`` with more inputs: equal but in the last dimension, which is larger."""
+    return len(old) == len(new) >= 2 and old[:-1] == new[:-1] and new[-1] > old[-1]
 
 
 def train(cfg: TrainConfig, resume: bool = False) -> Path:
