@@ -178,3 +178,70 @@ def test_object_tokens_as_condition_tokens_of_the_head(tmp_path, single_thread):
     loss, metrics = b(batch)
     loss.backward()
     assert "object_loss" in metrics and b.model.object_head.queries.grad.abs().sum() > 0
+
+
+def test_a_position_only_object_has_no_yaw_target():
+    """A round mat's yaw in the base frame is only the robot's heading: its yaw terms are not in the
+    loss (whatever yaw the pose carries, the loss is the same), the other objects' still are, and the
+    estimate's yaw is NaN for it."""
+    from dspv2.models.object_head import ObjectPoseHead
+
+    with pytest.raises(ValueError, match=r"position_only \['mat'\] are not in"):
+        ObjectPoseConfig(names=("box",), weight=1.0, position_only=("mat",))
+    torch.manual_seed(0)
+    cfg = ObjectPoseConfig(names=("box", "mat"), weight=1.0, position_only=("mat",))
+    head = ObjectPoseHead(16, cfg)
+    objects = torch.randn(4, 2, 16)
+    poses = torch.as_tensor(np.stack([_box_poses(0)[:4], _box_poses(1)[:4]], 1), dtype=torch.float32)
+
+    def with_yaw(i, yaw):
+        p = poses.clone()
+        p[:, i, 5], p[:, i, 6] = math.sin(yaw / 2), math.cos(yaw / 2)
+        return p
+
+    mat_a, mat_b = head.loss(objects, with_yaw(1, 0.0))[0], head.loss(objects, with_yaw(1, 2.0))[0]
+    box_a, box_b = head.loss(objects, with_yaw(0, 0.0))[0], head.loss(objects, with_yaw(0, 2.0))[0]
+    torch.testing.assert_close(mat_a, mat_b)
+    assert abs(float((box_a - box_b).detach())) > 1e-3
+    # the masked loss is the mean over the terms that are supervised
+    pred = head.read(objects)
+    target = object_pose_features(poses, 1, cfg.position_scale)
+    terms = torch.cat([((pred - target) ** 2)[:, 0].flatten(), ((pred - target) ** 2)[:, 1, :3].flatten()])
+    torch.testing.assert_close(head.loss(objects, poses)[0], terms.mean())
+
+
+def test_init_from_fresh_relearns_the_object_head_for_new_objects(tmp_path, single_thread):
+    """Fine-tuning a checkpoint whose object head regressed one object with a head for two: without
+    ``fresh`` the head's other shape is refused; with it the rest of the network is the checkpoint's
+    (same action features) and the head starts from this run's initialization. A prefix that names
+    nothing is refused."""
+    from dspv2.training.config import TrainConfig
+    from dspv2.training.trainer import load_init_weights
+
+    with pytest.raises(ValueError, match="init_from_fresh .* needs init_from"):
+        TrainConfig(init_from_fresh=["model.object_head."])
+    cache, _ = _cache(tmp_path)
+    one = _aux_config()
+    train, _, stats = build_datasets(DatasetConfig(cache_dir=str(cache), val_fraction=0.0), one, seed=0)
+    base = DSPv2Policy(one, stats).eval()
+    with torch.no_grad():
+        for p in base.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    base.save_pretrained(tmp_path / "one")
+    two = _aux_config(names=("box", "mat"))
+    two.object_aux.position_only = ("mat",)
+    policy = DSPv2Policy(two, stats).eval()
+    fresh_head = {k: v.clone() for k, v in policy.state_dict().items() if k.startswith("model.object_head.")}
+    assert fresh_head
+    with pytest.raises(ConfigError, match="other shapes"):
+        load_init_weights(policy, tmp_path / "one")
+    with pytest.raises(ConfigError, match="names no parameter"):
+        load_init_weights(policy, tmp_path / "one", fresh=["model.objcet_head."])
+    load_init_weights(policy, tmp_path / "one", fresh=["model.object_head."])
+    own = policy.state_dict()
+    for k, v in fresh_head.items():
+        torch.testing.assert_close(own[k], v)
+    batch = collate_samples([train[i] for i in range(0, 30, 10)])
+    obs = {k: v for k, v in batch.items() if k not in ("action", OBS_OBJECT_POSES)}
+    with torch.no_grad():
+        torch.testing.assert_close(policy.predict_action_features(obs), base.predict_action_features(obs))

@@ -138,6 +138,13 @@ def test_placing_outside_the_goal_area_is_not_success(env):
     assert np.linalg.norm(basket[:2, 3] - env.task.goal_xy) > 0.4
     outcome = env.task.outcome(env.sim)
     assert outcome["goal_distance_m"] > 0.4 and outcome["tilt_deg"] < 18
+    # the miss in the robot's frame: the mat centre lies ~0.6 m in world -x of the basket
+    mat_in_base = np.linalg.inv(env.sim.T_world_base()) @ np.array([*env.task.goal_xy, 0.0, 1.0])
+    basket_in_base = np.linalg.inv(env.sim.T_world_base()) @ basket[:, 3]
+    expected = (mat_in_base - basket_in_base)[:2]
+    np.testing.assert_allclose([outcome["goal_forward_m"], outcome["goal_left_m"]], expected, atol=2e-3)
+    R = env.sim.T_world_base()[:2, :2]
+    np.testing.assert_allclose(R @ expected, [-0.6, 0.0], atol=0.15)
 
 
 def test_goal_mat_lies_to_the_right_unless_the_side_is_drawn(env):

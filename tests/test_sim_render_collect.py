@@ -46,9 +46,13 @@ def test_collect_writes_a_valid_episode_and_render_reads_it(tmp_path):
     env = make_env("PickAndPlace", image_size=32, max_steps=6)
     env.reset(seed=1)
     want = env.sim.to_base(env.sim.body_pose("basket"))
+    mat = env.sim.to_base(env.sim.body_pose("goal_mat"))
     env.close()
     np.testing.assert_allclose(basket[0, :3], want[:3, 3], atol=1e-9)
     assert 1.2 < basket[0, 0] < 2.8, "the basket lies 1.5-2.5 m ahead of the base"
+    # and the goal mat's (a static body: only the base moves under it), on the floor to the right
+    np.testing.assert_allclose(back.extras["object_pose_goal_mat"][0, :3], mat[:3, 3], atol=1e-9)
+    assert back.extras["object_pose_goal_mat"][0, 1] < -0.8 and abs(mat[2, 3] + 0.095) < 0.01
 
     out = tmp_path / "render"
     assert render.main(["--episode", str(path), "--out", str(out), "--frames", "3"]) == 0

@@ -41,6 +41,8 @@ class ObjectPoseConfig:
         as_condition: also hand the Dense Head the objects' pooled tokens as extra condition tokens
             (one per object, between the scene tokens and the state token), so that the head can read
             the supervised estimate directly instead of only sharing the tokens it was read from.
+        position_only: objects among ``names`` whose yaw is not regressed (a round goal mat: its yaw
+            in the base frame is only the robot's heading in the world, which nothing in view shows).
     """
 
     names: tuple[str, ...] = ()
@@ -48,9 +50,16 @@ class ObjectPoseConfig:
     yaw_symmetry: int = 1
     position_scale: float = 0.5
     as_condition: bool = False
+    position_only: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         self.names = tuple(self.names)
+        self.position_only = tuple(self.position_only)
+        unknown = [n for n in self.position_only if n not in self.names]
+        if unknown:
+            raise ValueError(
+                f"object_aux.position_only {unknown} are not in object_aux.names {list(self.names)}"
+            )
         if self.weight < 0:
             raise ValueError(f"object_aux.weight must be >= 0, got {self.weight}")
         if self.weight > 0 and not self.names:
@@ -114,6 +123,13 @@ class ObjectPoseHead(nn.Module):
             )
         target = object_pose_features(poses.float(), self.cfg.yaw_symmetry, self.cfg.position_scale)
         pred = self.read(objects)
-        loss = F.mse_loss(pred, target)
+        if self.cfg.position_only:  # no yaw target for these objects: mask their (cos, sin) terms
+            weight = torch.ones(len(self.cfg.names), FEATURE_DIM, device=pred.device)
+            for i, name in enumerate(self.cfg.names):
+                if name in self.cfg.position_only:
+                    weight[i, 3:] = 0
+            loss = ((pred - target) ** 2 * weight).sum() / (weight.sum() * pred.shape[0])
+        else:
+            loss = F.mse_loss(pred, target)
         err = (pred[..., :3] - target[..., :3]).detach().norm(dim=-1) * self.cfg.position_scale * 100
         return loss, {"object_loss": float(loss.detach()), "object_error_cm": float(err.mean())}

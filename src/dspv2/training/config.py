@@ -58,6 +58,9 @@ class TrainConfig:
             checkpoint's (the sparse stem once ``observation.voxel_colors`` is on) keeps its weights
             for the old ones and starts the new ones at zero: training begins from the
             checkpoint's behaviour and learns to use the new channels.
+        init_from_fresh: with ``init_from``, parameter-name prefixes left at this run's fresh
+            initialization instead of loaded (e.g. ``[model.object_head.]`` to learn the
+            training-only object head again for other objects); each must name a parameter.
     """
 
     policy: PolicyConfig = field(default_factory=_default_policy)
@@ -81,6 +84,7 @@ class TrainConfig:
     stop_at_step: int | None = None
     init_from: str | None = None
     init_from_new_channels: bool = False
+    init_from_fresh: list[str] = field(default_factory=list)
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -91,6 +95,13 @@ class TrainConfig:
             raise ValueError("num_workers and val_batches must be >= 0")
         if self.keep_last is not None and self.keep_last < 1:
             raise ValueError(f"keep_last must be >= 1 or null, got {self.keep_last}")
+        self.init_from_fresh = [str(p) for p in self.init_from_fresh]
+        if self.init_from_fresh and not self.init_from:
+            raise ValueError(
+                f"init_from_fresh {self.init_from_fresh} needs init_from (the weights to start from)"
+            )
+        if any(not p for p in self.init_from_fresh):
+            raise ValueError("init_from_fresh has an empty prefix (it would keep every parameter fresh)")
         if not self.run_name or "/" in self.run_name:
             raise ValueError(f"run_name must be a plain folder name, got {self.run_name!r}")
 

@@ -17,7 +17,7 @@ import math
 import os
 import shutil
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
@@ -220,8 +220,14 @@ def resolve_init_from(path: str | Path) -> Path:
         raise FileNotFoundError(f"init_from: {err}") from None
 
 
-def load_init_weights(policy: torch.nn.Module, pretrained: Path, new_channels: bool = False) -> list[str]:
+def load_init_weights(
+    policy: torch.nn.Module, pretrained: Path, new_channels: bool = False, fresh: Sequence[str] = ()
+) -> list[str]:
     """Load ``pretrained``'s weights into ``policy``; a network that differs is named, not half-loaded.
+
+    ``fresh``: parameter-name prefixes that keep ``policy``'s own (fresh) values; the checkpoint's
+    tensors under them, whatever their shapes, are ignored, and a prefix that names no parameter of
+    ``policy`` is an error (a typo would otherwise load everything).
 
     ``new_channels``: a weight larger than the checkpoint's only in its last (input) dimension (a
     layer that now reads more input channels, e.g. the sparse stem with ``observation.voxel_colors``
@@ -234,6 +240,15 @@ def load_init_weights(policy: torch.nn.Module, pretrained: Path, new_channels: b
     path = pretrained / WEIGHTS_NAME
     saved = load_file(str(path))
     own = policy.state_dict()
+    for prefix in fresh:
+        if not any(k.startswith(prefix) for k in own):
+            near = sorted({".".join(k.split(".")[:2]) + "." for k in own})
+            raise ConfigError(
+                f"init_from_fresh {prefix!r} names no parameter of the policy (its modules: {near[:12]})"
+            )
+    kept = [k for k in own if any(k.startswith(p) for p in fresh)]
+    saved = {k: v for k, v in saved.items() if not any(k.startswith(p) for p in fresh)}
+    saved.update({k: own[k] for k in kept})
     other = [k for k in own if k in saved and tuple(own[k].shape) != tuple(saved[k].shape)]
     widened = [k for k in other if new_channels and _widens(tuple(saved[k].shape), tuple(own[k].shape))]
     other = [k for k in other if k not in widened]
@@ -300,10 +315,11 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
     else:  # fine-tuning: the weights' own statistics (as on resume); no backbone fetched from the hub
         stats = NormalizationStats.load(init / NORMALIZATION_NAME)
         policy = get_policy_class(cfg.policy.type_name).build_for_loading(cfg.policy, stats)
-        widened = load_init_weights(policy, init, cfg.init_from_new_channels)
+        widened = load_init_weights(policy, init, cfg.init_from_new_channels, cfg.init_from_fresh)
         if d.is_main:
             grown = f" (new input channels at zero: {widened})" if widened else ""
-            log.info("initialized from %s%s", init, grown)
+            kept = f" (left fresh: {cfg.init_from_fresh})" if cfg.init_from_fresh else ""
+            log.info("initialized from %s%s%s", init, grown, kept)
     policy = policy.to(device)
     if train_ds.source_size is not None:  # recorded in the checkpoint: evaluation renders at it
         policy.config.observation.render_size = tuple(train_ds.source_size)

@@ -222,8 +222,9 @@ class DSPv2Policy(Policy):
     @torch.no_grad()
     def predict_object_poses(self, obs: dict[str, Any]) -> Tensor:
         """(B, K, 4) the auxiliary head's estimate of the tracked objects' base-frame poses:
-        x, y, z (m) and yaw (rad, modulo 2 pi / ``yaw_symmetry``). For analysis: what the condition
-        tokens say about the scene. Only for a policy trained with ``object_aux``."""
+        x, y, z (m) and yaw (rad, modulo 2 pi / ``yaw_symmetry``; NaN for ``position_only``
+        objects). For analysis: what the condition tokens say about the scene. Only for a policy
+        trained with ``object_aux``."""
         head = getattr(self.model, "object_head", None)
         if head is None:
             raise ValueError(f"{self.name}: this policy has no object head (trained without object_aux)")
@@ -232,4 +233,7 @@ class DSPv2Policy(Policy):
         f = head.read(self.model.condition(obs, state)[2]).float()
         aux = self.config.object_aux
         yaw = torch.atan2(f[..., 4], f[..., 3]) / aux.yaw_symmetry
+        for i, name in enumerate(aux.names):
+            if name in aux.position_only:  # never regressed
+                yaw[..., i] = float("nan")
         return torch.cat([f[..., :3] * aux.position_scale, yaw[..., None]], -1)

@@ -93,7 +93,7 @@ class PickAndPlace(Task):
     stages = ("pick", "place")
     variants = ("light", "spatial")
     max_steps = 450
-    tracked_objects = ("basket",)
+    tracked_objects = ("basket", "goal_mat")
     # draw the mat's side per seed (see the module docstring); off = always to the robot's right
     random_goal_side = False
 
@@ -260,11 +260,18 @@ class PickAndPlace(Task):
         return TaskStatus({"pick": pick, "place": place}, failure)
 
     def outcome(self, sim: Simulation) -> dict[str, float]:
-        """The basket's distance from the mat centre (m, the goal radius is 0.3), its tilt (deg) and
-        the height of its lowest point (m)."""
+        """The basket's distance from the mat centre (m, the goal radius is 0.3), the mat centre's
+        offset from the basket in the robot's frame at the end (forward > 0: the robot stopped
+        short; left > 0: the mat lies to its left), the basket's tilt (deg) and the height of its
+        lowest point (m)."""
         T = sim.body_pose("basket")
+        yaw = float(sim.base_world()[2])
+        c, s = math.cos(yaw), math.sin(yaw)
+        dx, dy = self.goal_xy - T[:2, 3]
         return {
             "goal_distance_m": round(float(np.linalg.norm(T[:2, 3] - self.goal_xy)), 3),
+            "goal_forward_m": round(float(c * dx + s * dy), 3),
+            "goal_left_m": round(float(-s * dx + c * dy), 3),
             "tilt_deg": round(math.degrees(math.acos(float(np.clip(T[2, 2], -1.0, 1.0)))), 1),
             "lowest_point_m": round(self._lowest_point(T), 3),
         }
@@ -309,6 +316,9 @@ class PickAndPlaceExpert(Expert):
             still (the default). False = the first version: the arms reach the pre-grasp while
             driving and stand still through the hold; a one-frame policy trained on that pause
             learns to stay in it (docs/dspv2.md, "Third session of 2026-12-23").
+        gaze_lead: during the carry the head looks at a point this many metres short of the mat
+            centre along the approach instead of at the centre (0, the default), which the carried
+            basket hides as it arrives over it.
     """
 
     def __init__(
@@ -325,6 +335,7 @@ class PickAndPlaceExpert(Expert):
         hold_push: float = 0.0,
         hold_time: float = 2.0,
         hold_reach: bool = True,
+        gaze_lead: float = 0.0,
     ) -> None:
         super().__init__(env, rng, noise, jitter)
         if not (0 <= hold_push <= 0.05 and hold_time > 0):
@@ -332,6 +343,9 @@ class PickAndPlaceExpert(Expert):
                 f"hold_push must be in [0, 0.05] m per step and hold_time > 0, got {hold_push}, {hold_time}"
             )
         self.hold_push, self.hold_time, self.hold_reach = float(hold_push), float(hold_time), bool(hold_reach)
+        if not 0 <= gaze_lead <= 0.6:
+            raise ValueError(f"gaze_lead must be in [0, 0.6] m (short of the mat centre), got {gaze_lead}")
+        self.gaze_lead = float(gaze_lead)
         if not 0.3 <= standoff[0] <= standoff[1] <= 0.7:
             raise ValueError(f"standoff must be a range (lo, hi) within [0.3, 0.7] m, got {standoff}")
         if not (0 <= stop_spread[0] <= 0.10 and 0 <= stop_spread[1] <= 0.15):
@@ -436,9 +450,12 @@ class PickAndPlaceExpert(Expert):
         here = self.sim.base_world()
         back = _compose(here, (-self.backoff, 0.0, 0.0))
         yield from self.drive_to(back, max_speed=0.35)
-        self.look_at(np.array([goal_xy[0], goal_xy[1], 0.0]))
         here = self.sim.base_world()
         heading = math.atan2(goal_xy[1] - here[1], goal_xy[0] - here[0])
+        # the gaze point: the mat centre, or ``gaze_lead`` short of it along the approach, where the
+        # carried basket does not hide the mat when it hangs over the centre
+        lead = self.gaze_lead * np.array([math.cos(heading), math.sin(heading)])
+        self.look_at(np.array([goal_xy[0] - lead[0], goal_xy[1] - lead[1], 0.0]))
         yield from self.drive_to(np.array([here[0], here[1], heading]), max_yaw_rate=0.7)
         T_bb = self._basket_base()
         bx, by = T_bb[0, 3], T_bb[1, 3]
