@@ -67,7 +67,8 @@ def test_evaluate_one_episode_writes_reports_and_resumes(tmp_path):
     summary = evaluate(cfg)
     ep = summary["episodes"][0]
     assert ep["steps"] == 12 and set(ep["stages"]) == {"pick", "place"} and ep["inference_ms_mean"] > 0
-    assert set(ep["outcome"]) == {"goal_distance_m", "goal_forward_m", "goal_left_m", "tilt_deg", "lowest_point_m"}
+    want = {"goal_distance_m", "goal_forward_m", "goal_left_m", "tilt_deg", "lowest_point_m"}
+    assert set(ep["outcome"]) == want
     o = ep["outcome"]
     assert abs(math.hypot(o["goal_forward_m"], o["goal_left_m"]) - o["goal_distance_m"]) < 2e-3
     assert ep["outcome"]["tilt_deg"] < 5 and ep["outcome"]["lowest_point_m"] > 0.7  # still on the table
