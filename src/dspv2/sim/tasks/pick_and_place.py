@@ -316,9 +316,6 @@ class PickAndPlaceExpert(Expert):
             still (the default). False = the first version: the arms reach the pre-grasp while
             driving and stand still through the hold; a one-frame policy trained on that pause
             learns to stay in it (docs/dspv2.md, "Third session of 2026-12-23").
-        gaze_lead: during the carry the head looks at a point this many metres short of the mat
-            centre along the approach instead of at the centre (0, the default), which the carried
-            basket hides as it arrives over it.
     """
 
     def __init__(
@@ -335,7 +332,6 @@ class PickAndPlaceExpert(Expert):
         hold_push: float = 0.0,
         hold_time: float = 2.0,
         hold_reach: bool = True,
-        gaze_lead: float = 0.0,
     ) -> None:
         super().__init__(env, rng, noise, jitter)
         if not (0 <= hold_push <= 0.05 and hold_time > 0):
@@ -343,9 +339,6 @@ class PickAndPlaceExpert(Expert):
                 f"hold_push must be in [0, 0.05] m per step and hold_time > 0, got {hold_push}, {hold_time}"
             )
         self.hold_push, self.hold_time, self.hold_reach = float(hold_push), float(hold_time), bool(hold_reach)
-        if not 0 <= gaze_lead <= 0.6:
-            raise ValueError(f"gaze_lead must be in [0, 0.6] m (short of the mat centre), got {gaze_lead}")
-        self.gaze_lead = float(gaze_lead)
         if not 0.3 <= standoff[0] <= standoff[1] <= 0.7:
             raise ValueError(f"standoff must be a range (lo, hi) within [0.3, 0.7] m, got {standoff}")
         if not (0 <= stop_spread[0] <= 0.10 and 0 <= stop_spread[1] <= 0.15):
@@ -450,12 +443,9 @@ class PickAndPlaceExpert(Expert):
         here = self.sim.base_world()
         back = _compose(here, (-self.backoff, 0.0, 0.0))
         yield from self.drive_to(back, max_speed=0.35)
+        self.look_at(np.array([goal_xy[0], goal_xy[1], 0.0]))
         here = self.sim.base_world()
         heading = math.atan2(goal_xy[1] - here[1], goal_xy[0] - here[0])
-        # the gaze point: the mat centre, or ``gaze_lead`` short of it along the approach, where the
-        # carried basket does not hide the mat when it hangs over the centre
-        lead = self.gaze_lead * np.array([math.cos(heading), math.sin(heading)])
-        self.look_at(np.array([goal_xy[0] - lead[0], goal_xy[1] - lead[1], 0.0]))
         yield from self.drive_to(np.array([here[0], here[1], heading]), max_yaw_rate=0.7)
         T_bb = self._basket_base()
         bx, by = T_bb[0, 3], T_bb[1, 3]
