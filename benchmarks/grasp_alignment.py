@@ -72,10 +72,12 @@ def policy_actor(policy, processor, cfg):
 
     def act(obs):
         def infer():
-            return policy.predict_action_chunk(processor(obs))[0, first:].float().cpu().numpy()
+            act.newest["chunk"] = policy.predict_action_chunk(processor(obs))[0, first:].float().cpu().numpy()
+            return act.newest["chunk"]
 
         return driver.step(infer, state=obs["state"])
 
+    act.newest = {"chunk": None}  # the latest predicted chunk, for traces
     return act
 
 

@@ -9,6 +9,12 @@ carries the basket to the mat does not score the place: where it sets the basket
 grippers open, and whether it drags the basket out of the goal afterwards (the failure
 "put down (or dragged) on the floor outside the goal area" is scored at the first floor contact
 outside the 0.3 m radius).
+
+Each row also holds where the mat centre lies from the basket in the robot's frame
+(``goal_forward_m`` < 0: driven past it), the head cloud's points on the mat (inside the policy's
+crop box: what the policy can see of it) and, for the policy, the chassis step of the newest chunk
+beside the executed (ensembled) one: whether an overshoot is the ensembling's lag or the policy's
+own prediction.
 """
 
 from __future__ import annotations
@@ -22,18 +28,34 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine  # noqa: E402
+from dspv2.pointcloud import PointCloudConfig, crop_mask, depth_to_base_points  # noqa: E402
+from dspv2.sim.tasks.pick_and_place import MAT_RADIUS  # noqa: E402
 from grasp_alignment import expert_actor, load_policy_env, policy_actor  # noqa: E402
 
 
+def mat_points(obs: dict, goal_xy: np.ndarray, T_world_base: np.ndarray, crop: PointCloudConfig) -> int:
+    """Head-camera points inside the policy's crop box that lie on the goal mat (world frame)."""
+    pts = depth_to_base_points(
+        obs["depth"]["head"], obs["intrinsics"]["head"], obs["T_base_cam"]["head"], crop.max_depth, 1.0
+    )
+    pts = pts[crop_mask(pts, crop.crop_low, crop.crop_high)] @ T_world_base[:3, :3].T + T_world_base[:3, 3]
+    on = (np.hypot(pts[:, 0] - goal_xy[0], pts[:, 1] - goal_xy[1]) < MAT_RADIUS) & (pts[:, 2] < 0.02)
+    return int(on.sum())
+
+
 def trace(env, seed: int, make_actor) -> dict:
-    """Rows from the first picked step to the end; ``make_actor(obs)`` gives ``obs -> action``."""
+    """Rows from the first picked step to the end; ``make_actor(obs)`` gives ``obs -> action`` (an
+    actor with a ``newest`` attribute also reports the newest chunk's first action)."""
     u = env.unwrapped
     sl = u.sim.controller.slices
+    crop = PointCloudConfig()
     obs, _ = env.reset(seed=seed)
     act = make_actor(obs)
     rows, picked, end = [], False, {"reason": "time limit"}
     for step in range(u.max_steps):
         action = act(obs)
+        seen = mat_points(obs, u.task.goal_xy, u.sim.T_world_base(), crop)
+        newest = getattr(act, "newest", None)
         obs, _, terminated, truncated, info = env.step(action)
         picked = picked or bool(info["stages"]["pick"])
         if picked:
@@ -55,8 +77,15 @@ def trace(env, seed: int, make_actor) -> dict:
                     ],
                     "chassis_step": [round(float(v), 4) for v in action[sl["chassis"]]],
                     "stages": dict(info["stages"]),
+                    "goal_forward_m": task.outcome(sim)["goal_forward_m"],
+                    "goal_left_m": task.outcome(sim)["goal_left_m"],
+                    "mat_points_seen": seen,
                 }
             )
+            if newest is not None and newest.get("chunk") is not None:
+                rows[-1]["newest_chunk_chassis_step"] = [
+                    round(float(v), 4) for v in newest["chunk"][0][sl["chassis"]]
+                ]
         if terminated or truncated:
             reason = info.get("failure") or ("success" if info["success"] else "time limit")
             end = {"reason": reason, "step": step}
