@@ -77,8 +77,7 @@ def trace(env, seed: int, make_actor) -> dict:
                     ],
                     "chassis_step": [round(float(v), 4) for v in action[sl["chassis"]]],
                     "stages": dict(info["stages"]),
-                    "goal_forward_m": task.outcome(sim)["goal_forward_m"],
-                    "goal_left_m": task.outcome(sim)["goal_left_m"],
+                    **{k: v for k, v in task.outcome(sim).items() if k in ("goal_forward_m", "goal_left_m")},
                     "mat_points_seen": seen,
                 }
             )

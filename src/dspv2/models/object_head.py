@@ -19,7 +19,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dspv2.geometry import quat_to_yaw
@@ -98,6 +97,10 @@ class ObjectPoseHead(nn.Module):
         self.attend = nn.MultiheadAttention(dim, heads, batch_first=True)
         self.norm = nn.LayerNorm(dim)
         self.out = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, FEATURE_DIM))
+        # which target terms are supervised: all but the (cos, sin) yaw of ``position_only`` objects
+        weight = torch.ones(len(cfg.names), FEATURE_DIM)
+        weight[[i for i, n in enumerate(cfg.names) if n in cfg.position_only], 3:] = 0
+        self.register_buffer("term_weight", weight, persistent=False)
 
     def pool(self, tokens: Tensor, padding_mask: Tensor | None) -> Tensor:
         """tokens (B, K, D), padding_mask (B, K) True = padding -> one token per object (B, n, D)."""
@@ -123,13 +126,6 @@ class ObjectPoseHead(nn.Module):
             )
         target = object_pose_features(poses.float(), self.cfg.yaw_symmetry, self.cfg.position_scale)
         pred = self.read(objects)
-        if self.cfg.position_only:  # no yaw target for these objects: mask their (cos, sin) terms
-            weight = torch.ones(len(self.cfg.names), FEATURE_DIM, device=pred.device)
-            for i, name in enumerate(self.cfg.names):
-                if name in self.cfg.position_only:
-                    weight[i, 3:] = 0
-            loss = ((pred - target) ** 2 * weight).sum() / (weight.sum() * pred.shape[0])
-        else:
-            loss = F.mse_loss(pred, target)
+        loss = ((pred - target) ** 2 * self.term_weight).sum() / (self.term_weight.sum() * pred.shape[0])
         err = (pred[..., :3] - target[..., :3]).detach().norm(dim=-1) * self.cfg.position_scale * 100
         return loss, {"object_loss": float(loss.detach()), "object_error_cm": float(err.mean())}
