@@ -355,6 +355,40 @@ def test_cpu_benchmark_yaml_is_the_measured_learning_curve_cell():
     assert to_dict(ours.dataset) == {**to_dict(measured.dataset), "max_episodes": None}
 
 
+def test_two_stage_cpu_benchmark_yaml_is_the_measured_cell_and_its_fine_tune():
+    """The two-stage recipe's first run is cell objaux_s0 (on the longer recordings with their tail
+    dropped) and its fine-tune is cell ftlo8 started from that run's checkpoint."""
+    from dspv2.quickstart import QuickstartConfig, finetune_config, train_config
+
+    cfg = load_config(QuickstartConfig, "configs/quickstart/cpu_benchmark_two_stage.yaml")
+    assert (cfg.episodes, cfg.steps, cfg.finetune_steps, cfg.torch_threads) == (200, 6000, 1000, 2)
+    assert cfg.after_success_steps == cfg.label_only_tail == 8 and cfg.eval_episodes == 50
+    sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
+    import learning_curve
+
+    cell = [*learning_curve.VARIANTS["conv_noaug_objaux"], "seed=0"]
+    root, ckpt = Path("runs/cpu_benchmark_two_stage"), "runs/cpu_benchmark_two_stage/run/checkpoints/006000"
+    fine = ["dataset.label_only_tail=8", "policy.optimizer.lr=0.0001", "policy.optimizer.warmup_steps=50"]
+    pairs = [
+        (train_config(cfg), learning_curve.train_config(cell, str(root / "cache"), 200, 6000, root / "run")),
+        (
+            finetune_config(cfg, ckpt),
+            learning_curve.train_config(
+                [*cell, f"init_from={ckpt}", *fine], str(root / "cache"), 200, 1000, root / "finetune"
+            ),
+        ),
+    ]
+    bookkeeping = ("log_freq", "progress", "dataset")
+    for ours, measured in pairs:
+        assert {k: v for k, v in to_dict(ours).items() if k not in bookkeeping} == {
+            k: v for k, v in to_dict(measured).items() if k not in bookkeeping
+        }
+    first, second = (to_dict(ours.dataset) for ours, _ in pairs)
+    # the measured first run had recordings without the 8 frames: the same as dropping them
+    assert first == {**to_dict(pairs[0][1].dataset), "max_episodes": None, "drop_tail": 8}
+    assert second == {**to_dict(pairs[1][1].dataset), "max_episodes": None}
+
+
 def test_init_from_new_channels_starts_a_coloured_cloud_policy_as_the_xyz_one(tmp_path):
     """Fine-tuning a checkpoint trained on xyz voxels with voxel colours on: the stem's colour inputs
     start at zero, so the widened network predicts exactly what the checkpoint did, whatever the

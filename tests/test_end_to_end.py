@@ -62,3 +62,46 @@ def test_quickstart_two_episodes_few_steps(tmp_path, capsys, fault_observed):
     kept = ", ".join(f"{k} {v:.0f}" for k, v in saved["timings_s"].items() if k in stages)
     loss = saved["val_loss"]["val_loss"]
     fault_observed(f"second run redid nothing; timings kept ({kept}); held-out loss {loss:.4f} printed")
+
+
+def test_two_stage_quickstart_fine_tunes_its_first_run_with_the_label_only_tail(tmp_path):
+    """``finetune_steps``: the first run never sees the frames past the release (``drop_tail``), the
+    fine-tune starts from its last checkpoint with them as labels only and its own learning rate, and
+    the diagnosis and evaluation are of the fine-tuned policy."""
+    import yaml
+
+    from tests_helpers import tiny_dspv2_config
+
+    cfg = QuickstartConfig(
+        out=str(tmp_path / "qs"),
+        episodes=2,
+        workers=1,
+        after_success_steps=3,
+        label_only_tail=3,
+        policy=tiny_dspv2_config(image=28),
+        steps=2,
+        finetune_steps=2,
+        finetune_lr=3e-4,
+        finetune_warmup_steps=1,
+        batch_size=4,
+        num_workers=0,
+        eval_episodes=1,
+        eval_max_steps=5,
+        videos=0,
+    )
+    report = run(cfg)
+    qs = tmp_path / "qs"
+    first = yaml.safe_load((qs / "run" / "config.yaml").read_text())
+    second = yaml.safe_load((qs / "finetune" / "config.yaml").read_text())
+    assert (first["dataset"]["drop_tail"], first["dataset"]["label_only_tail"]) == (3, 0)
+    assert (second["dataset"]["drop_tail"], second["dataset"]["label_only_tail"]) == (0, 3)
+    assert second["init_from"] == str(qs / "run" / "checkpoints" / "000002")
+    assert (second["policy"]["optimizer"]["lr"], second["policy"]["optimizer"]["warmup_steps"]) == (3e-4, 1)
+    assert first["policy"]["optimizer"] == {**second["policy"]["optimizer"], "lr": 1e-3, "warmup_steps": 100}
+    evaluated = json.loads((qs / "eval" / "eval.json").read_text())
+    assert str(qs / "finetune") in evaluated["checkpoint"]
+    assert report["timings_s"]["finetune_s"] > 0 and report["val_loss"]["step"] == 2
+    with pytest.raises(ValueError, match="label_only_tail=3 exceeds after_success_steps=0"):
+        QuickstartConfig(label_only_tail=3, finetune_steps=10)
+    with pytest.raises(ValueError, match="finetune_warmup_steps=50 exceeds finetune_steps=10"):
+        QuickstartConfig(finetune_steps=10)

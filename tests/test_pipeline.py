@@ -196,12 +196,54 @@ def test_label_only_tail_keeps_the_tail_as_labels_not_anchors(cache):
     last = train_ds[6]  # the last anchor: its chunk reaches the episode's last frame, unpadded
     assert not last[ACTION_IS_PAD].any()
     np.testing.assert_allclose(last[ACTION], ep.action[6:10], rtol=1e-6)
-    with pytest.raises(ConfigError, match=r"label_only_tail=10 leaves no frame.*episode_000000"):
+    with pytest.raises(ConfigError, match=r"label_only_tail=10 leave no frame.*episode_000000"):
         build_datasets(
             DatasetConfig(cache_dir=str(tmp_path / "cache"), label_only_tail=10), ToyConfig(), seed=0
         )
     with pytest.raises(ValueError, match="label_only_tail"):
         DatasetConfig(label_only_tail=-1)
+
+
+def test_drop_tail_leaves_the_last_frames_out_as_if_never_recorded(cache):
+    """``drop_tail`` cuts the episode before anything else: the dropped frames anchor nothing, the
+    chunks that would reach them are padded as at a recorded end (the chassis standing still), and a
+    label-only tail counts from the new end."""
+    tmp_path, _, _ = cache
+    root = str(tmp_path / "cache")
+    dropped = DatasetConfig(cache_dir=root, val_fraction=0.0, drop_tail=3)
+    ds, _, stats = build_datasets(dropped, ToyConfig(), seed=0)
+    ep = make_synthetic_episode(10, IMG, seed=0)
+    from dspv2.configs import to_dict
+    from dspv2.normalization import feature_stats
+
+    eps = [make_synthetic_episode(10, IMG, seed=i) for i in range(3)]
+    toy = ToyConfig()
+    kept = feature_stats(  # the statistics describe the kept frames only
+        toy.features,
+        np.concatenate([e.state[:7] for e in eps]),
+        np.concatenate([e.action[:7] for e in eps]),
+        *toy.normalization_quantiles,
+        dropped.stats_range_floor,
+    )
+    np.testing.assert_allclose(stats.features["action"].low, kept.features["action"].low, rtol=1e-5)
+    np.testing.assert_allclose(stats.features["state"].high, kept.features["state"].high, rtol=1e-5)
+    _, _, full = build_datasets(DatasetConfig(cache_dir=root, val_fraction=0.0), ToyConfig(), seed=0)
+    assert to_dict(stats) != to_dict(full)
+    assert len(ds) == 3 * 7 and ds.episode_of(7) == ("episode_000001", 0)
+    last = ds[6]  # frame 6 is now the episode's end: rows past it are padding, not frames 7-9
+    assert last[ACTION_IS_PAD].tolist() == [False, True, True, True]
+    np.testing.assert_allclose(last[ACTION][0], ep.action[6], rtol=1e-6)
+    assert not np.allclose(last[ACTION][1], ep.action[7], rtol=1e-3)
+    both, _, _ = build_datasets(
+        DatasetConfig(cache_dir=root, val_fraction=0.0, drop_tail=3, label_only_tail=2), ToyConfig(), seed=0
+    )
+    assert len(both) == 3 * 5
+    np.testing.assert_allclose(both[4][ACTION][:3], ep.action[4:7], rtol=1e-6)
+    assert both[4][ACTION_IS_PAD].tolist() == [False, False, False, True]
+    with pytest.raises(ConfigError, match=r"drop_tail=8 and dataset.label_only_tail=2 leave no frame"):
+        build_datasets(DatasetConfig(cache_dir=root, drop_tail=8, label_only_tail=2), ToyConfig(), seed=0)
+    with pytest.raises(ValueError, match="drop_tail must be >= 0"):
+        DatasetConfig(drop_tail=-1)
 
 
 def test_init_from_fine_tunes_the_checkpoints_weights_with_its_statistics(cache):

@@ -40,7 +40,9 @@ from dspv2.training.config import TrainConfig
 PICK_AND_PLACE_EXPERT: dict[str, Any] = {"stop_spread": [0.08, 0.10], "standoff": [0.45, 0.57]}
 
 
-def cpu_dataset(cache_dir: str, image_augmentation: bool = True, label_only_tail: int = 0) -> DatasetConfig:
+def cpu_dataset(
+    cache_dir: str, image_augmentation: bool = True, label_only_tail: int = 0, drop_tail: int = 0
+) -> DatasetConfig:
     """The dataset side of the CPU configuration: a 2 cm floor on every normalization range (a
     dimension that barely moves in the demos is not blown up to full scale) and no hue jitter (a tenth
     of a CPU step in kornia's HSV round trip, for no measured gain); the quickstart also turns the
@@ -51,6 +53,7 @@ def cpu_dataset(cache_dir: str, image_augmentation: bool = True, label_only_tail
         stats_range_floor=0.02,
         image_augmentation=ImageAugmentationConfig(hue=0.0, enabled=image_augmentation),
         label_only_tail=label_only_tail,
+        drop_tail=drop_tail,
     )
 
 
@@ -86,6 +89,14 @@ class QuickstartConfig:
             (``dataset.label_only_tail``): with ``after_success_steps`` the same N, the policy learns
             the release from the chunks that run into it, while it acts from the same frames as on
             the default data (docs/training.md).
+        finetune_steps: 0 = one training. N > 0 = the two-stage recipe: the first training (``steps``)
+            leaves the ``label_only_tail`` frames out entirely (``dataset.drop_tail``: it learns as
+            from demonstrations that end at the release), then ``finetune_steps`` more start from its
+            weights and statistics (``init_from``) in ``<out>/finetune`` with those frames as the
+            label-only tail, at learning rate ``finetune_lr`` after ``finetune_warmup_steps``.
+            Diagnosis and evaluation use the fine-tuned policy.
+        finetune_lr / finetune_warmup_steps: the fine-tune's optimizer (cosine decay to 0 after the
+            warm-up, as in every training).
         policy: the DSPv2 configuration to train (default: :func:`cpu_policy`, whose auxiliary loss
             regresses PickAndPlace's basket: for another task set ``policy.object_aux.names`` to its
             tracked objects, or ``policy.object_aux.weight=0``).
@@ -108,6 +119,9 @@ class QuickstartConfig:
     expert_kwargs: dict[str, Any] = field(default_factory=lambda: dict(PICK_AND_PLACE_EXPERT))
     after_success_steps: int = 0
     label_only_tail: int = 0
+    finetune_steps: int = 0
+    finetune_lr: float = 1e-4
+    finetune_warmup_steps: int = 50
     policy: DSPv2Config = field(default_factory=cpu_policy)
     image_augmentation: bool = False
     steps: int = 1500
@@ -129,6 +143,21 @@ class QuickstartConfig:
             raise ValueError(f"after_success_steps must be >= 0, got {self.after_success_steps}")
         if self.label_only_tail < 0:
             raise ValueError(f"label_only_tail must be >= 0, got {self.label_only_tail}")
+        if self.label_only_tail > self.after_success_steps:
+            raise ValueError(
+                f"label_only_tail={self.label_only_tail} exceeds after_success_steps="
+                f"{self.after_success_steps}: the label-only frames would be the demonstration's own "
+                "frames before its success"
+            )
+        if self.finetune_steps < 0 or self.finetune_warmup_steps < 0:
+            raise ValueError("finetune_steps and finetune_warmup_steps must be >= 0")
+        if self.finetune_steps and not (0 < self.finetune_lr < 1):
+            raise ValueError(f"finetune_lr must be in (0, 1), got {self.finetune_lr}")
+        if self.finetune_warmup_steps > self.finetune_steps > 0:
+            raise ValueError(
+                f"finetune_warmup_steps={self.finetune_warmup_steps} exceeds "
+                f"finetune_steps={self.finetune_steps}"
+            )
         from dspv2.sim.tasks import get_task
 
         self.eval_variants = list(self.eval_variants)
@@ -151,12 +180,17 @@ class QuickstartConfig:
 
 
 def train_config(cfg: QuickstartConfig) -> TrainConfig:
-    """The training run of the quickstart: ``<out>/run`` on ``<out>/cache``."""
+    """The (first) training run of the quickstart: ``<out>/run`` on ``<out>/cache``. Before a fine-tune
+    (``finetune_steps``) it leaves the label-only tail out instead (``drop_tail``)."""
     out = Path(cfg.out)
+    tail = cfg.label_only_tail
     return TrainConfig(
         policy=cfg.policy,
         dataset=cpu_dataset(
-            str(out / "cache"), image_augmentation=cfg.image_augmentation, label_only_tail=cfg.label_only_tail
+            str(out / "cache"),
+            image_augmentation=cfg.image_augmentation,
+            label_only_tail=0 if cfg.finetune_steps else tail,
+            drop_tail=tail if cfg.finetune_steps else 0,
         ),
         output_dir=str(out),
         run_name="run",
@@ -168,6 +202,27 @@ def train_config(cfg: QuickstartConfig) -> TrainConfig:
         val_batches=5,
         log_freq=10,
         **({} if cfg.seed is None else {"seed": cfg.seed}),
+    )
+
+
+def finetune_config(cfg: QuickstartConfig, init_from: str) -> TrainConfig:
+    """The second stage of the two-stage recipe: ``<out>/finetune`` from ``init_from`` (the first run's
+    final checkpoint) with the label-only tail and the fine-tune's learning rate."""
+    base = train_config(cfg)
+    steps = cfg.finetune_steps
+    schedule = {"lr": cfg.finetune_lr, "warmup_steps": cfg.finetune_warmup_steps}
+    return replace(
+        base,
+        dataset=replace(base.dataset, label_only_tail=cfg.label_only_tail, drop_tail=0),
+        run_name="finetune",
+        steps=steps,
+        policy=replace(  # the policy's own preset, as benchmarks/learning_curve.py's fine-tune cells set it
+            cfg.policy,
+            optimizer=replace(cfg.policy.optimizer, **schedule),
+        ),
+        save_freq=max(50, steps // 4),
+        val_freq=max(50, steps // 4),
+        init_from=init_from,
     )
 
 
@@ -191,8 +246,7 @@ def _run(cfg: QuickstartConfig) -> dict:
     from dspv2.evaluation.rollout import EvalConfig, evaluate
     from dspv2.sim.collect import collect
     from dspv2.sim.robot import width_covering
-    from dspv2.training.checkpoint import checkpoint_step, last_checkpoint
-    from dspv2.training.trainer import check_same_run, train
+    from dspv2.training.checkpoint import last_checkpoint
 
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -234,16 +288,20 @@ def _run(cfg: QuickstartConfig) -> dict:
 
     t = time.perf_counter()
     run_dir = out / "run"
-    train_cfg = train_config(cfg)
-    ckpt = last_checkpoint(run_dir)
-    if ckpt is not None:
-        check_same_run(run_dir, train_cfg)  # never report a run trained with other settings
-    done = ckpt is not None and checkpoint_step(ckpt) >= cfg.steps
-    if not done:
-        print(f"[3/5] training DSPv2 (small) for {cfg.steps} steps on {frames} frames -> {run_dir}")
-        train(train_cfg, resume=ckpt is not None)
+    done = _train_stage(train_config(cfg), f"training DSPv2 (small) for {cfg.steps} steps on {frames} frames")
     timings["train_s"] = time.perf_counter() - t
     worked["train_s"] = not done
+    if cfg.finetune_steps:
+        t = time.perf_counter()
+        first = last_checkpoint(run_dir)
+        done = _train_stage(
+            finetune_config(cfg, str(first)),
+            f"fine-tuning it for {cfg.finetune_steps} steps, the last {cfg.label_only_tail} frames "
+            "as labels only",
+        )
+        timings["finetune_s"] = time.perf_counter() - t
+        worked["finetune_s"] = not done
+        run_dir = out / "finetune"
     val = _last_val_loss(run_dir)
 
     t = time.perf_counter()
@@ -298,6 +356,22 @@ def _run(cfg: QuickstartConfig) -> dict:
         print(f"held-out loss (action MSE in normalized units) at step {val['step']}: {val['val_loss']:.4f}")
     print(f"everything is in {out}: episodes/, cache/, run/ (checkpoints, logs), eval/ (results, videos)")
     return report
+
+
+def _train_stage(train_cfg: TrainConfig, what: str) -> bool:
+    """Train (or resume) one run to its ``steps``; True if it had finished before."""
+    from dspv2.training.checkpoint import checkpoint_step, last_checkpoint
+    from dspv2.training.trainer import check_same_run, train
+
+    run_dir = Path(train_cfg.output_dir) / train_cfg.run_name
+    ckpt = last_checkpoint(run_dir)
+    if ckpt is not None:
+        check_same_run(run_dir, train_cfg)  # never report a run trained with other settings
+    done = ckpt is not None and checkpoint_step(ckpt) >= train_cfg.steps
+    if not done:
+        print(f"[3/5] {what} -> {run_dir}")
+        train(train_cfg, resume=ckpt is not None)
+    return done
 
 
 def _last_val_loss(run_dir: Path) -> dict | None:

@@ -119,6 +119,10 @@ class DatasetConfig:
             recorded past their success (``dspv2 collect --after-success-steps N``): the chunks
             before the release learn the opening without adding frames of open hands around a
             resting object, which look like the moment before a grasp.
+        drop_tail: the last N frames of every episode are left out entirely, neither anchors nor
+            labels, as if they had not been recorded (applied before ``label_only_tail``). The first
+            stage of the two-stage recipe trains on episodes recorded past their success as on the
+            default ones; its fine-tune then uses the same frames as a label-only tail.
     """
 
     cache_dir: str = "data/cache"
@@ -131,6 +135,7 @@ class DatasetConfig:
     )
     stats_range_floor: float = 1e-3
     label_only_tail: int = 0
+    drop_tail: int = 0
 
     def __post_init__(self) -> None:
         if not 0 <= self.val_fraction < 1:
@@ -141,6 +146,8 @@ class DatasetConfig:
             raise ValueError(f"stats_range_floor must be > 0, got {self.stats_range_floor}")
         if self.label_only_tail < 0:
             raise ValueError(f"label_only_tail must be >= 0, got {self.label_only_tail}")
+        if self.drop_tail < 0:
+            raise ValueError(f"drop_tail must be >= 0, got {self.drop_tail}")
 
 
 class CacheIndex:
@@ -237,22 +244,25 @@ class ChunkDataset(torch.utils.data.Dataset):
             tuple(policy_config.object_aux.names) if OBS_OBJECT_POSES in targets else ()
         )
         self._check_compatible()
-        lengths = [cache.frames(n) - cfg.label_only_tail for n in self.episodes]  # anchor frames
+        kept = {n: cache.frames(n) - cfg.drop_tail for n in self.episodes}  # frames left after the drop
+        lengths = [kept[n] - cfg.label_only_tail for n in self.episodes]  # anchor frames
         short = [n for n, k in zip(self.episodes, lengths) if k < 1]
         if short:
             raise ConfigError(
-                f"{cache.root}: dataset.label_only_tail={cfg.label_only_tail} leaves no frame to anchor a "
-                f"sample in episode(s) {short[:5]} (they have <= {cfg.label_only_tail} frames)"
+                f"{cache.root}: dataset.drop_tail={cfg.drop_tail} and dataset.label_only_tail="
+                f"{cfg.label_only_tail} leave no frame to anchor a sample in episode(s) {short[:5]} "
+                f"(they have <= {cfg.drop_tail + cfg.label_only_tail} frames)"
             )
         self._ep_of = np.repeat(np.arange(len(self.episodes)), lengths)
         self._t_of = np.concatenate([np.arange(n) for n in lengths]) if lengths else np.zeros(0, np.int64)
         self._low = {
-            n: {k: cache.arrays(n, k).astype(np.float32) for k in ("state", "action")} for n in self.episodes
+            n: {k: cache.arrays(n, k)[: kept[n]].astype(np.float32) for k in ("state", "action")}
+            for n in self.episodes
         }
         for n in self.episodes:  # (N, K, 7) base-frame poses of the tracked objects
             if self.object_names:
-                objects = [cache.arrays(n, f"objects/{o}").astype(np.float64) for o in self.object_names]
-                self._low[n]["objects"] = np.stack(objects, 1)
+                objects = [cache.arrays(n, f"objects/{o}")[: kept[n]] for o in self.object_names]
+                self._low[n]["objects"] = np.stack(objects, 1).astype(np.float64)
 
     def _check_compatible(self) -> None:
         cfg = self.cache.config
@@ -503,7 +513,8 @@ def build_datasets(
     cache = CacheIndex(cfg.cache_dir)
     names = cache.names[: cfg.max_episodes] if cfg.max_episodes else cache.names
     train_names, val_names = split_episodes(names, cfg, seed)
-    per_episode = [(cache.arrays(n, "state"), cache.arrays(n, "action")) for n in train_names]
+    kept = slice(0, -cfg.drop_tail if cfg.drop_tail else None)  # dropped frames are not described either
+    per_episode = [(cache.arrays(n, "state")[kept], cache.arrays(n, "action")[kept]) for n in train_names]
     states = np.concatenate([s for s, _ in per_episode])
     actions = np.concatenate([a for _, a in per_episode])
     lo, hi = policy_config.normalization_quantiles

@@ -18,7 +18,7 @@ each recorded gripper closing), where a few cm decide success, each for the whol
 first step alone (``all_next``, ``grasp_next``: the action executed next; the whole chunk's error
 also contains how uncertain the demonstrations' timing is over the horizon). The last
 ``dataset.label_only_tail`` frames of a run trained with one are not scored: they were labels only,
-never inputs. Two references sit
+never inputs (nor the ``dataset.drop_tail`` frames, which the run never saw). Two references sit
 beside the policy:
 
 - ``hold``: predict the current state for every step (the chassis stands still), which a policy
@@ -68,7 +68,8 @@ class DiagnoseConfig:
         blind_steps: optimizer steps of the blind baseline (0 = no blind baseline).
         label_only_tail: skip the last N frames of each episode, as training did with
             ``dataset.label_only_tail`` (those frames were never inputs, only later rows of earlier
-            chunks); None = the run's own setting (0 when the run's config is not found).
+            chunks); None = the run's own setting, its ``drop_tail`` added (0 when the run's config
+            is not found).
         device: ``auto``, ``cpu`` or ``cuda``.
     """
 
@@ -228,14 +229,16 @@ def _run_dir(ckpt: Path) -> Path | None:
 
 
 def _trained_label_only_tail(run: Path | None) -> int:
-    """``dataset.label_only_tail`` of the run that wrote the checkpoint (0 if unknown)."""
+    """The frames at each episode's end that the run never used as inputs: its ``dataset.label_only_tail``
+    plus its ``dataset.drop_tail`` (0 if unknown)."""
     import yaml
 
     path = run / "config.yaml" if run is not None else None
     if path is None or not path.is_file():
         return 0
     data = yaml.safe_load(path.read_text()) or {}
-    return int((data.get("dataset") or {}).get("label_only_tail") or 0)
+    dataset = data.get("dataset") or {}
+    return int(dataset.get("label_only_tail") or 0) + int(dataset.get("drop_tail") or 0)
 
 
 def _split(ckpt: Path) -> tuple[list[str], list[str]]:
