@@ -6,6 +6,7 @@ import json
 
 import pytest
 
+from dspv2.configs import to_dict
 from dspv2.policies import Policy
 from dspv2.quickstart import QuickstartConfig, run
 
@@ -81,7 +82,7 @@ def test_two_stage_quickstart_fine_tunes_its_first_run_with_the_label_only_tail(
         policy=tiny_dspv2_config(image=28),
         steps=2,
         finetune_steps=2,
-        finetune_lr=3e-4,
+        finetune_lr=2e-4,
         finetune_warmup_steps=1,
         batch_size=4,
         num_workers=0,
@@ -96,8 +97,10 @@ def test_two_stage_quickstart_fine_tunes_its_first_run_with_the_label_only_tail(
     assert (first["dataset"]["drop_tail"], first["dataset"]["label_only_tail"]) == (3, 0)
     assert (second["dataset"]["drop_tail"], second["dataset"]["label_only_tail"]) == (0, 3)
     assert second["init_from"] == str(qs / "run" / "checkpoints" / "000002")
-    assert (second["policy"]["optimizer"]["lr"], second["policy"]["optimizer"]["warmup_steps"]) == (3e-4, 1)
-    assert first["policy"]["optimizer"] == {**second["policy"]["optimizer"], "lr": 1e-3, "warmup_steps": 100}
+    assert (second["policy"]["optimizer"]["lr"], second["policy"]["optimizer"]["warmup_steps"]) == (2e-4, 1)
+    own = to_dict(cfg.policy.optimizer)  # the first run keeps the policy's own schedule
+    assert first["policy"]["optimizer"] == own and own["lr"] != 2e-4
+    assert second["policy"]["optimizer"] == {**own, "lr": 2e-4, "warmup_steps": 1}
     evaluated = json.loads((qs / "eval" / "eval.json").read_text())
     assert str(qs / "finetune") in evaluated["checkpoint"]
     assert report["timings_s"]["finetune_s"] > 0 and report["val_loss"]["step"] == 2
