@@ -68,6 +68,12 @@ def test_config_rejects_nonsense():
         ObjectPoseConfig(names=("box",), weight=1.0, yaw_symmetry=0)
     with pytest.raises(ValueError, match="duplicates"):
         ObjectPoseConfig(names=("box", "box"), weight=1.0)
+    with pytest.raises(ValueError, match=r"visible_only \['mat'\] are not in"):
+        ObjectPoseConfig(names=("box",), weight=1.0, visible_only=("mat",))
+    with pytest.raises(ValueError, match="visible_radius must be > 0"):
+        ObjectPoseConfig(names=("box",), weight=1.0, visible_radius=0.0)
+    with pytest.raises(ValueError, match="visible_min_voxels must be >= 1"):
+        ObjectPoseConfig(names=("box",), weight=1.0, visible_min_voxels=0)
     assert not ObjectPoseConfig().enabled and tiny_dspv2_config().training_targets == ()
     assert _aux_config().training_targets == (OBS_OBJECT_POSES,)
 
@@ -203,11 +209,12 @@ def test_a_position_only_object_has_no_yaw_target():
     box_a, box_b = head.loss(objects, with_yaw(0, 0.0))[0], head.loss(objects, with_yaw(0, 2.0))[0]
     torch.testing.assert_close(mat_a, mat_b)
     assert abs(float((box_a - box_b).detach())) > 1e-3
-    # the masked loss is the mean over the terms that are supervised
+    # each object's loss is the mean over its supervised terms, and the objects' losses add: the
+    # mat takes no weight from the box
     pred = head.read(objects)
     target = object_pose_features(poses, 1, cfg.position_scale)
-    terms = torch.cat([((pred - target) ** 2)[:, 0].flatten(), ((pred - target) ** 2)[:, 1, :3].flatten()])
-    torch.testing.assert_close(head.loss(objects, poses)[0], terms.mean())
+    sq = (pred - target) ** 2
+    torch.testing.assert_close(head.loss(objects, poses)[0], sq[:, 0].mean() + sq[:, 1, :3].mean())
 
 
 def test_init_from_fresh_relearns_the_object_head_for_new_objects(tmp_path, single_thread):
@@ -245,3 +252,74 @@ def test_init_from_fresh_relearns_the_object_head_for_new_objects(tmp_path, sing
     obs = {k: v for k, v in batch.items() if k not in ("action", OBS_OBJECT_POSES)}
     with torch.no_grad():
         torch.testing.assert_close(policy.predict_action_features(obs), base.predict_action_features(obs))
+
+
+def test_visible_objects_counts_the_voxels_near_each_object():
+    from dspv2.models.object_head import visible_objects
+
+    # frame 0: 3 voxels around (1, 0, 0) and 1 far away; frame 1: 1 voxel near (1, 0, 0)
+    xyz = torch.tensor([[1.0, 0.0, 0.0], [1.1, 0.0, 0.0], [0.9, 0.1, 0.0], [3.0, 0.0, 0.0], [1.0, 0.05, 0.0]])
+    batch = torch.tensor([0, 0, 0, 0, 1])
+    centres = torch.tensor([[[1.0, 0.0, 0.0], [3.0, 0.0, 0.5]], [[1.0, 0.0, 0.0], [3.0, 0.0, 0.0]]])
+    got = visible_objects(batch, xyz, centres, radius=0.3, min_voxels=2)
+    assert got.tolist() == [[True, False], [False, False]]  # frame 0's far voxel is 0.5 m off in z
+    assert visible_objects(batch, xyz, centres, radius=0.6, min_voxels=1).tolist() == [
+        [True, True],
+        [True, False],
+    ]
+
+
+def test_a_visible_only_object_is_learnt_only_where_the_cloud_shows_it(tmp_path, single_thread):
+    """An object out of view has a pose no frame tells: its loss counts only on frames whose input
+    cloud has voxels near it; elsewhere its pose can be anything without changing the loss, and the
+    other objects are supervised on every frame."""
+    cache, _ = _cache(tmp_path)
+    cfg = _aux_config(("box", "mat"))
+    cfg.object_aux.visible_only = ("mat",)
+    cfg.object_aux.visible_radius, cfg.object_aux.visible_min_voxels = 0.2, 3
+    torch.manual_seed(0)
+    policy = DSPv2Policy(
+        cfg, build_datasets(DatasetConfig(cache_dir=str(cache), val_fraction=0.0), _aux_config(), 0)[2]
+    )
+    b = 4
+    # every frame: a 4 x 4 x 4 block of 2 cm voxels around (0.5, 0.5, 0.5) and 20 scattered ones
+    block = torch.stack(torch.meshgrid(*[torch.arange(23, 27)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    frames = [torch.cat([block, torch.randint(0, 50, (20, 3))]) for _ in range(b)]
+    coords = torch.cat([torch.cat([torch.full((len(v), 1), i), v], 1) for i, v in enumerate(frames)]).int()
+    feats = coords[:, 1:].float() * 0.02  # voxel positions in metres
+    mat_seen = torch.tensor([0.5, 0.5, 0.5])  # the block is on it
+    mat_unseen = torch.tensor([-4.0, 2.0, 0.0])  # behind the robot
+    poses = torch.zeros(b, 2, 7)
+    poses[..., 6] = 1.0
+    poses[:, 0, :3] = torch.tensor([0.5, 0.2, 0.4])
+    poses[:, 1, :3] = torch.stack([mat_seen, mat_seen, mat_unseen, mat_unseen])
+    obs = {"voxel_coords": coords, "voxel_feats": feats}
+    supervised = policy.model.supervised_objects(obs, poses)
+    assert supervised.tolist() == [[True, True], [True, True], [True, False], [True, False]]
+    head = policy.model.object_head
+    objects = torch.randn(b, 2, cfg.dim_model)
+    loss, metrics = head.loss(objects, poses, supervised)
+    assert metrics["object_supervised_frac"] == 0.75
+    moved = poses.clone()
+    moved[2:, 1, :3] += torch.tensor([1.0, -3.0, 0.5])  # where the unseen mat is does not matter
+    torch.testing.assert_close(head.loss(objects, moved, supervised)[0], loss)
+    moved_seen = poses.clone()
+    moved_seen[:2, 1, :3] += 0.5
+    moved_box = poses.clone()
+    moved_box[2:, 0, :3] += 0.5
+    for other in (moved_seen, moved_box):
+        assert abs(float(head.loss(objects, other, supervised)[0] - loss)) > 1e-3
+    # the mean over the supervised frames is over all frames: two unsupervised frames weigh zero
+    pred, target = head.read(objects), object_pose_features(poses, 2, cfg.object_aux.position_scale)
+    sq = (pred - target) ** 2
+    torch.testing.assert_close(loss, sq[:, 0].mean() + sq[:2, 1].sum() / (5 * b))
+    with pytest.raises(ValueError, match=r"supervised must be \(4, 2\)"):
+        head.loss(objects, poses, supervised[:, :1])
+    # the training loss applies it: on the cache's frames the reported fraction is the visibility's
+    seen_box = _aux_config(("box",))
+    seen_box.object_aux.visible_only, seen_box.object_aux.visible_radius = ("box",), 0.5
+    train, _, stats = build_datasets(DatasetConfig(cache_dir=str(cache), val_fraction=0.0), seen_box, 0)
+    batch = collate_samples([train[i] for i in range(0, 30, 3)])
+    box_policy = DSPv2Policy(seen_box, stats)
+    want = box_policy.model.supervised_objects(batch, batch[OBS_OBJECT_POSES]).float().mean()
+    assert box_policy(batch)[1]["object_supervised_frac"] == pytest.approx(float(want))

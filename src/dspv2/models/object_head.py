@@ -42,6 +42,15 @@ class ObjectPoseConfig:
             the supervised estimate directly instead of only sharing the tokens it was read from.
         position_only: objects among ``names`` whose yaw is not regressed (a round goal mat: its yaw
             in the base frame is only the robot's heading in the world, which nothing in view shows).
+        visible_only: objects among ``names`` supervised only on frames whose head cloud shows them:
+            at least ``visible_min_voxels`` input voxels within ``visible_radius`` m of the object's
+            centre. An object out of every camera (PickAndPlace's mat during the whole pick) has a
+            pose no frame can tell; regressing it anyway adds a loss no network can lower, whose
+            gradient is noise in the tokens the actions are read from.
+        visible_radius / visible_min_voxels: what counts as in view (see ``visible_only``).
+
+    Each object's loss is the mean over its supervised terms (and frames), and the objects' losses
+    add: a second object adds its own loss and takes no weight from the first.
     """
 
     names: tuple[str, ...] = ()
@@ -50,15 +59,24 @@ class ObjectPoseConfig:
     position_scale: float = 0.5
     as_condition: bool = False
     position_only: tuple[str, ...] = ()
+    visible_only: tuple[str, ...] = ()
+    visible_radius: float = 0.3
+    visible_min_voxels: int = 10
 
     def __post_init__(self) -> None:
         self.names = tuple(self.names)
         self.position_only = tuple(self.position_only)
-        unknown = [n for n in self.position_only if n not in self.names]
-        if unknown:
-            raise ValueError(
-                f"object_aux.position_only {unknown} are not in object_aux.names {list(self.names)}"
-            )
+        self.visible_only = tuple(self.visible_only)
+        for field_name in ("position_only", "visible_only"):
+            unknown = [n for n in getattr(self, field_name) if n not in self.names]
+            if unknown:
+                raise ValueError(
+                    f"object_aux.{field_name} {unknown} are not in object_aux.names {list(self.names)}"
+                )
+        if not self.visible_radius > 0:
+            raise ValueError(f"object_aux.visible_radius must be > 0 (metres), got {self.visible_radius}")
+        if self.visible_min_voxels < 1:
+            raise ValueError(f"object_aux.visible_min_voxels must be >= 1, got {self.visible_min_voxels}")
         if self.weight < 0:
             raise ValueError(f"object_aux.weight must be >= 0, got {self.weight}")
         if self.weight > 0 and not self.names:
@@ -84,6 +102,17 @@ def object_pose_features(poses: Tensor, yaw_symmetry: int, position_scale: float
     k = yaw_symmetry * quat_to_yaw(poses[..., 3:])
     xyz = poses[..., :3]
     return torch.cat([xyz / position_scale, torch.cos(k)[..., None], torch.sin(k)[..., None]], -1)
+
+
+def visible_objects(
+    voxel_batch: Tensor, voxel_xyz: Tensor, centres: Tensor, radius: float, min_voxels: int
+) -> Tensor:
+    """Which objects each frame's cloud shows: voxel_batch (M,) sample index, voxel_xyz (M, 3) base
+    frame (m), centres (B, n, 3) -> (B, n) bool, True where at least ``min_voxels`` voxels lie within
+    ``radius`` of the object's centre."""
+    near = (voxel_xyz[:, None, :] - centres[voxel_batch.long()]).norm(dim=-1) < radius  # (M, n)
+    counts = centres.new_zeros(centres.shape[:2]).index_add_(0, voxel_batch.long(), near.to(centres.dtype))
+    return counts >= min_voxels
 
 
 class ObjectPoseHead(nn.Module):
@@ -116,16 +145,33 @@ class ObjectPoseHead(nn.Module):
         """tokens (B, K, D), padding_mask (B, K) True = padding -> (B, n, 5)."""
         return self.read(self.pool(tokens, padding_mask))
 
-    def loss(self, objects: Tensor, poses: Tensor) -> tuple[Tensor, dict[str, float]]:
-        """MSE of the object tokens' read-out against the target features, and the position error
-        in cm for the training log."""
+    def loss(
+        self, objects: Tensor, poses: Tensor, supervised: Tensor | None = None
+    ) -> tuple[Tensor, dict[str, float]]:
+        """Per object the MSE of its token's read-out against its target features (mean over its
+        supervised terms and over the batch), summed over the objects; the position error in cm over
+        the supervised (frame, object) pairs for the training log. ``supervised`` (B, n) bool: which
+        frames supervise which object (None = all; see ``visible_only``)."""
         want = (objects.shape[0], len(self.cfg.names), POSE_DIM)
         if tuple(poses.shape) != want:
             raise ValueError(
                 f"object poses must be {want} (objects {list(self.cfg.names)}), got {tuple(poses.shape)}"
             )
+        if supervised is not None and tuple(supervised.shape) != want[:2]:
+            raise ValueError(
+                f"supervised must be {want[:2]} (frames, objects), got {tuple(supervised.shape)}"
+            )
         target = object_pose_features(poses.float(), self.cfg.yaw_symmetry, self.cfg.position_scale)
         pred = self.read(objects)
-        loss = ((pred - target) ** 2 * self.term_weight).sum() / (self.term_weight.sum() * pred.shape[0])
+        frames = torch.ones(want[:2], device=pred.device) if supervised is None else supervised.to(pred.dtype)
+        sq = (pred - target) ** 2 * self.term_weight * frames[..., None]  # (B, n, 5)
+        loss = (sq.sum((0, 2)) / (self.term_weight.sum(1) * pred.shape[0])).sum()
         err = (pred[..., :3] - target[..., :3]).detach().norm(dim=-1) * self.cfg.position_scale * 100
-        return loss, {"object_loss": float(loss.detach()), "object_error_cm": float(err.mean())}
+        n_supervised = frames.sum()
+        metrics = {
+            "object_loss": float(loss.detach()),
+            "object_error_cm": float((err * frames).sum() / n_supervised.clamp(min=1)),
+        }
+        if self.cfg.visible_only:
+            metrics["object_supervised_frac"] = float(n_supervised / frames.numel())
+        return loss, metrics

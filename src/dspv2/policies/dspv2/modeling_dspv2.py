@@ -32,7 +32,7 @@ from dspv2.constants import (
     OBS_VOXEL_FEATS,
 )
 from dspv2.models.dense_head import DenseHead
-from dspv2.models.object_head import ObjectPoseHead
+from dspv2.models.object_head import ObjectPoseHead, visible_objects
 from dspv2.models.qformer import QFormer
 from dspv2.models.readout import build_readout
 from dspv2.models.sparse_encoder import SparseEncoder
@@ -144,8 +144,22 @@ class DSPv2Model(DSPv2Encoder):
         loss, metrics = self.head.compute_loss(cond, target, action_is_pad, mask)
         if objects is None:
             return loss, metrics
-        aux, aux_metrics = self.object_head.loss(objects, obs[OBS_OBJECT_POSES])
+        poses = obs[OBS_OBJECT_POSES]
+        aux, aux_metrics = self.object_head.loss(objects, poses, self.supervised_objects(obs, poses))
         return loss + self.cfg.object_aux.weight * aux, {**metrics, **aux_metrics}
+
+    def supervised_objects(self, obs: dict[str, Any], poses: Tensor) -> Tensor | None:
+        """(B, n) which frames supervise which object: for ``object_aux.visible_only`` objects the
+        frames whose input cloud shows them (:func:`visible_objects`), every frame for the others."""
+        aux = self.cfg.object_aux
+        if not aux.visible_only:
+            return None
+        coords, feats = obs[OBS_VOXEL_COORDS], obs[OBS_VOXEL_FEATS]
+        centres = poses[..., :3].to(feats.dtype)
+        radius, min_voxels = aux.visible_radius, aux.visible_min_voxels
+        seen = visible_objects(coords[:, 0], feats[:, :3], centres, radius, min_voxels)
+        always = torch.tensor([n not in aux.visible_only for n in aux.names], device=seen.device)
+        return seen | always
 
     def generate(self, obs: dict[str, Any], state: Tensor) -> Tensor:
         cond, mask, _ = self.condition(obs, state)
