@@ -8,7 +8,10 @@
 # the cells of benchmarks/learning_curve.py measured on 2 CPU cores (2026-12-24, two commands there):
 # objaux_s0:200:6000 (48/50 picks, 2/50 places; 76 min of training) and its fine-tune ftlo8:200:1000
 # (46/50 picks, 19/50 places; 13 min); benchmarks/results/learning_curve_2026-12-24_pnp_200demos/.
-# About 95 min of collection, preprocessing and training in all, then the evaluations.
+# About 95 min of collection, preprocessing and training in all on that machine, then the evaluations.
+# Run end to end as this one command (2026-12-24, a faster 2-core EPYC with AVX-512: 45 min, then 33
+# min of evaluations): 38/50 picks, 17/50 places; spatial 29/50, 13/50; light 1/50, 0/50
+# (benchmarks/results/quickstart_2026-12-24_two_stage_one_command/).
 out: runs/cpu_benchmark_two_stage
 task: PickAndPlace
 episodes: 200
