@@ -17,9 +17,9 @@ On a CPU with AMX (Sapphire Rapids and later) bf16 matrix products run several t
 fp32; on CUDA, bf16 uses the tensor cores. A CPU without AMX or AVX512-BF16 emulates bf16: on a
 2-core AVX2 AMD EPYC a 1024^2 matrix product ran 85x slower in bf16 than in fp32 (0.9 vs 79
 GFLOP/s), so asking for bf16 there warns once (:func:`cpu_has_fast_bf16`). On a 2-core EPYC with
-AVX512-BF16 but no AMX (CPU family 26) the paper-size DSPv2 ran 2.66x faster in bf16 (893 vs 2379 ms
-per chunk), while the small configuration, whose matrices are too small to gain, did not
-(``benchmarks/results/inference_latency_2026-12-24_epyc_avx512bf16.json``).
+AVX512-BF16 but no AMX (CPU family 26) the paper-size DSPv2 ran 2.5x faster in bf16 (702 vs 1788 ms
+per chunk, quiet), while the small configuration, whose matrices are too small to gain, did not
+(``benchmarks/results/inference_latency_2026-12-24_epyc_avx512bf16_quiet.json``).
 """
 
 from __future__ import annotations
