@@ -70,6 +70,8 @@ def test_config_rejects_nonsense():
         ObjectPoseConfig(names=("box", "box"), weight=1.0)
     with pytest.raises(ValueError, match=r"visible_only \['mat'\] are not in"):
         ObjectPoseConfig(names=("box",), weight=1.0, visible_only=("mat",))
+    with pytest.raises(ValueError, match=r"detached \['mat'\] are not in"):
+        ObjectPoseConfig(names=("box",), weight=1.0, detached=("mat",))
     with pytest.raises(ValueError, match="visible_radius must be > 0"):
         ObjectPoseConfig(names=("box",), weight=1.0, visible_radius=0.0)
     with pytest.raises(ValueError, match="visible_min_voxels must be >= 1"):
@@ -184,6 +186,53 @@ def test_object_tokens_as_condition_tokens_of_the_head(tmp_path, single_thread):
     loss, metrics = b(batch)
     loss.backward()
     assert "object_loss" in metrics and b.model.object_head.queries.grad.abs().sum() > 0
+
+
+def test_a_detached_object_trains_its_head_and_not_the_tokens(tmp_path, single_thread):
+    """``detached``: the same loss value, and the object's gradient stops at the shared tokens (its
+    head still learns); with ``as_condition`` the action loss still reaches the encoder through it."""
+    cache, _ = _cache(tmp_path)
+    plain, detached = _aux_config(), _aux_config()
+    detached.object_aux.detached = ("box",)
+    train, _, stats = build_datasets(DatasetConfig(cache_dir=str(cache), val_fraction=0.0), plain, seed=0)
+    batch = collate_samples([train[i] for i in range(0, 30, 3)])
+    torch.manual_seed(0)
+    a = DSPv2Policy(plain, stats)
+    torch.manual_seed(0)
+    b = DSPv2Policy(detached, stats)
+    torch.manual_seed(1)
+    loss_a, metrics_a = a(batch)
+    torch.manual_seed(1)
+    loss_b, metrics_b = b(batch)
+    torch.testing.assert_close(loss_b, loss_a)
+    assert metrics_b["object_loss"] == pytest.approx(metrics_a["object_loss"])
+
+    def object_loss_grads(policy):
+        policy.zero_grad()
+        torch.manual_seed(2)  # the same state dropout in both
+        state = policy.policy_state(policy.normalize("state", batch["state"]))
+        objects = policy.model.condition(batch, state)[2]
+        policy.model.object_head.loss(objects, batch[OBS_OBJECT_POSES])[0].backward()
+        encoder = [p.grad for p in policy.model.sparse_encoder.parameters() if p.grad is not None]
+        head = policy.model.object_head.queries.grad
+        return max((float(g.abs().max()) for g in encoder), default=0.0), head
+
+    enc_a, head_a = object_loss_grads(a)
+    enc_b, head_b = object_loss_grads(b)
+    assert enc_a > 0 and enc_b == 0.0
+    assert head_b is not None and float(head_b.abs().sum()) > 0
+    torch.testing.assert_close(head_b, head_a)  # the head itself learns exactly as before
+    # as a condition token, the action loss still reaches the object head (and through it the tokens)
+    grads = []
+    for as_condition in (False, True):
+        cfg = _aux_config(weight=1e-6)  # the object loss's own gradient negligible
+        cfg.object_aux.as_condition, cfg.object_aux.detached = as_condition, ("box",)
+        torch.manual_seed(0)
+        c = DSPv2Policy(cfg, stats)
+        torch.manual_seed(1)
+        c(batch)[0].backward()
+        grads.append(c.model.object_head.queries.grad)
+    assert float(grads[1].abs().max()) > 100 * float(grads[0].abs().max())
 
 
 def test_a_position_only_object_has_no_yaw_target():

@@ -48,6 +48,12 @@ class ObjectPoseConfig:
             pose no frame can tell; regressing it anyway adds a loss no network can lower, whose
             gradient is noise in the tokens the actions are read from.
         visible_radius / visible_min_voxels: what counts as in view (see ``visible_only``).
+        detached: objects among ``names`` whose loss trains only this head, not the shared tokens it
+            reads: their estimate is pooled a second time from gradient-stopped tokens for the loss.
+            The forward values (and, with ``as_condition``, the condition tokens and the gradient the
+            action loss sends through them) are unchanged. For an object whose regression competes
+            with the actions for the tokens (PickAndPlace's mat cost picks in every recipe that
+            supervised it): the head learns to read it from tokens shaped by the actions alone.
 
     Each object's loss is the mean over its supervised terms (and frames), and the objects' losses
     add: a second object adds its own loss and takes no weight from the first.
@@ -62,12 +68,14 @@ class ObjectPoseConfig:
     visible_only: tuple[str, ...] = ()
     visible_radius: float = 0.3
     visible_min_voxels: int = 10
+    detached: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         self.names = tuple(self.names)
         self.position_only = tuple(self.position_only)
         self.visible_only = tuple(self.visible_only)
-        for field_name in ("position_only", "visible_only"):
+        self.detached = tuple(self.detached)
+        for field_name in ("position_only", "visible_only", "detached"):
             unknown = [n for n in getattr(self, field_name) if n not in self.names]
             if unknown:
                 raise ValueError(
@@ -136,6 +144,15 @@ class ObjectPoseHead(nn.Module):
         q = self.queries.expand(tokens.shape[0], -1, -1)
         pooled, _ = self.attend(q, tokens, tokens, key_padding_mask=padding_mask, need_weights=False)
         return self.norm(pooled + q)
+
+    def pool_for_loss(self, tokens: Tensor, padding_mask: Tensor | None, pooled: Tensor) -> Tensor:
+        """The object tokens the loss reads: ``pooled`` (from :meth:`pool` on the same tokens), with
+        the ``detached`` objects' rows pooled again from gradient-stopped tokens (equal values)."""
+        if not self.cfg.detached:
+            return pooled
+        stopped = self.pool(tokens.detach(), padding_mask)
+        rows = torch.tensor([n in self.cfg.detached for n in self.cfg.names], device=pooled.device)
+        return torch.where(rows[None, :, None], stopped, pooled)
 
     def read(self, objects: Tensor) -> Tensor:
         """Object tokens (B, n, D) -> target features (B, n, 5)."""

@@ -117,20 +117,23 @@ class DSPv2Model(DSPv2Encoder):
         )
 
     def condition(self, obs: dict[str, Any], state: Tensor) -> tuple[Tensor, Tensor | None, Tensor | None]:
-        """The Dense Head's condition tokens and padding mask, and the object tokens (None without
-        ``object_aux``; inserted before the state token with ``object_aux.as_condition``)."""
+        """The Dense Head's condition tokens and padding mask, and the object tokens the object loss
+        reads (None without ``object_aux``; inserted before the state token with
+        ``object_aux.as_condition``; gradient-stopped rows for ``object_aux.detached``)."""
         cond, mask = self.encode(obs, state)
         if self.object_head is None:
             return cond, mask, None
         # pooled from the scene tokens the head attends to (the state token, last, carries no scene)
-        objects = self.object_head.pool(cond[:, :-1], None if mask is None else mask[:, :-1])
+        scene, scene_mask = cond[:, :-1], None if mask is None else mask[:, :-1]
+        objects = self.object_head.pool(scene, scene_mask)
+        for_loss = self.object_head.pool_for_loss(scene, scene_mask, objects) if self.training else objects
         if not self.cfg.object_aux.as_condition:
-            return cond, mask, objects
+            return cond, mask, for_loss
         cond = torch.cat([cond[:, :-1], objects, cond[:, -1:]], 1)
         if mask is not None:
             no_pad = torch.zeros(objects.shape[:2], dtype=torch.bool, device=mask.device)
             mask = torch.cat([mask[:, :-1], no_pad, mask[:, -1:]], 1)
-        return cond, mask, objects
+        return cond, mask, for_loss
 
     def compute_loss(
         self, obs: dict[str, Any], state: Tensor, target: Tensor, action_is_pad: Tensor | None
