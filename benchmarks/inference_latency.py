@@ -41,6 +41,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, sync, synthetic_head_depth, time_ms, write_result  # noqa: E402
 from dspv2 import pointcloud_jit  # noqa: E402
+from dspv2.models.fast_linear import packed_linear_enabled, set_packed_linear  # noqa: E402
 from dspv2.models.vision import VisionEncoderConfig  # noqa: E402
 from dspv2.observation import cloud_voxels  # noqa: E402
 from dspv2.policies.dspv2 import DSPv2Policy  # noqa: E402
@@ -232,11 +233,19 @@ def main() -> None:
         "--repeats", type=int, default=0, help="timed runs per measurement (default: 10 paper/CPU, else 30)"
     )
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument(
+        "--default-linear",
+        action="store_true",
+        help="torch's default CPU linear (MKL) instead of oneDNN on prepacked weights (for comparison)",
+    )
     p.add_argument("--out", default=None, help="folder (or .json file) to write the result into")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
+    if args.default_linear:
+        set_packed_linear(False)
     info = machine()
+    info["linear"] = "default (MKL)" if not packed_linear_enabled() else "packed oneDNN"
     t0 = time.perf_counter()
     runs = []
     for dev in args.devices:

@@ -18,6 +18,8 @@ all alike; we report median and min per module and ``ratio_vs_authors`` = ours /
 (medians). ``authors`` uses the plain-PyTorch BERT of authors_modules.py, checked against
 ``transformers.BertModel`` with the same weights (``bert_matches_transformers``: max |difference|);
 ``authors_transformers`` runs ``transformers.BertModel`` itself, as the authors' code does.
+``ours_default_linear`` (CPU) is ours with torch's default linear (MKL sgemm) instead of oneDNN on
+prepacked weights (:mod:`dspv2.models.fast_linear`): what the module design alone gains.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from authors_modules import (  # noqa: E402
 )
 from common import machine, sync, write_result  # noqa: E402
 from dspv2.models.dense_head import DenseHead, DenseHeadConfig  # noqa: E402
+from dspv2.models.fast_linear import packed_linear, packed_linear_enabled  # noqa: E402
 from dspv2.models.positional import SinCosPositionEmbedding3D  # noqa: E402
 from dspv2.models.qformer import QFormer, QFormerConfig  # noqa: E402
 from dspv2.models.readout import DETRReadout, ReadoutConfig  # noqa: E402
@@ -101,6 +104,18 @@ def build(device: torch.device, dtype: torch.dtype, valid: int) -> dict[str, tup
     }
 
 
+class DefaultLinears(torch.nn.Module):
+    """Ours with torch's default CPU linear (MKL) instead of the packed oneDNN path."""
+
+    def __init__(self, module: torch.nn.Module) -> None:
+        super().__init__()
+        self.module = module
+
+    def forward(self, *args):
+        with packed_linear(False):
+            return self.module(*args)
+
+
 def summary(times: list[float]) -> dict[str, float]:
     return {"median_ms": statistics.median(times), "min_ms": min(times), "n": len(times)}
 
@@ -112,6 +127,8 @@ def bench(
     runs = []
     for name, (ours, theirs, a, b) in build(device, dtype, valid).items():
         contenders = {"ours": (ours, a), **{k: (m, b) for k, m in theirs.items()}}
+        if device.type == "cpu" and packed_linear_enabled():
+            contenders["ours_default_linear"] = (DefaultLinears(ours), a)
         t: dict[str, list[float]] = {k: [] for k in contenders}
         for r in range(warmup + repeats):
             for who, (fn, args) in contenders.items():
@@ -183,6 +200,7 @@ def main() -> None:
         "authors_modules": "rebuilt from the reference notes (benchmarks/authors_modules.py), not their code",
         "bert_matches_transformers": check_against_transformers(),
         "timing": "round-robin ours/authors in one process; ratio = ours / authors (medians)",
+        "ours_default_linear": "ours with torch's default CPU linear (MKL) instead of the packed oneDNN one",
         "clock": args.clock,
         "runs": runs,
     }

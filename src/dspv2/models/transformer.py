@@ -18,7 +18,9 @@ Everything here is plain PyTorch on top of ``F.scaled_dot_product_attention``. C
 - Without autograd (inference) the attention projections whose inputs are the same tensor run as one
   GEMM (q, k, v in the Dense Head and the Q-former's self-attention; q, k in the readout; k, v in
   the Q-former's cross-attention) from a cached stack of their weights, rebuilt when a weight
-  changes. Same products, same sums: outputs equal the training path's up to float rounding.
+  changes; on the CPU every projection runs oneDNN's GEMM on a prepacked weight, with the FFN's
+  activation fused into it (:mod:`dspv2.models.fast_linear`). Same products: outputs equal the
+  training path's up to float rounding.
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from dspv2.models.fast_linear import PackedLinear, fused_linear
 
 Activation = Literal["gelu", "relu"]
 ACTIVATIONS: tuple[str, ...] = ("gelu", "relu")
@@ -144,38 +148,6 @@ def init_weights(
             nn.init.normal_(m.weight, std=std)
 
 
-class _WeightCache(dict):
-    """Inference copies of weights; not part of the state, not copied with the module."""
-
-    def __deepcopy__(self, memo: dict) -> _WeightCache:
-        return _WeightCache()
-
-    def __reduce__(self):
-        return (_WeightCache, ())
-
-
-def stacked_projection(
-    owner: nn.Module, name: str, linears: tuple[nn.Linear, ...]
-) -> tuple[Tensor, Tensor | None]:
-    """The weights and biases of ``linears`` stacked along their outputs, for one fused GEMM.
-
-    Cached on ``owner`` under ``name`` and rebuilt when any of the source parameters changes
-    (storage or version counter), so training between inferences never leaves it stale.
-    """
-    params = [t for lin in linears for t in (lin.weight, lin.bias) if t is not None]
-    key = tuple((t.data_ptr(), t._version, t.dtype) for t in params)
-    cache = owner.__dict__.get("_inference_weights")
-    if cache is None:
-        cache = owner.__dict__["_inference_weights"] = _WeightCache()
-    hit = cache.get(name)
-    if hit is None or hit[0] != key:
-        weight = torch.cat([lin.weight for lin in linears])
-        biases = [lin.bias for lin in linears]
-        bias = torch.cat(biases) if all(b is not None for b in biases) else None  # type: ignore[arg-type]
-        hit = cache[name] = (key, weight, bias)
-    return hit[1], hit[2]
-
-
 class MultiHeadAttention(nn.Module):
     """Multi-head attention with a key padding mask; fully padded rows return zeros instead of NaN."""
 
@@ -184,10 +156,10 @@ class MultiHeadAttention(nn.Module):
         check_heads(dim, num_heads)
         self.num_heads = num_heads
         self.dropout = dropout
-        self.q_proj = nn.Linear(dim, dim)
-        self.k_proj = nn.Linear(dim, dim)
-        self.v_proj = nn.Linear(dim, dim)
-        self.o_proj = nn.Linear(dim, dim)
+        self.q_proj = PackedLinear(dim, dim)
+        self.k_proj = PackedLinear(dim, dim)
+        self.v_proj = PackedLinear(dim, dim)
+        self.o_proj = PackedLinear(dim, dim)
 
     def forward(
         self, query: Tensor, key: Tensor, value: Tensor, key_padding_mask: Tensor | None = None
@@ -220,16 +192,14 @@ class MultiHeadAttention(nn.Module):
         """q, k, v projections; one GEMM for the inputs that are the same tensor (inference)."""
         if not torch.is_grad_enabled():
             if query is key and key is value:
-                w, b = stacked_projection(self, "qkv", (self.q_proj, self.k_proj, self.v_proj))
-                q, k, v = F.linear(query, w, b).chunk(3, dim=-1)
+                qkv = fused_linear(self, "qkv", (self.q_proj, self.k_proj, self.v_proj), query)
+                q, k, v = qkv.chunk(3, -1)
                 return q, k, v
             if query is key:
-                q, k = F.linear(query, *stacked_projection(self, "qk", (self.q_proj, self.k_proj))).chunk(
-                    2, -1
-                )
+                q, k = fused_linear(self, "qk", (self.q_proj, self.k_proj), query).chunk(2, -1)
                 return q, k, self.v_proj(value)
             if key is value:
-                k, v = F.linear(key, *stacked_projection(self, "kv", (self.k_proj, self.v_proj))).chunk(2, -1)
+                k, v = fused_linear(self, "kv", (self.k_proj, self.v_proj), key).chunk(2, -1)
                 return self.q_proj(query), k, v
         return self.q_proj(query), self.k_proj(key), self.v_proj(value)
 
@@ -239,12 +209,15 @@ class FeedForward(nn.Module):
 
     def __init__(self, dim: int, hidden: int, dropout: float = 0.0, activation: Activation = "gelu") -> None:
         super().__init__()
-        self.fc1 = nn.Linear(dim, hidden)
+        self.activation = activation
+        self.fc1 = PackedLinear(dim, hidden)
         self.act = nn.GELU() if activation == "gelu" else nn.ReLU()
         self.dropout = nn.Dropout(dropout)
-        self.fc2 = nn.Linear(hidden, dim)
+        self.fc2 = PackedLinear(hidden, dim)
 
     def forward(self, x: Tensor) -> Tensor:
+        if not torch.is_grad_enabled() and not (self.training and self.dropout.p > 0):
+            return self.fc2(fused_linear(self, "fc1", (self.fc1,), x, self.activation))
         return self.fc2(self.dropout(self.act(self.fc1(x))))
 
 

@@ -41,6 +41,7 @@ from dspv2.constants import (
     WEIGHTS_NAME,
 )
 from dspv2.embodiment import Embodiment, FeatureLayout, RotationEncoding, get_embodiment
+from dspv2.models.fast_linear import pack_linears
 from dspv2.normalization import NormalizationStats, Normalizer, NormMode
 from dspv2.observation import ObservationSpec
 from dspv2.policies.precision import Precision, check_precision, network_precision
@@ -233,6 +234,7 @@ class Policy(nn.Module, abc.ABC):
         self._queue: deque[torch.Tensor] = deque()
         self._obs_history: deque[dict[str, Any]] = deque(maxlen=config.n_obs_steps)
         self._inference_precision = "fp32"
+        self._linears_packed = False
 
     # ------------------------------------------------------------------ subclass hooks
     @abc.abstractmethod
@@ -321,6 +323,9 @@ class Policy(nn.Module, abc.ABC):
         """(B, T, F) normalized action features, what the network regresses (the training loss's space;
         :meth:`unnormalize_actions` turns them into robot actions)."""
         self.validate_batch(obs, training=False)
+        if not self._linears_packed:  # the CPU's fast inference GEMMs for every linear layer, once
+            pack_linears(self)
+            self._linears_packed = True
         obs = dict(obs)
         obs[OBS_STATE] = self.normalize(OBS_STATE, obs[OBS_STATE])
         with network_precision(self, precision or self.inference_precision):
