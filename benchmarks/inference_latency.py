@@ -16,6 +16,9 @@ Per config and device (batch 1):
   (``predict_action_chunk`` from prepared tensors) and ``chunk_with_voxelization`` (voxelization
   of the depth image plus the chunk: what a robot pays from a depth frame to actions; RGB arrives
   at the model's image size, resizing full-resolution colour images is not included);
+- ``chunk_default_linear`` (CPU): the chunk with torch's default linear (MKL sgemm for fp32)
+  instead of oneDNN on prepacked weights (:mod:`dspv2.models.fast_linear`), timed in the same
+  round-robin, and ``packed_linear_speedup_chunk`` = its median / the chunk's;
 - ``bf16_first_call_ms``: the first bf16 call, which builds the bf16 copy of the network once;
 - ``bf16_max_abs_diff``: largest |bf16 - fp32| of the network's normalized action chunk (before
   quaternion standardization, which on a random init can flip a near-zero quaternion's sign).
@@ -41,7 +44,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, sync, synthetic_head_depth, time_ms, write_result  # noqa: E402
 from dspv2 import pointcloud_jit  # noqa: E402
-from dspv2.models.fast_linear import packed_linear_enabled, set_packed_linear  # noqa: E402
+from dspv2.models.fast_linear import packed_linear, packed_linear_enabled, set_packed_linear  # noqa: E402
 from dspv2.models.vision import VisionEncoderConfig  # noqa: E402
 from dspv2.observation import cloud_voxels  # noqa: E402
 from dspv2.policies.dspv2 import DSPv2Policy  # noqa: E402
@@ -164,14 +167,23 @@ def bench(name: str, device: torch.device, precisions: list[str], repeats: int) 
         c, f = cloud_voxels(*depth_args)
         policy.predict_action_chunk(to_batch(c, f, images, state, device), precision=p)
 
+    def default_linear_chunk(p: str) -> None:
+        with packed_linear(False):
+            policy.predict_action_chunk(obs, precision=p)
+
+    compare_linear = device.type == "cpu" and packed_linear_enabled()
     chunk: dict[str, list[float]] = {p: [] for p in precisions}
     full: dict[str, list[float]] = {p: [] for p in precisions}
-    for _ in range(repeats):  # round-robin over the precisions
+    default: dict[str, list[float]] = {p: [] for p in precisions}
+    for _ in range(repeats):  # round-robin over the precisions (and the CPU's two linear paths)
         for p in precisions:
-            for store, fn, arg in ((chunk, policy.predict_action_chunk, obs), (full, from_depth, None)):
+            timed = [(chunk, lambda p=p: policy.predict_action_chunk(obs, precision=p)), (full, from_depth)]
+            if compare_linear:
+                timed.append((default, default_linear_chunk))
+            for store, fn in timed:
                 sync(device)
                 t0 = time.perf_counter()
-                fn(arg, precision=p) if arg is not None else fn(p)
+                fn(p)
                 sync(device)
                 store[p].append(1000 * (time.perf_counter() - t0))
 
@@ -184,6 +196,10 @@ def bench(name: str, device: torch.device, precisions: list[str], repeats: int) 
             "chunk_with_voxelization": summary(full[p]),
             "first_call_ms": first[p],
         }
+        if compare_linear:
+            per_precision[p]["chunk_default_linear"] = summary(default[p])
+            speedup = statistics.median(default[p]) / statistics.median(chunk[p])
+            per_precision[p]["packed_linear_speedup_chunk"] = speedup
         inputs = mods["inputs"]
     result = {
         "config": name,

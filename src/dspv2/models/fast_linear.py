@@ -92,9 +92,13 @@ def stacked_weights(
     Cached on ``owner`` under ``name`` and rebuilt when any of the source parameters changes
     (storage or version counter), so training between inferences never leaves it stale.
     """
-    params = [t for lin in linears for t in (lin.weight, lin.bias) if t is not None]
-    key = tuple((t.data_ptr(), t._version, t.dtype) for t in params)
-    name = f"{name}:packed" if packed else name  # both kept: a benchmark may alternate the paths
+    key = tuple(
+        (lin.weight.data_ptr(), lin.weight._version, lin.weight.dtype)
+        + (() if lin.bias is None else (lin.bias.data_ptr(), lin.bias._version))
+        for lin in linears
+    )
+    if packed:
+        name += ":packed"  # both kept: a benchmark may alternate the paths
     cache = _cache(owner)
     hit = cache.get(name)
     if hit is None or hit[0] != key:
@@ -154,9 +158,25 @@ class PackedLinear(nn.Linear):
     """``nn.Linear`` with the packed inference path; the same parameters and state dict."""
 
     def forward(self, x: Tensor) -> Tensor:
-        if can_pack(x, self.weight):
-            return fused_linear(self, "packed", (self,), x)
-        return F.linear(x, self.weight, self.bias)
+        w, b = self.weight, self.bias
+        if not (
+            _state["enabled"]
+            and not torch.is_grad_enabled()
+            and x.device.type == "cpu"
+            and x.dtype == w.dtype
+            and x.dtype in PACKED_DTYPES
+            and x.dim() >= 2
+            and x.numel() * self.out_features >= MIN_PACKED_MACS
+        ):
+            return F.linear(x, w, b)
+        # the per-call cost matters at these sizes: the cache check inline, without building lists
+        key = (w.data_ptr(), w._version, w.dtype, None if b is None else (b.data_ptr(), b._version))
+        cache = self.__dict__.get("_inference_weights")
+        hit = None if cache is None else cache.get("packed:packed")
+        if hit is None or hit[0] != key:
+            packed = torch.ops.mkldnn._reorder_linear_weight(w.detach(), PACK_ROWS_HINT)
+            hit = _cache(self)["packed:packed"] = (key, packed, None if b is None else b.detach())
+        return _linear_pointwise()(x, hit[1], hit[2], "none", [], "")
 
 
 def pack_linears(module: nn.Module) -> int:
