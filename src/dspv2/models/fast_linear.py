@@ -2,8 +2,8 @@
 
 PyTorch runs an fp32 ``nn.Linear`` on the CPU through MKL's sgemm. MKL picks its kernels by CPU
 vendor, and on an AMD EPYC with AVX-512 (CPU family 26, 2 cores) its products of the shapes a
-policy has at batch 1 (a few to a few hundred rows times 512 x 2048 weights) reached 19-149
-GFLOP/s, where oneDNN's on a weight reordered once into its blocked layout reached 70-348 GFLOP/s
+policy has at batch 1 (a few to a thousand rows, 512-3072 wide) reached 18-145 GFLOP/s, where
+oneDNN's on a weight reordered once into its blocked layout reached 68-339 GFLOP/s
 (`benchmarks/results/fast_linear_2026-12-24_epyc_avx512.json`). So, without autograd on the CPU, the
 layers here run ``torch.ops.mkldnn._linear_pointwise`` on a cached packed copy of the weight (the op
 torch.compile's CPU backend emits for frozen linears), optionally with the GELU fused into it. Same

@@ -19,7 +19,9 @@ fp32; on CUDA, bf16 uses the tensor cores. A CPU without AMX or AVX512-BF16 emul
 GFLOP/s), so asking for bf16 there warns once (:func:`cpu_has_fast_bf16`). On a 2-core EPYC with
 AVX512-BF16 but no AMX (CPU family 26) the paper-size DSPv2 ran 2.5x faster in bf16 (702 vs 1788 ms
 per chunk, quiet), while the small configuration, whose matrices are too small to gain, did not
-(``benchmarks/results/inference_latency_2026-12-24_epyc_avx512bf16_quiet.json``).
+(``benchmarks/results/inference_latency_2026-12-24_epyc_avx512bf16_quiet.json``). With the linear
+layers on oneDNN's packed path (:mod:`dspv2.models.fast_linear`, both precisions) the same machine
+measured 1027 ms (fp32) and 618 ms (bf16).
 """
 
 from __future__ import annotations
