@@ -1,7 +1,7 @@
 """Linear layers for CPU inference: oneDNN matrix products on prepacked weights.
 
-PyTorch runs an fp32 ``nn.Linear`` on the CPU through MKL's sgemm. MKL picks its kernels by CPU
-vendor, and on an AMD EPYC with AVX-512 (CPU family 26, 2 cores) its products of the shapes a
+PyTorch runs an fp32 ``nn.Linear`` on the CPU through MKL's sgemm (tuned for Intel CPUs). On an
+AMD EPYC with AVX-512 (CPU family 26, 2 cores) its products of the shapes a
 policy has at batch 1 (a few to a thousand rows, 512-3072 wide) reached 18-145 GFLOP/s, where
 oneDNN's on a weight reordered once into its blocked layout reached 68-339 GFLOP/s
 (`benchmarks/results/fast_linear_2026-12-24_epyc_avx512.json`). So, without autograd on the CPU, the
