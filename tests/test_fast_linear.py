@@ -153,3 +153,22 @@ def test_a_policy_packs_its_linears_on_the_first_prediction(monkeypatch):
     assert sum(type(m) is nn.Linear for m in policy.modules()) == 0
     assert sum(type(m) is PackedLinear for m in policy.modules()) >= plain
     torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
+
+
+def test_sparse_gather_gemm_on_a_packed_kernel(monkeypatch):
+    """The sparse convolutions' inference GEMM on the conv module's packed kernel: the same output
+    as on the plain kernel, and it follows the kernel's updates."""
+    from dspv2.models.sparse.torch_sparse import gather_gemm
+
+    monkeypatch.setattr(fast_linear, "MIN_PACKED_MACS", 0)
+    torch.manual_seed(0)
+    owner = nn.Module()
+    features, weight = torch.randn(50, 16), torch.randn(32, 3, 3, 3, 16)
+    table = torch.randint(0, 51, (40, 27))  # index 50 = a missing neighbour (reads zeros)
+    with torch.no_grad():
+        want = gather_gemm(features, table, weight)
+        got = gather_gemm(features, table, weight, owner)
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+        assert "gather_gemm" in owner.__dict__["_inference_weights"]
+        weight.mul_(-1.0)
+        torch.testing.assert_close(gather_gemm(features, table, weight, owner), -want, rtol=1e-5, atol=1e-5)

@@ -115,6 +115,24 @@ def stacked_weights(
     return hit[1], hit[2]
 
 
+def packed_matrix(owner: nn.Module, name: str, weight: Tensor) -> Tensor:
+    """``weight`` viewed as (its first dim, the rest flattened), in oneDNN's layout for
+    :func:`linear_packed` (a sparse convolution's (C_out, k, k, k, C_in) kernel, say); cached on
+    ``owner`` under ``name`` and rebuilt when the weight changes."""
+    key = (weight.data_ptr(), weight._version, weight.dtype)
+    cache = _cache(owner)
+    hit = cache.get(name)
+    if hit is None or hit[0] != key:
+        flat = weight.detach().reshape(weight.shape[0], -1)
+        hit = cache[name] = (key, torch.ops.mkldnn._reorder_linear_weight(flat, PACK_ROWS_HINT))
+    return hit[1]
+
+
+def linear_packed(x: Tensor, packed: Tensor, bias: Tensor | None = None) -> Tensor:
+    """``x @ W^T (+ bias)`` for ``packed`` from :func:`packed_matrix` (no autograd; CPU)."""
+    return _linear_pointwise()(x, packed, bias, "none", [], "")
+
+
 def can_pack(x: Tensor, weight: Tensor, outputs: int | None = None) -> bool:
     """Whether this call takes the packed path: enabled, no autograd, CPU, fp32/bf16 alike, and a
     product of at least ``MIN_PACKED_MACS`` (``outputs``: the stacked weight's rows, if stacked)."""

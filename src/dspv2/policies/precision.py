@@ -20,8 +20,9 @@ GFLOP/s), so asking for bf16 there warns once (:func:`cpu_has_fast_bf16`). On a 
 AVX512-BF16 but no AMX (CPU family 26) the paper-size DSPv2 ran 2.5x faster in bf16 (702 vs 1788 ms
 per chunk, quiet), while the small configuration, whose matrices are too small to gain, did not
 (``benchmarks/results/inference_latency_2026-12-24_epyc_avx512bf16_quiet.json``). With the linear
-layers on oneDNN's packed path (:mod:`dspv2.models.fast_linear`, both precisions) the same machine
-measured 1027 ms (fp32) and 618 ms (bf16).
+layers and sparse convolutions on oneDNN's packed path (:mod:`dspv2.models.fast_linear`, both
+precisions) the same machine measured 1203 ms (fp32) and 756 ms (bf16) in one round-robin with the
+default path's 2038 and 806 ms.
 """
 
 from __future__ import annotations

@@ -118,7 +118,7 @@ class SubMConv3d(_SparseConv):
     def forward(self, x: Any) -> Any:
         self._check_input(x)
         if _is_torch_backend(x):
-            return subm_conv3d(x, self.weight)
+            return subm_conv3d(x, self.weight, owner=self)
         return self._spconv._conv_forward(self.training, x, self.weight, None)
 
 
@@ -135,7 +135,7 @@ class DownConv3d(_SparseConv):
     def forward(self, x: Any) -> Any:
         self._check_input(x)
         if _is_torch_backend(x):
-            return down_conv3d(x, self.weight)
+            return down_conv3d(x, self.weight, owner=self)
         if any(int(s) % 2 for s in x.spatial_shape):
             # spconv would silently drop the voxels on the far border of an odd-sized grid
             shape = list(x.spatial_shape)

@@ -40,9 +40,10 @@ import itertools
 from dataclasses import dataclass, field
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from dspv2 import pointcloud_jit
+from dspv2.models.fast_linear import can_pack, linear_packed, packed_matrix
 
 
 @dataclass
@@ -246,14 +247,19 @@ def subm_neighbors(x: SparseTensor, kernel_size: int) -> Tensor:
     return table
 
 
-def gather_gemm(features: Tensor, table: Tensor, weight: Tensor) -> Tensor:
+def gather_gemm(features: Tensor, table: Tensor, weight: Tensor, owner: nn.Module | None = None) -> Tensor:
     """``out[o] = sum_j W_j · features[table[o, j]]`` (rows equal to M read zeros).
 
     features (M, C_in); table (M_out, K) int64; weight (C_out, K, C_in) or its KRSC form. One GEMM
-    per chunk of output rows against the flattened weight; works in any floating dtype.
+    per chunk of output rows against the flattened weight; works in any floating dtype. With an
+    ``owner`` (the conv module) the CPU's GEMMs run on a packed copy of the weight cached there
+    (:mod:`dspv2.models.fast_linear`; same products, float rounding aside).
     """
     m, c = features.shape
     k = table.shape[1]
+    packed = None
+    if owner is not None and can_pack(features, weight, weight.shape[0] * k):
+        packed = packed_matrix(owner, "gather_gemm", weight)
     w = weight.reshape(weight.shape[0], k * c).t()
     padded = torch.cat([features, features.new_zeros((1, c))])
     out = features.new_empty((table.shape[0], weight.shape[0]))
@@ -261,7 +267,10 @@ def gather_gemm(features: Tensor, table: Tensor, weight: Tensor) -> Tensor:
     for start in range(0, table.shape[0], step):
         rows = table[start : start + step]
         cols = padded.index_select(0, rows.reshape(-1)).view(rows.shape[0], k * c)
-        torch.mm(cols, w, out=out[start : start + step])
+        if packed is not None:
+            out[start : start + step] = linear_packed(cols, packed)
+        else:
+            torch.mm(cols, w, out=out[start : start + step])
     return out
 
 
@@ -299,15 +308,18 @@ def subm_pairs(x: SparseTensor, kernel_size: int) -> list[tuple[Tensor, Tensor] 
     return pairs
 
 
-def subm_conv3d(x: SparseTensor, weight: Tensor, bias: Tensor | None = None) -> SparseTensor:
-    """Submanifold convolution; weight (C_out, k, k, k, C_in) with k odd. Output sites = input sites."""
+def subm_conv3d(
+    x: SparseTensor, weight: Tensor, bias: Tensor | None = None, owner: nn.Module | None = None
+) -> SparseTensor:
+    """Submanifold convolution; weight (C_out, k, k, k, C_in) with k odd. Output sites = input sites.
+    ``owner``: the module to cache the inference GEMM's packed weight on (see :func:`gather_gemm`)."""
     k = weight.shape[1]
     if k % 2 != 1:
         raise ValueError(f"submanifold kernel size must be odd, got {k}")
     _check_weight(x, weight, k)
     feats = x.features
     if not torch.is_grad_enabled():
-        out = gather_gemm(feats, subm_neighbors(x, k), weight)
+        out = gather_gemm(feats, subm_neighbors(x, k), weight, owner)
         return x.replace_feature(out if bias is None else out + bias)
     w = weight.reshape(weight.shape[0], k**3, weight.shape[-1])  # (C_out, K, C_in)
     out = feats @ w[:, k**3 // 2].t()
@@ -320,14 +332,17 @@ def subm_conv3d(x: SparseTensor, weight: Tensor, bias: Tensor | None = None) -> 
     return x.replace_feature(out)
 
 
-def down_conv3d(x: SparseTensor, weight: Tensor, bias: Tensor | None = None) -> SparseTensor:
-    """Kernel-2 stride-2 convolution; weight (C_out, 2, 2, 2, C_in). Output sites unique(floor(c / 2))."""
+def down_conv3d(
+    x: SparseTensor, weight: Tensor, bias: Tensor | None = None, owner: nn.Module | None = None
+) -> SparseTensor:
+    """Kernel-2 stride-2 convolution; weight (C_out, 2, 2, 2, C_in). Output sites unique(floor(c / 2)).
+    ``owner``: as in :func:`subm_conv3d`."""
     _check_weight(x, weight, 2)
     feats, idx = x.features, x.indices
     m = down_map(x)
     out_idx, inverse, out_shape = m.out_indices, m.inverse, m.out_shape
     if not torch.is_grad_enabled():
-        out = gather_gemm(feats, m.children, weight)
+        out = gather_gemm(feats, m.children, weight, owner)
         out = out if bias is None else out + bias
         return SparseTensor(out, out_idx, out_shape, x.batch_size)
     w = weight.reshape(weight.shape[0], 8, weight.shape[-1])  # kernel index = 4 kx + 2 ky + kz
