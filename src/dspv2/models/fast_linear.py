@@ -177,15 +177,7 @@ class PackedLinear(nn.Linear):
 
     def forward(self, x: Tensor) -> Tensor:
         w, b = self.weight, self.bias
-        if not (
-            _state["enabled"]
-            and not torch.is_grad_enabled()
-            and x.device.type == "cpu"
-            and x.dtype == w.dtype
-            and x.dtype in PACKED_DTYPES
-            and x.dim() >= 2
-            and x.numel() * self.out_features >= MIN_PACKED_MACS
-        ):
+        if not can_pack(x, w, self.out_features):
             return F.linear(x, w, b)
         # the per-call cost matters at these sizes: the cache check inline, without building lists
         key = (w.data_ptr(), w._version, w.dtype, None if b is None else (b.data_ptr(), b._version))
