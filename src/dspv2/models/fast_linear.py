@@ -12,13 +12,15 @@ product, same fp32 arithmetic; only the order of the sums differs (outputs agree
 
 The packed copy is cached on the module (not in its state, not copied with it) and rebuilt when the
 source weight changes (storage or version counter), like the stacked q/k/v weights. It costs the
-weight's memory once more. :func:`set_packed_linear` turns the path off process-wide (benchmarks
-compare both; a build without oneDNN never takes it).
+weight's memory once more. :func:`set_packed_linear` (or ``DSPV2_PACKED_LINEAR=0`` in the
+environment) turns the path off process-wide (benchmarks compare both; a build without oneDNN never
+takes it).
 """
 
 from __future__ import annotations
 
 import functools
+import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -41,7 +43,8 @@ def _available() -> bool:
     return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
 
 
-_state = {"enabled": _available()}
+# DSPV2_PACKED_LINEAR=0 starts a process on torch's default path (to reproduce results from before it)
+_state = {"enabled": _available() and os.environ.get("DSPV2_PACKED_LINEAR", "1") != "0"}
 
 
 def packed_linear_enabled() -> bool:
