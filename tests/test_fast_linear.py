@@ -39,7 +39,7 @@ def test_packed_linear_equals_f_linear_and_only_without_autograd():
         with torch.no_grad():
             got = lin(x)
         torch.testing.assert_close(got, F.linear(x, lin.weight, lin.bias), rtol=1e-5, atol=1e-5)
-    assert _packed_entries(lin) == ["packed:packed"]
+    assert _packed_entries(lin) == ["weight:packed"]
     # with autograd: F.linear itself, bit for bit, and the gradient flows
     x = torch.randn(3, 512, requires_grad=True)
     y = lin(x)
@@ -169,6 +169,6 @@ def test_sparse_gather_gemm_on_a_packed_kernel(monkeypatch):
         want = gather_gemm(features, table, weight)
         got = gather_gemm(features, table, weight, owner)
         torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
-        assert "gather_gemm" in owner.__dict__["_inference_weights"]
+        assert _packed_entries(owner) == ["gather_gemm:packed"]
         weight.mul_(-1.0)
         torch.testing.assert_close(gather_gemm(features, table, weight, owner), -want, rtol=1e-5, atol=1e-5)

@@ -179,17 +179,9 @@ class PackedLinear(nn.Linear):
     """``nn.Linear`` with the packed inference path; the same parameters and state dict."""
 
     def forward(self, x: Tensor) -> Tensor:
-        w, b = self.weight, self.bias
-        if not can_pack(x, w, self.out_features):
-            return F.linear(x, w, b)
-        # the per-call cost matters at these sizes: the cache check inline, without building lists
-        key = (w.data_ptr(), w._version, w.dtype, None if b is None else (b.data_ptr(), b._version))
-        cache = self.__dict__.get("_inference_weights")
-        hit = None if cache is None else cache.get("packed:packed")
-        if hit is None or hit[0] != key:
-            packed = torch.ops.mkldnn._reorder_linear_weight(w.detach(), PACK_ROWS_HINT)
-            hit = _cache(self)["packed:packed"] = (key, packed, None if b is None else b.detach())
-        return _linear_pointwise()(x, hit[1], hit[2], "none", [], "")
+        if not can_pack(x, self.weight, self.out_features):
+            return F.linear(x, self.weight, self.bias)
+        return linear_packed(x, packed_matrix(self, "weight:packed", self.weight), self.bias)
 
 
 def pack_linears(module: nn.Module) -> int:

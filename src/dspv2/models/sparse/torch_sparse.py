@@ -259,7 +259,7 @@ def gather_gemm(features: Tensor, table: Tensor, weight: Tensor, owner: nn.Modul
     k = table.shape[1]
     packed = None
     if owner is not None and can_pack(features, weight, weight.shape[0] * k):
-        packed = packed_matrix(owner, "gather_gemm", weight)
+        packed = packed_matrix(owner, "gather_gemm:packed", weight)
     w = weight.reshape(weight.shape[0], k * c).t()
     padded = torch.cat([features, features.new_zeros((1, c))])
     out = features.new_empty((table.shape[0], weight.shape[0]))

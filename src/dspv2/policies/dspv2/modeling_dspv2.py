@@ -129,7 +129,7 @@ class DSPv2Model(DSPv2Encoder):
         for_loss = self.object_head.pool_for_loss(scene, scene_mask, objects) if self.training else objects
         if not self.cfg.object_aux.as_condition:
             return cond, mask, for_loss
-        cond = torch.cat([cond[:, :-1], objects, cond[:, -1:]], 1)
+        cond = torch.cat([scene, objects, cond[:, -1:]], 1)
         if mask is not None:
             no_pad = torch.zeros(objects.shape[:2], dtype=torch.bool, device=mask.device)
             mask = torch.cat([mask[:, :-1], no_pad, mask[:, -1:]], 1)
