@@ -7,7 +7,13 @@ from pathlib import Path
 
 import pytest
 
-from dspv2.evaluation.compare import CompareConfig, cache_settings, policy_preset, run_compare
+from dspv2.evaluation.compare import (
+    CompareConfig,
+    cache_settings,
+    policy_preset,
+    recorded_episodes,
+    run_compare,
+)
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 
@@ -61,3 +67,14 @@ def test_compare_two_methods_writes_the_paper_table(tmp_path):
         )
         assert state["step"] == run["steps"], name
         assert run["execution"] == "ensemble"
+    # a later campaign can train on these recorded demonstrations instead of collecting its own
+    recorded = tmp_path / "cmp" / "PickAndPlace" / "episodes"
+    linked = recorded_episodes(recorded, "PickAndPlace", 2, tmp_path / "again" / "episodes")
+    assert sorted(p.name for p in linked.iterdir()) == sorted(p.name for p in recorded.iterdir())
+    assert all(p.is_symlink() for p in linked.iterdir())
+    with pytest.raises(ValueError, match="holds 2 episode files, the campaign needs 3"):
+        recorded_episodes(recorded, "PickAndPlace", 3, tmp_path / "x")
+    with pytest.raises(ValueError, match="not Sort"):
+        recorded_episodes(recorded, "Sort", 2, tmp_path / "y")
+    with pytest.raises(ValueError, match="eval_workers"):
+        CompareConfig(eval_workers=0)

@@ -83,6 +83,27 @@ def test_evaluate_one_episode_writes_reports_and_resumes(tmp_path):
     assert json.loads((tmp_path / "eval" / "eval.json").read_text())["checkpoint"].endswith("ckpt")
 
 
+def test_evaluation_workers_give_the_same_episodes(tmp_path):
+    """Episodes shared out to worker processes: each depends only on its seed, so the records equal
+    the single-process campaign's; a campaign resumes across worker counts (workers is no result)."""
+    from tests_helpers import tiny_dspv2_policy
+
+    tiny_dspv2_policy(image=28).save_pretrained(tmp_path / "ckpt")
+    base = dict(checkpoint=str(tmp_path / "ckpt"), max_steps=8, videos=1, progress=False)
+    one = evaluate(EvalConfig(**base, episodes=3, out=str(tmp_path / "one")))
+    two = evaluate(EvalConfig(**base, episodes=2, workers=2, out=str(tmp_path / "two")))
+    more = evaluate(EvalConfig(**base, episodes=3, workers=1, out=str(tmp_path / "two")))  # resumes
+
+    def outcome(r):
+        return {k: v for k, v in r.items() if k not in ("wall_s", "inference_ms_mean")}
+
+    assert [outcome(r) for r in more["episodes"]] == [outcome(r) for r in one["episodes"]]
+    assert more["episodes"][:2] == two["episodes"]  # the two workers' episodes were kept, not re-run
+    assert (tmp_path / "two" / "videos" / "episode_100000.mp4").is_file()  # written by a worker
+    with pytest.raises(ValueError, match="workers"):
+        EvalConfig(workers=0)
+
+
 def test_bar_chart_all_or_nothing(tmp_path):
     from dspv2.evaluation.report import bar_chart
 

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from dspv2 import pointcloud_jit
 from dspv2.configs import ConfigError, from_dict
 from dspv2.geometry import invert_transform, pose_to_matrix, quat_from_axis_angle, transform_points
 from dspv2.pointcloud import (
@@ -199,6 +200,23 @@ def test_farthest_point_sampling_with_n_at_least_n_points():
     np.testing.assert_array_equal(idx[10:20], idx[:10])
     with pytest.raises(ValueError, match="empty"):
         farthest_point_sample(np.zeros((0, 3)), 4)
+
+
+@pytest.mark.skipif(not pointcloud_jit.HAVE_NUMBA, reason="numba not installed")
+def test_farthest_point_sampling_compiled_equals_numpy(monkeypatch):
+    """DP3's points: the compiled loop picks the same indices in the same order as numpy's, ties
+    (duplicated points, an equidistant grid) included, from any start."""
+    rng = np.random.default_rng(1)
+    cloud = rng.normal(size=(3000, 6)).astype(np.float32)
+    cloud[1500:2000, :3] = cloud[:500, :3]  # exact duplicates: equal distances
+    grid = np.stack(np.meshgrid(*[np.arange(6.0)] * 3), -1).reshape(-1, 3)  # many equidistant points
+    for pts, n, start in [(cloud, 512, 7), (cloud, 3500, 0), (grid, 100, 5), (grid[:4], 3, 1)]:
+        monkeypatch.setenv("DSPV2_JIT", "1")
+        _, fast = farthest_point_sample(pts, n, start=start, return_indices=True)
+        monkeypatch.setenv("DSPV2_JIT", "0")
+        _, slow = farthest_point_sample(pts, n, start=start, return_indices=True)
+        np.testing.assert_array_equal(fast, slow)
+        assert len(fast) == n
 
 
 def test_random_sample_with_and_without_replacement():

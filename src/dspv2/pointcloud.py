@@ -433,15 +433,20 @@ def farthest_point_sample(
         first = int(start)
     else:
         raise ValueError(f"start must be an index in [0, {num}) or a numpy Generator, got {start!r}")
-    xyz = points[:, :3].astype(np.float64)
+    xyz = np.ascontiguousarray(points[:, :3], dtype=np.float64)
     k = min(n, num)
-    idx = np.empty(k, np.int64)
-    min_dist = np.full(num, np.inf)
-    far = first
-    for i in range(k):
-        idx[i] = far
-        min_dist = np.minimum(min_dist, np.sum((xyz - xyz[far]) ** 2, axis=1))
-        far = int(np.argmax(min_dist))
+    from dspv2 import pointcloud_jit
+
+    if pointcloud_jit.available():  # the same indices, ~10x faster (preprocessing DP3's cache)
+        idx = pointcloud_jit.farthest_point_order(xyz, k, first)
+    else:
+        idx = np.empty(k, np.int64)
+        min_dist = np.full(num, np.inf)
+        far = first
+        for i in range(k):
+            idx[i] = far
+            min_dist = np.minimum(min_dist, np.sum((xyz - xyz[far]) ** 2, axis=1))
+            far = int(np.argmax(min_dist))
     if n > k:
         idx = np.resize(idx, n)
     return (points[idx], idx) if return_indices else points[idx]

@@ -1,5 +1,6 @@
 """Compiled point-cloud kernels (numba): depth -> voxels, bit-identical to the numpy path, and the
-sparse encoder's farthest point sampling of tokens, index-identical to its torch loop.
+sparse encoder's farthest point sampling of tokens, index-identical to its torch loop, and the
+farthest point sampling of DP3's / WB-VIMA's points, index-identical to the numpy loop.
 
 Why: a robot's 1280x720 head depth is ~0.9 M pixels, and the numpy pipeline in
 :mod:`dspv2.pointcloud` walks them about twenty times (mask, gathers, per-axis arithmetic, crop,
@@ -47,6 +48,11 @@ def kernels():
 def farthest_point_indices(p: np.ndarray, k: int) -> np.ndarray:
     """Compiled farthest point sampling of float32 (N, 3) points (unsorted indices; see the kernel)."""
     return kernels().farthest_point_indices(p, k)
+
+
+def farthest_point_order(xyz: np.ndarray, k: int, first: int) -> np.ndarray:
+    """Compiled :func:`dspv2.pointcloud.farthest_point_sample` order (float64 (N, 3), index-identical)."""
+    return kernels().farthest_point_order(xyz, k, first)
 
 
 @functools.lru_cache(maxsize=8)
@@ -116,4 +122,5 @@ def warm_up() -> float:
     # the argument types process_depth_to_voxels passes (Python int stride and max units, floats)
     depth_voxels(depth, 1, 3000, 1000.0, *tables, *box, 0.01, 4, 1 << 16, lambda cols, size: None)
     farthest_point_indices(np.zeros((3, 3), np.float32), 2)
+    farthest_point_order(np.zeros((3, 3)), 2, 0)
     return time.perf_counter() - t0

@@ -150,3 +150,30 @@ def farthest_point_indices(p, k):
                 nxt = i
         last = nxt
     return chosen
+
+
+@numba.njit(cache=True, nogil=True)
+def farthest_point_order(xyz, k, first):
+    """:func:`dspv2.pointcloud.farthest_point_sample`'s loop on float64 (N, 3) points from ``first``:
+    the same float64 squared distances (dx² + dy²) + dz², the running minimum, the first maximum
+    (``np.argmax``'s rule), so the same indices in the same order."""
+    n = xyz.shape[0]
+    chosen = np.empty(k, np.int64)
+    dist = np.full(n, np.inf)
+    far = first
+    for j in range(k):
+        chosen[j] = far
+        best = -1.0
+        nxt = 0
+        for i in range(n):
+            dx = xyz[i, 0] - xyz[far, 0]
+            dy = xyz[i, 1] - xyz[far, 1]
+            dz = xyz[i, 2] - xyz[far, 2]
+            d = (dx * dx + dy * dy) + dz * dz
+            if d < dist[i]:
+                dist[i] = d
+            if dist[i] > best:
+                best = dist[i]
+                nxt = i
+        far = nxt
+    return chosen

@@ -45,6 +45,9 @@ def main(argv: list[str]) -> int:
     )
     p.add_argument("--precision", choices=["fp32", "bf16"], help="inference precision (default fp32)")
     p.add_argument("--videos", type=int)
+    p.add_argument(
+        "--workers", type=int, help="episodes in this many processes (--threads is shared among them)"
+    )
     p.add_argument("--out", help="output folder")
     p.add_argument("--config", help="YAML with EvalConfig fields")
     p.add_argument(
@@ -57,7 +60,7 @@ def main(argv: list[str]) -> int:
 
     overrides = [f"checkpoint={args.checkpoint}", *args.overrides]
     keys = ("task", "variant", "episodes", "seed", "execution", "latency_ms", "request_at", "blend_steps")
-    for key in (*keys, "precision", "videos", "out"):
+    for key in (*keys, "precision", "videos", "workers", "out"):
         if getattr(args, key) is not None:
             overrides.append(f"{key}={getattr(args, key)}")
     cfg = load_config(EvalConfig, args.config, overrides)

@@ -26,6 +26,7 @@ from typing import Any, Literal
 
 from dspv2.configs import ConfigError, load_config, to_dict
 from dspv2.evaluation.report import write_json
+from dspv2.threads import add_threads_argument, configure_threads
 
 # the paper's generalization test of each task (Table "Generalization Tests")
 PAPER_VARIANTS: dict[str, list[str]] = {
@@ -54,6 +55,13 @@ class CompareConfig:
             method's step time is measured over ``calibration_steps`` steps on its cache, and its
             run gets ``train_minutes / step time`` steps (saved, so a resumed campaign keeps them).
         execution: how every method's chunks are executed in evaluation (recorded in each result).
+        episodes: train on demonstrations recorded before (a folder of episode files, e.g. those of
+            the CPU benchmark recipe) instead of collecting ``demos`` into ``out``; the first
+            ``demos`` of them are used.
+        after_success_steps: record this many frames past each demonstration's success.
+        drop_tail / label_only_tail: the dataset's handling of those frames, for every method
+            (:class:`dspv2.data.dataset.DatasetConfig`).
+        eval_workers: evaluation processes per setting (episodes shared out; one torch thread each).
     """
 
     tasks: list[str] = field(default_factory=lambda: ["PickAndPlace"])
@@ -75,8 +83,18 @@ class CompareConfig:
     train_minutes: float | None = None
     calibration_steps: int = 12
     execution: Literal["ensemble", "open_loop", "async"] = "ensemble"
+    episodes: str | None = None
+    after_success_steps: int = 0
+    drop_tail: int = 0
+    label_only_tail: int = 0
+    eval_workers: int = 1
 
     def __post_init__(self) -> None:
+        for name in ("after_success_steps", "drop_tail", "label_only_tail"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.eval_workers < 1:
+            raise ValueError(f"eval_workers must be >= 1, got {self.eval_workers}")
         if self.train_minutes is not None and not self.train_minutes > 0:
             raise ValueError(f"train_minutes must be > 0, got {self.train_minutes}")
         if self.calibration_steps < 4:
@@ -159,6 +177,30 @@ def budget_steps(tcfg: Any, minutes: float, calibration_steps: int, record: Path
     return out
 
 
+def recorded_episodes(source: Path, task: str, demos: int, link: Path) -> Path:
+    """The first ``demos`` episode files of ``source`` (recorded before, for ``task``), linked into
+    ``link`` so that every cache of the campaign is built from exactly those files."""
+    from dspv2.data.episode import EpisodeReader, list_episodes
+
+    files = list_episodes(source)[:demos]
+    if len(files) < demos:
+        raise ValueError(f"episodes: {source} holds {len(files)} episode files, the campaign needs {demos}")
+    for f in files:
+        with EpisodeReader(f, validate=False) as ep:
+            if ep.task != task:
+                raise ValueError(f"episodes: {f} is a {ep.task} demonstration, not {task}")
+    link.mkdir(parents=True, exist_ok=True)
+    extra = sorted({p.name for p in list_episodes(link)} - {f.name for f in files})
+    if extra:
+        raise ValueError(f"episodes: {link} already holds other episode files ({extra[:3]} ...)")
+    for f in files:
+        target = link / f.name
+        if not target.exists():
+            target.symlink_to(f.resolve())
+    print(f"== {task}: {demos} recorded demonstrations from {source} (linked in {link})")
+    return link
+
+
 def run_compare(cfg: CompareConfig) -> dict[str, Any]:
     from dspv2.data.dataset import DatasetConfig
     from dspv2.data.preprocess import PreprocessConfig, preprocess
@@ -177,10 +219,23 @@ def run_compare(cfg: CompareConfig) -> dict[str, Any]:
     image_size = cfg.image_size or max((width_covering(h, w) for h, w in sizes), default=128)
     results: dict[str, Any] = {"config": to_dict(cfg), "tasks": {}}
     for task in cfg.tasks:
-        episodes = out / task / "episodes"
-        print(f"== {task}: {cfg.demos} demonstrations -> {episodes}")
-        collect(task, cfg.demos, episodes, image_size=image_size, workers=cfg.workers)
+        if cfg.episodes is not None:
+            episodes = recorded_episodes(Path(cfg.episodes), task, cfg.demos, out / task / "episodes")
+        else:
+            episodes = out / task / "episodes"
+            print(f"== {task}: {cfg.demos} demonstrations -> {episodes}")
+            collect(
+                task,
+                cfg.demos,
+                episodes,
+                image_size=image_size,
+                workers=cfg.workers,
+                after_success_steps=cfg.after_success_steps,
+            )
         task_result: dict[str, Any] = {}
+        # first every method's cache and time budget, so that all step times are measured in the
+        # same (quiet) minutes at the campaign's start, not beside another method's evaluation
+        planned: dict[str, tuple[Any, Path, dict[str, Any] | None]] = {}
         for name, pcfg in presets.items():
             settings = cache_settings(pcfg)
             cache = out / task / f"cache-{_key(settings)}"
@@ -198,12 +253,16 @@ def run_compare(cfg: CompareConfig) -> dict[str, Any]:
                 )
             )
             run_name = f"{name}-{cfg.size}"
-            run_dir = out / task / run_name
             ema_decay = getattr(type(pcfg), "recommended_ema_decay", None)  # DP / DP3 train with EMA
             tcfg = TrainConfig(
                 policy=pcfg,
                 ema=EMAConfig(enabled=ema_decay is not None, decay=ema_decay or 0.999),
-                dataset=DatasetConfig(cache_dir=str(cache), val_fraction=0.1),
+                dataset=DatasetConfig(
+                    cache_dir=str(cache),
+                    val_fraction=0.1,
+                    drop_tail=cfg.drop_tail,
+                    label_only_tail=cfg.label_only_tail,
+                ),
                 output_dir=str(out / task),
                 run_name=run_name,
                 seed=cfg.seed,
@@ -223,6 +282,9 @@ def run_compare(cfg: CompareConfig) -> dict[str, Any]:
                 tcfg = dataclasses.replace(
                     tcfg, steps=steps, save_freq=max(100, steps // 5), val_freq=max(100, steps // 5)
                 )
+            planned[name] = (tcfg, cache, budget)
+        for name, (tcfg, cache, budget) in planned.items():
+            run_dir = out / task / tcfg.run_name
             ckpt = last_checkpoint(run_dir)
             if ckpt is not None:
                 check_same_run(run_dir, tcfg)  # reuse a run only if it was trained with these settings
@@ -254,6 +316,7 @@ def run_compare(cfg: CompareConfig) -> dict[str, Any]:
                         max_steps=cfg.eval_max_steps,
                         videos=cfg.videos,
                         execution=cfg.execution,
+                        workers=cfg.eval_workers,
                         out=str(run_dir / "eval" / label),
                     )
                 )
@@ -321,6 +384,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--out")
     p.add_argument("--config", help="YAML with CompareConfig fields")
     p.add_argument("overrides", nargs="*", help="dotted overrides, e.g. steps=500 eval_episodes=10")
+    add_threads_argument(p)
     args = p.parse_args(argv)
     data: dict[str, Any] = {
         k: getattr(args, k) for k in ("tasks", "policies", "size", "out") if getattr(args, k)
@@ -329,6 +393,7 @@ def main(argv: list[str]) -> int:
         cfg = load_config(
             CompareConfig, args.config, [f"{k}={json.dumps(v)}" for k, v in data.items()] + args.overrides
         )
+        configure_threads(args.threads)
         results = run_compare(cfg)
     except (ConfigError, FileNotFoundError, ValueError, KeyError) as err:
         print(f"dspv2 compare: {err}", file=sys.stderr)

@@ -65,6 +65,9 @@ class EvalConfig:
         videos: record this many episodes as mp4.
         out: output folder (default ``<run or checkpoint>/eval/<task>[-<variant>]``).
         precision: ``fp32`` (reference) or ``bf16`` inference (see :mod:`dspv2.policies.precision`).
+        workers: run the episodes in this many processes (each loads the policy and builds one
+            environment, with an equal share of this process's torch threads); an episode depends
+            only on its seed, so the results do not depend on the worker count.
     """
 
     checkpoint: str = ""
@@ -84,6 +87,7 @@ class EvalConfig:
     device: Literal["auto", "cpu", "cuda"] = "auto"
     precision: Literal["fp32", "bf16"] = "fp32"
     env_kwargs: dict[str, Any] = field(default_factory=dict)
+    workers: int = 1
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -98,10 +102,12 @@ class EvalConfig:
             or (self.request_at is not None and self.request_at < 1)
         ):
             raise ValueError("latency_ms and blend_steps must be >= 0, request_at >= 1")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
 
 
 # EvalConfig fields that do not change an episode's outcome (a campaign may resume across them)
-_NOT_RESULTS = frozenset({"episodes", "videos", "progress", "out", "checkpoint"})
+_NOT_RESULTS = frozenset({"episodes", "videos", "progress", "out", "checkpoint", "workers"})
 
 
 def default_output_dir(ckpt: Path) -> Path:
@@ -234,8 +240,9 @@ def sim_render_width(spec: ObservationSpec) -> int:
     return w
 
 
-def evaluate(cfg: EvalConfig) -> dict[str, Any]:
-    """Run (or resume) an evaluation campaign; returns the summary written to ``eval.json``."""
+def _open_campaign(cfg: EvalConfig) -> tuple[Path, str, Policy, Any, ObservationProcessor]:
+    """The checked checkpoint, its fingerprint, the loaded policy, the environment and the
+    observation processor of a campaign (in the campaign's process and in each worker)."""
     import gymnasium as gym
 
     import dspv2.sim  # noqa: F401  (registers dspv2/<Task>-v0)
@@ -265,29 +272,82 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
         policy.config.n_action_steps = cfg.n_action_steps
         policy.config.__post_init__()
     spec = policy.config.observation
-    name = cfg.task + (f"-{cfg.variant}" if cfg.variant else "")
-    out = Path(cfg.out) if cfg.out else default_output_dir(ckpt) / name
-    out.mkdir(parents=True, exist_ok=True)
     env_kwargs = {"image_size": sim_render_width(spec), **cfg.env_kwargs}
     if cfg.variant:
         env_kwargs["variant"] = cfg.variant
     env = gym.make(f"dspv2/{cfg.task}-v0", **env_kwargs)
     processor = ObservationProcessor(spec, device)  # the simulator is trusted: no robot limits
+    return ckpt, fingerprint, policy, env, processor
 
+
+def _episode_with_video(
+    env: Any,
+    policy: Policy,
+    processor: ObservationProcessor,
+    seed: int,
+    cfg: EvalConfig,
+    out: Path,
+    video: bool,
+) -> dict[str, Any]:
+    record, frames = run_episode(env, policy, processor, seed, cfg, record=video)
+    if frames:
+        path = out / "videos" / f"episode_{seed}.mp4"
+        write_episode_video(frames, record, path, fps=env.metadata.get("render_fps", 10))
+    return record
+
+
+_WORKER: dict[str, Any] = {}  # an evaluation worker's campaign (policy, environment, settings)
+
+
+def _init_eval_worker(cfg: EvalConfig, out: str, threads: int) -> None:
+    torch.set_num_threads(threads)
+    _, _, policy, env, processor = _open_campaign(cfg)
+    _WORKER.update(cfg=cfg, out=Path(out), policy=policy, env=env, processor=processor)
+
+
+def _eval_worker_episode(job: tuple[int, bool]) -> dict[str, Any]:
+    seed, video = job
+    w = _WORKER
+    return _episode_with_video(w["env"], w["policy"], w["processor"], seed, w["cfg"], w["out"], video)
+
+
+def evaluate(cfg: EvalConfig) -> dict[str, Any]:
+    """Run (or resume) an evaluation campaign; returns the summary written to ``eval.json``."""
+    from dspv2.workers import parallel_map
+
+    ckpt, fingerprint, policy, env, processor = _open_campaign(cfg)
+    name = cfg.task + (f"-{cfg.variant}" if cfg.variant else "")
+    out = Path(cfg.out) if cfg.out else default_output_dir(ckpt) / name
+    out.mkdir(parents=True, exist_ok=True)
     result_path = out / "eval.json"
     done = _resumable_results(result_path, cfg, ckpt, fingerprint)
     seeds = [cfg.seed + i for i in range(cfg.episodes)]
-    bar = tqdm(seeds, desc=f"eval {name}", unit="ep", disable=not cfg.progress)
-    for i, seed in enumerate(bar):
-        if seed not in done:
-            record, frames = run_episode(env, policy, processor, seed, cfg, record=i < cfg.videos)
-            done[seed] = record
-            if frames:
-                video = out / "videos" / f"episode_{seed}.mp4"
-                write_episode_video(frames, record, video, fps=env.metadata.get("render_fps", 10))
-            summary = _summary(cfg, ckpt, fingerprint, [done[s] for s in seeds if s in done], name)
-            write_json(summary, result_path)
+    jobs = [(seed, i < cfg.videos) for i, seed in enumerate(seeds) if seed not in done]
+    bar = tqdm(total=len(seeds), initial=len(seeds) - len(jobs), desc=f"eval {name}", unit="ep",
+               disable=not cfg.progress)  # fmt: skip
+    if cfg.workers > 1 and len(jobs) > 1:
+        env.close()  # the workers build their own
+        threads = max(1, torch.get_num_threads() // cfg.workers)
+        finished = (
+            (seed, record)
+            for (seed, _), record in parallel_map(
+                _eval_worker_episode,
+                jobs,
+                cfg.workers,
+                initializer=_init_eval_worker,
+                initargs=(cfg, str(out), threads),
+                what="episode",
+            )  # fmt: skip
+        )
+    else:
+        finished = ((s, _episode_with_video(env, policy, processor, s, cfg, out, v)) for s, v in jobs)
+    for seed, record in finished:
+        done[seed] = record  # every finished episode is on disk at once (the campaign resumes)
+        summary = _summary(cfg, ckpt, fingerprint, [done[s] for s in seeds if s in done], name)
+        write_json(summary, result_path)
+        bar.update(1)
         bar.set_postfix(success=f"{np.mean([done[s]['success'] for s in seeds if s in done]):.2f}")
+    bar.close()
     env.close()
     summary = _summary(cfg, ckpt, fingerprint, [done[s] for s in seeds], name)
     write_json(summary, result_path)
