@@ -6,9 +6,11 @@ import json
 from pathlib import Path
 
 import pytest
+import yaml
 
 from dspv2.evaluation.compare import (
     CompareConfig,
+    FinetuneStage,
     cache_settings,
     policy_preset,
     recorded_episodes,
@@ -28,6 +30,10 @@ def test_presets_and_shared_caches():
         policy_preset("act", "small", [])
     with pytest.raises(ValueError, match="policy_overrides"):
         CompareConfig(policies=["dp"], policy_overrides={"dp3": []})
+    with pytest.raises(ValueError, match="finetune for policies not compared"):
+        CompareConfig(policies=["dp"], finetune={"dspv2": FinetuneStage()})
+    with pytest.raises(ValueError, match="share"):
+        FinetuneStage(share=1.0)
 
 
 def test_compare_two_methods_writes_the_paper_table(tmp_path):
@@ -49,6 +55,9 @@ def test_compare_two_methods_writes_the_paper_table(tmp_path):
         videos=0,
         train_minutes=0.02,  # the same (tiny) training time for both methods, not the same steps
         calibration_steps=4,
+        label_only_tail=1,
+        finetune={"dspv2": FinetuneStage(share=0.5, lr=1e-4, warmup_steps=0)},  # DSPv2's two stages
+        train_overrides={"dspv2": ["dataset.stats_range_floor=0.02"]},
     )
     results = run_compare(cfg)
     md = (tmp_path / "cmp" / "comparison.md").read_text()
@@ -62,11 +71,23 @@ def test_compare_two_methods_writes_the_paper_table(tmp_path):
     for name, run in runs.items():  # each method got the steps its measured step time allows
         budget = run["budget"]
         assert budget["step_s"] > 0 and run["steps"] == budget["steps"] == max(1, int(1.2 / budget["step_s"]))
-        state = json.loads(
-            (Path(run["run"]) / "checkpoints" / "last" / "training_state" / "state.json").read_text()
-        )
-        assert state["step"] == run["steps"], name
+        for stage in run["stages"]:
+            state = json.loads(
+                (Path(stage["run"]) / "checkpoints" / "last" / "training_state" / "state.json").read_text()
+            )
+            assert state["step"] == stage["steps"], name
         assert run["execution"] == "ensemble"
+    assert len(runs["dp"]["stages"]) == 1 and runs["dp"]["run"].endswith("dp-small")
+    assert runs["dspv2"]["run"].endswith("dspv2-small-finetune"), "the fine-tuned policy is evaluated"
+    first, second = (
+        yaml.safe_load((Path(s["run"]) / "config.yaml").read_text()) for s in runs["dspv2"]["stages"]
+    )
+    assert (first["dataset"]["drop_tail"], first["dataset"]["label_only_tail"]) == (1, 0)
+    assert (second["dataset"]["drop_tail"], second["dataset"]["label_only_tail"]) == (0, 1)
+    assert second["policy"]["optimizer"]["lr"] == 1e-4 and second["init_from"].endswith(
+        "dspv2-small/checkpoints/last"
+    )
+    assert first["dataset"]["stats_range_floor"] == 0.02
     # a later campaign can train on these recorded demonstrations instead of collecting its own
     recorded = tmp_path / "cmp" / "PickAndPlace" / "episodes"
     linked = recorded_episodes(recorded, "PickAndPlace", 2, tmp_path / "again" / "episodes")

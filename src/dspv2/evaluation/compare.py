@@ -39,6 +39,30 @@ PAPER_VARIANTS: dict[str, list[str]] = {
 
 
 @dataclass
+class FinetuneStage:
+    """A method's second training stage (the CPU benchmark recipe's two stages): the first stage
+    leaves the ``label_only_tail`` frames out entirely (``drop_tail``), then this stage continues
+    from its last checkpoint with those frames as labels only, at its own learning rate.
+
+    Args:
+        share: the fraction of the method's steps (or time budget) given to this stage.
+        lr / warmup_steps: its optimizer (cosine decay to 0 after the warm-up).
+    """
+
+    share: float = 1 / 7
+    lr: float = 1e-4
+    warmup_steps: int = 50
+
+    def __post_init__(self) -> None:
+        if not 0 < self.share < 1:
+            raise ValueError(f"finetune share must be in (0, 1), got {self.share}")
+        if not 0 < self.lr < 1 or self.warmup_steps < 0:
+            raise ValueError(
+                f"finetune lr must be in (0, 1) and warmup_steps >= 0, got {self.lr}, {self.warmup_steps}"
+            )
+
+
+@dataclass
 class CompareConfig:
     """A comparison campaign.
 
@@ -47,6 +71,10 @@ class CompareConfig:
         size: ``small`` (CPU presets) or ``paper`` (each method's paper-size preset).
         variants: task -> generalization variants to evaluate (default: the paper's).
         policy_overrides: method -> dotted overrides of its preset, e.g. {"dp": ["n_action_steps=4"]}.
+        train_overrides: method -> dotted overrides of its training run (``TrainConfig``), e.g.
+            {"dspv2": ["dataset.stats_range_floor=0.02"]}.
+        finetune: method -> a second training stage (:class:`FinetuneStage`); the evaluated policy
+            is the fine-tuned one.
         demos / steps / batch_size / eval_episodes: campaign sizes (the paper: 100 demos, 20 trials).
         eval_max_steps: cut evaluation episodes short (default: each task's time limit).
         image_size: width of the recorded 16:9 camera frames (default: the smallest that covers
@@ -69,6 +97,8 @@ class CompareConfig:
     size: Literal["small", "paper"] = "small"
     variants: dict[str, list[str]] | None = None
     policy_overrides: dict[str, list[str]] = field(default_factory=dict)
+    train_overrides: dict[str, list[str]] = field(default_factory=dict)
+    finetune: dict[str, FinetuneStage] = field(default_factory=dict)
     out: str = "runs/compare"
     demos: int = 50
     image_size: int | None = None
@@ -101,9 +131,10 @@ class CompareConfig:
             raise ValueError(f"calibration_steps must be >= 4, got {self.calibration_steps}")
         if not self.tasks or not self.policies:
             raise ValueError("compare needs at least one task and one policy")
-        unknown = sorted(set(self.policy_overrides) - set(self.policies))
-        if unknown:
-            raise ValueError(f"policy_overrides for policies not compared: {unknown}")
+        for what in ("policy_overrides", "train_overrides", "finetune"):
+            unknown = sorted(set(getattr(self, what)) - set(self.policies))
+            if unknown:
+                raise ValueError(f"{what} for policies not compared: {unknown}")
         if self.demos < 2 or self.eval_episodes < 1 or self.steps < 1:
             raise ValueError("demos must be >= 2, eval_episodes and steps >= 1")
 
@@ -177,6 +208,67 @@ def budget_steps(tcfg: Any, minutes: float, calibration_steps: int, record: Path
     return out
 
 
+def method_train_config(cfg: CompareConfig, name: str, pcfg: Any, cache: Path, folder: Path) -> Any:
+    """A method's training run in the campaign (before the time budget sets its steps): its preset,
+    its recipe (EMA for DP / DP3), the campaign's sizes and dataset, then ``train_overrides``."""
+    from dspv2.data.dataset import DatasetConfig
+    from dspv2.training.config import EMAConfig, TrainConfig
+
+    ema_decay = getattr(type(pcfg), "recommended_ema_decay", None)  # DP / DP3 train with EMA
+    tcfg = TrainConfig(
+        policy=pcfg,
+        ema=EMAConfig(enabled=ema_decay is not None, decay=ema_decay or 0.999),
+        dataset=DatasetConfig(
+            cache_dir=str(cache),
+            val_fraction=0.1,
+            drop_tail=cfg.drop_tail,
+            label_only_tail=cfg.label_only_tail,
+        ),
+        output_dir=str(folder),
+        run_name=f"{name}-{cfg.size}",
+        seed=cfg.seed,
+        steps=cfg.steps,
+        batch_size=cfg.batch_size,
+        num_workers=cfg.num_workers,
+        save_freq=max(100, cfg.steps // 5),
+        val_freq=max(100, cfg.steps // 5),
+        val_batches=5,
+    )
+    if name in cfg.train_overrides:
+        tcfg = load_config(TrainConfig, None, cfg.train_overrides[name], base=tcfg)
+    return tcfg
+
+
+def finetune_stages(tcfg: Any, stage: FinetuneStage, folder: Path) -> list[Any]:
+    """The two runs of a method with a fine-tune: ``tcfg`` shortened by the fine-tune's share with the
+    label-only tail left out entirely (it learns as from demonstrations that end at the release), then
+    ``<run>-finetune`` from its last checkpoint with ``tcfg``'s dataset (the tail as labels only)."""
+    ft_steps = max(1, round(tcfg.steps * stage.share))
+    first_steps = max(1, tcfg.steps - ft_steps)
+    ds = tcfg.dataset
+    first = dataclasses.replace(
+        tcfg,
+        steps=first_steps,
+        save_freq=max(100, first_steps // 5),
+        val_freq=max(100, first_steps // 5),
+        dataset=dataclasses.replace(ds, drop_tail=ds.drop_tail + ds.label_only_tail, label_only_tail=0),
+    )
+    policy = tcfg.policy
+    second = dataclasses.replace(
+        tcfg,
+        run_name=f"{tcfg.run_name}-finetune",
+        steps=ft_steps,
+        save_freq=max(50, ft_steps // 4),
+        val_freq=max(50, ft_steps // 4),
+        init_from=str(folder / tcfg.run_name / "checkpoints" / "last"),
+        policy=dataclasses.replace(
+            policy,
+            optimizer=dataclasses.replace(policy.optimizer, lr=stage.lr, warmup_steps=stage.warmup_steps),
+        ),
+    )
+    return [first, second]
+
+
 def recorded_episodes(source: Path, task: str, demos: int, link: Path) -> Path:
     """The first ``demos`` episode files of ``source`` (recorded before, for ``task``), linked into
     ``link`` so that every cache of the campaign is built from exactly those files."""
@@ -202,14 +294,12 @@ def recorded_episodes(source: Path, task: str, demos: int, link: Path) -> Path:
 
 
 def run_compare(cfg: CompareConfig) -> dict[str, Any]:
-    from dspv2.data.dataset import DatasetConfig
     from dspv2.data.preprocess import PreprocessConfig, preprocess
     from dspv2.evaluation.rollout import EvalConfig, evaluate
     from dspv2.pointcloud import PointCloudConfig
     from dspv2.sim.collect import collect
     from dspv2.sim.robot import width_covering
     from dspv2.training.checkpoint import last_checkpoint
-    from dspv2.training.config import EMAConfig, TrainConfig
     from dspv2.training.trainer import check_same_run, train
 
     out = Path(cfg.out)
@@ -253,26 +343,7 @@ def run_compare(cfg: CompareConfig) -> dict[str, Any]:
                 )
             )
             run_name = f"{name}-{cfg.size}"
-            ema_decay = getattr(type(pcfg), "recommended_ema_decay", None)  # DP / DP3 train with EMA
-            tcfg = TrainConfig(
-                policy=pcfg,
-                ema=EMAConfig(enabled=ema_decay is not None, decay=ema_decay or 0.999),
-                dataset=DatasetConfig(
-                    cache_dir=str(cache),
-                    val_fraction=0.1,
-                    drop_tail=cfg.drop_tail,
-                    label_only_tail=cfg.label_only_tail,
-                ),
-                output_dir=str(out / task),
-                run_name=run_name,
-                seed=cfg.seed,
-                steps=cfg.steps,
-                batch_size=cfg.batch_size,
-                num_workers=cfg.num_workers,
-                save_freq=max(100, cfg.steps // 5),
-                val_freq=max(100, cfg.steps // 5),
-                val_batches=5,
-            )
+            tcfg = method_train_config(cfg, name, pcfg, cache, out / task)
             budget = None
             if cfg.train_minutes is not None:  # same training time for every method
                 budget = budget_steps(
@@ -284,23 +355,25 @@ def run_compare(cfg: CompareConfig) -> dict[str, Any]:
                 )
             planned[name] = (tcfg, cache, budget)
         for name, (tcfg, cache, budget) in planned.items():
-            run_dir = out / task / tcfg.run_name
-            ckpt = last_checkpoint(run_dir)
-            if ckpt is not None:
-                check_same_run(run_dir, tcfg)  # reuse a run only if it was trained with these settings
-            finished = (
-                ckpt is not None
-                and json.loads((ckpt / "training_state" / "state.json").read_text())["step"] >= tcfg.steps
-            )
-            if not finished:
-                print(f"== {task}: training {name} ({cfg.size}) for {tcfg.steps} steps -> {run_dir}")
-                train(tcfg, resume=ckpt is not None)
+            stages = [tcfg]
+            if name in cfg.finetune:
+                stages = finetune_stages(tcfg, cfg.finetune[name], out / task)
+            for stage_cfg in stages:
+                run_dir = out / task / stage_cfg.run_name
+                ckpt = last_checkpoint(run_dir)
+                if ckpt is not None:
+                    check_same_run(run_dir, stage_cfg)  # reuse a run only if trained with these settings
+                state = ckpt / "training_state" / "state.json" if ckpt is not None else None
+                if state is None or json.loads(state.read_text())["step"] < stage_cfg.steps:
+                    print(f"== {task}: training {name} ({cfg.size}) for {stage_cfg.steps} steps -> {run_dir}")
+                    train(stage_cfg, resume=ckpt is not None)
             evals: dict[str, Any] = {}
             results["tasks"][task] = task_result
             task_result[name] = {
                 "run": str(run_dir),
                 "cache": str(cache),
                 "steps": tcfg.steps,
+                "stages": [{"run": str(out / task / c.run_name), "steps": c.steps} for c in stages],
                 "budget": budget,
                 "execution": cfg.execution,
                 "evals": evals,  # filled in as each setting finishes
