@@ -34,13 +34,13 @@ def test_stage_rates_and_tables():
     md = markdown_table({"dspv2": rates})
     assert "| dspv2 | 67 [21-94] | 33 [6-79] |" in md
     assert success_rate([]).percent() == "n/a"
-    stage = {"rate": 0.5, "trials": 4}
+    stage = {"rate": 0.5, "trials": 4, "successes": 2, "ci95": [0.15, 0.85]}
     results = {
         "tasks": {
             "PickAndPlace": {
                 "dspv2": {
                     "evals": {
-                        "original": {"stages": {"pick": {**stage, "rate": 0.75}}},
+                        "original": {"stages": {"pick": {**stage, "rate": 0.75, "ci95": [0.3, 0.95]}}},
                         "light": {"stages": {"pick": stage}},
                     }
                 }
@@ -48,7 +48,7 @@ def test_stage_rates_and_tables():
         }
     }
     md = comparison_markdown(results)
-    assert "| dspv2 | 75 |" in md and "| dspv2 | 75 → 50 |" in md
+    assert "| dspv2 | 75 [30-95] |" in md and "| dspv2 | 75 → 50 |" in md
 
 
 def test_evaluate_one_episode_writes_reports_and_resumes(tmp_path):

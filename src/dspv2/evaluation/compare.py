@@ -404,6 +404,14 @@ def _pct(stage: dict[str, Any]) -> str:
     return f"{100 * stage['rate']:.0f}"
 
 
+def _pct_ci(stage: dict[str, Any]) -> str:
+    """``76 [63-86]``: the rate and its 95 % Wilson interval, in %."""
+    if "ci95" not in stage:
+        return _pct(stage)
+    low, high = stage["ci95"]
+    return f"{_pct(stage)} [{100 * low:.0f}-{100 * high:.0f}]"
+
+
 def comparison_markdown(results: dict[str, Any]) -> str:
     """Two tables in the paper's format: original setting, and original → generalized."""
     tasks = results["tasks"]
@@ -413,7 +421,7 @@ def comparison_markdown(results: dict[str, Any]) -> str:
     lines.append("|---|" + "---|" * len(cols))
     methods = list(next(iter(tasks.values())))
     for m in methods:
-        cells = [_pct(tasks[t][m]["evals"]["original"]["stages"][s]) for t, s in cols]
+        cells = [_pct_ci(tasks[t][m]["evals"]["original"]["stages"][s]) for t, s in cols]
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
     gen_cols = [
         (t, v, s)
@@ -441,8 +449,8 @@ def comparison_markdown(results: dict[str, Any]) -> str:
     }
     lines += [
         "",
-        f"Success rates in %, {', '.join(map(str, sorted(n)))} episodes per cell; per-cell 95 % Wilson "
-        "intervals and the run folders are in comparison.json.",
+        f"Success rates in %, {', '.join(map(str, sorted(n)))} episodes per cell, with 95 % Wilson "
+        "intervals in the first table (every cell's interval and run folder are in comparison.json).",
     ]
     return "\n".join(lines) + "\n"
 
