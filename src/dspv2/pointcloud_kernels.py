@@ -127,37 +127,15 @@ def dense_voxels(points, n, voxel_size, lo, extent):
 
 
 @numba.njit(cache=True, nogil=True)
-def farthest_point_indices(p, k):
-    """Farthest point sampling on float32 (N, 3) points from point 0: float32 squared distances
-    summed as (dx² + dy²) + dz², first maximum on ties (``torch.argmax``'s rule). Unsorted."""
+def farthest_point_order(p, k, first):
+    """Farthest point sampling of (N, 3) points from point ``first``: squared distances summed as
+    (dx² + dy²) + dz² in the points' own precision (float32 for the sparse encoder's cells, as its
+    torch loop; float64 for DP3's points, as :func:`dspv2.pointcloud.farthest_point_sample`), a
+    running minimum, the first maximum on ties (``argmax``'s rule). Indices in pick order.
+
+    Distances are kept in float64: a float32 distance converts exactly, so every comparison is the
+    one the float32 arithmetic would make."""
     n = p.shape[0]
-    chosen = np.empty(k, np.int64)
-    dist = np.full(n, np.inf, np.float32)
-    last = 0
-    for j in range(k):
-        chosen[j] = last
-        best = np.float32(-1.0)
-        nxt = 0
-        for i in range(n):
-            dx = p[i, 0] - p[last, 0]
-            dy = p[i, 1] - p[last, 1]
-            dz = p[i, 2] - p[last, 2]
-            d = (dx * dx + dy * dy) + dz * dz
-            if d < dist[i]:
-                dist[i] = d
-            if dist[i] > best:
-                best = dist[i]
-                nxt = i
-        last = nxt
-    return chosen
-
-
-@numba.njit(cache=True, nogil=True)
-def farthest_point_order(xyz, k, first):
-    """:func:`dspv2.pointcloud.farthest_point_sample`'s loop on float64 (N, 3) points from ``first``:
-    the same float64 squared distances (dx² + dy²) + dz², the running minimum, the first maximum
-    (``np.argmax``'s rule), so the same indices in the same order."""
-    n = xyz.shape[0]
     chosen = np.empty(k, np.int64)
     dist = np.full(n, np.inf)
     far = first
@@ -166,9 +144,9 @@ def farthest_point_order(xyz, k, first):
         best = -1.0
         nxt = 0
         for i in range(n):
-            dx = xyz[i, 0] - xyz[far, 0]
-            dy = xyz[i, 1] - xyz[far, 1]
-            dz = xyz[i, 2] - xyz[far, 2]
+            dx = p[i, 0] - p[far, 0]
+            dy = p[i, 1] - p[far, 1]
+            dz = p[i, 2] - p[far, 2]
             d = (dx * dx + dy * dy) + dz * dz
             if d < dist[i]:
                 dist[i] = d
@@ -177,3 +155,10 @@ def farthest_point_order(xyz, k, first):
                 nxt = i
         far = nxt
     return chosen
+
+
+@numba.njit(cache=True, nogil=True)
+def farthest_point_indices(p, k):
+    """The sparse encoder's token selection: :func:`farthest_point_order` of float32 cells from
+    cell 0 (unsorted; the caller sorts)."""
+    return farthest_point_order(p, k, 0)
