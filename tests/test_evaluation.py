@@ -80,6 +80,20 @@ def test_evaluate_one_episode_writes_reports_and_resumes(tmp_path):
         EvalConfig(**{**cfg.__dict__, "execution": "ensemble", "videos": 0, "out": str(tmp_path / "ens")})
     )
     assert ensemble["episodes"][0]["steps"] == 12 and ensemble["episodes"][0]["requests"] == 12
+    # the task's own episode limit (the environment truncates) is a time-out too, not a blank reason
+    own = evaluate(
+        EvalConfig(
+            **{
+                **cfg.__dict__,
+                "max_steps": None,
+                "videos": 0,
+                "env_kwargs": {"max_steps": 5},
+                "out": str(tmp_path / "own"),
+            }
+        )
+    )
+    assert own["episodes"][0]["steps"] == 5 and own["episodes"][0]["failure"] == "time limit"
+    assert ep["failure"] == "time limit"
     assert json.loads((tmp_path / "eval" / "eval.json").read_text())["checkpoint"].endswith("ckpt")
 
 

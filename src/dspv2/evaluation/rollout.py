@@ -177,7 +177,7 @@ def run_episode(
     infer_ms: list[float] = []
     actions: list[np.ndarray] = []  # from the first action that came from a chunk (not the first wait)
     seams: list[bool] = []
-    steps, t0 = 0, time.perf_counter()
+    steps, t0, truncated = 0, time.perf_counter(), False
     limit = cfg.max_steps or getattr(env.spec, "max_episode_steps", None) or 10_000
     stages = dict(info.get("stages", {}))
     if record:
@@ -204,7 +204,8 @@ def run_episode(
         if terminated or truncated:
             break
     success = bool(info.get("success", all(stages.values()) if stages else False))
-    failure = "" if success else str(info.get("failure") or ("time limit" if steps >= limit else ""))
+    timed_out = steps >= limit or bool(truncated)  # the campaign's limit or the task's own
+    failure = "" if success else str(info.get("failure") or ("time limit" if timed_out else ""))
     record_ = {
         "seed": seed,
         "stages": {k: bool(v) for k, v in stages.items()},
