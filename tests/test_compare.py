@@ -99,3 +99,29 @@ def test_compare_two_methods_writes_the_paper_table(tmp_path):
         recorded_episodes(recorded, "Sort", 2, tmp_path / "y")
     with pytest.raises(ValueError, match="eval_workers"):
         CompareConfig(eval_workers=0)
+
+
+def test_compare_config_states_the_cpu_recipe_for_dspv2():
+    """configs/compare/pick_and_place_cpu.yaml trains DSPv2 as the CPU benchmark recipe trains it:
+    with the recipe's 7000 steps its two runs are the quickstart's two runs (policy, dataset,
+    optimizer, seed, sizes), paths and logging aside."""
+    from dspv2.configs import load_config, to_dict
+    from dspv2.evaluation.compare import finetune_stages, method_train_config
+    from dspv2.quickstart import QuickstartConfig, finetune_config, train_config
+
+    cfg = load_config(CompareConfig, "configs/compare/pick_and_place_cpu.yaml", ["steps=7000"])
+    assert cfg.train_minutes == 40 and cfg.demos == 200 and cfg.eval_episodes == 50
+    assert cfg.after_success_steps == cfg.label_only_tail == 8 and cfg.execution == "ensemble"
+    pcfg = policy_preset("dspv2", "small", cfg.policy_overrides["dspv2"])
+    tcfg = method_train_config(cfg, "dspv2", pcfg, Path("/c/cache"), Path("/c"))
+    first, second = finetune_stages(tcfg, cfg.finetune["dspv2"], Path("/c"))
+    recipe = load_config(QuickstartConfig, "configs/quickstart/cpu_benchmark_two_stage.yaml")
+    theirs = [train_config(recipe), finetune_config(recipe, "/c/dspv2-small/checkpoints/last")]
+    paths = ("output_dir", "run_name", "save_freq", "val_freq", "log_freq", "progress", "init_from")
+    for ours, ref in zip((first, second), theirs):
+        a, b = to_dict(ours), to_dict(ref)
+        a["dataset"].pop("cache_dir"), b["dataset"].pop("cache_dir")
+        assert {k: v for k, v in a.items() if k not in paths} == {
+            k: v for k, v in b.items() if k not in paths
+        }
+    assert (first.steps, second.steps) == (6000, 1000) and second.init_from == theirs[1].init_from
