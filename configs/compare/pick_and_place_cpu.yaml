@@ -7,6 +7,9 @@
 #   dspv2 compare --config configs/compare/pick_and_place_cpu.yaml --threads 2
 # The campaign records its 200 demonstrations first (about 4 min with 2 workers); `episodes=DIR`
 # trains on ones recorded before (e.g. the recipe's: runs/cpu_benchmark_two_stage/episodes).
+# About 8 h on 2 CPU cores (per method 40 min of training, then 35-60 min of evaluations with 2
+# processes: DP3's took 17 / 14 / 28 min for original / spatial / light); an interrupted campaign
+# resumes where it stopped (training from its checkpoints, evaluations episode by episode).
 tasks: [PickAndPlace]
 policies: [dspv2, dspv2_diffusion, dp3, dp, wbvima]
 size: small
