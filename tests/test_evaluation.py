@@ -40,7 +40,9 @@ def test_stage_rates_and_tables():
             "PickAndPlace": {
                 "dspv2": {
                     "evals": {
-                        "original": {"stages": {"pick": {**stage, "rate": 0.75, "ci95": [0.3, 0.95]}}},
+                        "original": {
+                            "stages": {"pick": {**stage, "successes": 3, "rate": 0.75, "ci95": [0.3, 0.95]}}
+                        },
                         "light": {"stages": {"pick": stage}},
                     }
                 }

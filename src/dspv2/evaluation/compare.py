@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from dspv2.configs import ConfigError, load_config, to_dict
+from dspv2.evaluation.metrics import Rate
 from dspv2.evaluation.report import write_json
 from dspv2.threads import add_threads_argument, configure_threads
 
@@ -405,11 +406,10 @@ def _pct(stage: dict[str, Any]) -> str:
 
 
 def _pct_ci(stage: dict[str, Any]) -> str:
-    """``76 [63-86]``: the rate and its 95 % Wilson interval, in %."""
+    """``76 [63-86]``: the rate and its 95 % Wilson interval, in % (as every success table writes it)."""
     if "ci95" not in stage:
         return _pct(stage)
-    low, high = stage["ci95"]
-    return f"{_pct(stage)} [{100 * low:.0f}-{100 * high:.0f}]"
+    return Rate(stage["successes"], stage["trials"], *stage["ci95"]).percent()
 
 
 def comparison_markdown(results: dict[str, Any]) -> str:
