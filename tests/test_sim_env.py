@@ -46,7 +46,7 @@ def test_bad_names_and_options_raise():
 
 def test_observation_layout(env):
     obs, info = env.reset(seed=3)
-    assert set(obs) == {"rgb", "depth", "intrinsics", "T_base_cam", "state", "chassis_world"}
+    assert set(obs) == {"rgb", "depth", "intrinsics", "T_base_cam", "state", "chassis_world", "odometry"}
     cams = ("head", "left_wrist", "right_wrist", "torso")
     assert tuple(obs["rgb"]) == cams
     for c in cams:

@@ -7,6 +7,10 @@ OBS_IMAGES = "images"  # (B, V, 3, H, W) float in [0, 1] or uint8, views in embo
 OBS_STATE = "state"  # (B, D) the embodiment vector at the current step, robot units
 OBS_VOXEL_COORDS = "voxel_coords"  # (M, 4) int32 [batch, x, y, z] voxel indices — the sparse "voxels" batch
 OBS_VOXEL_FEATS = "voxel_feats"  # (M, C) float32 per-voxel features (xyz in metres)
+# (B, 3) float32 the base's planar pose since the episode started: x, y (m), yaw (rad) in the frame of
+# its pose at the first frame (wheel odometry reset at the episode start); for policies with
+# ``observation.odometry`` (the state's chassis entries are only the last step's motion)
+OBS_ODOMETRY = "odometry"
 OBS_POINTS = "points"  # (B, N, C) float32 sampled point cloud (xyz [+ rgb]) for DP3 / WB-VIMA
 # (B, K, 7) training-only target: the tracked objects' base-frame poses (xyz + quaternion xyzw) of
 # the observed frame, from simulated episodes' ``extras/object_pose_<name>`` (see models/object_head.py)

@@ -8,7 +8,9 @@ point sampling at training and at test time. What a policy needs is described by
 Raw observation layout (the simulator's, and what the robot client sends)::
 
     {"rgb": {cam: uint8 (H, W, 3)}, "depth": {cam: float32 metres or uint16 mm (H, W)},
-     "intrinsics": {cam: (4,) fx fy cx cy}, "T_base_cam": {cam: (4, 4)}, "state": (D,)}
+     "intrinsics": {cam: (4,) fx fy cx cy}, "T_base_cam": {cam: (4, 4)}, "state": (D,),
+     "odometry": (3,) x, y (m), yaw (rad) of the base in its episode-start frame (policies with
+                 ``observation.odometry`` only)}
 """
 
 from __future__ import annotations
@@ -22,7 +24,14 @@ import torch
 import torch.nn.functional as F
 
 from dspv2 import pointcloud as pc
-from dspv2.constants import OBS_IMAGES, OBS_POINTS, OBS_STATE, OBS_VOXEL_COORDS, OBS_VOXEL_FEATS
+from dspv2.constants import (
+    OBS_IMAGES,
+    OBS_ODOMETRY,
+    OBS_POINTS,
+    OBS_STATE,
+    OBS_VOXEL_COORDS,
+    OBS_VOXEL_FEATS,
+)
 from dspv2.pointcloud import PointCloudConfig
 
 
@@ -43,6 +52,11 @@ class ObservationSpec:
         render_size: (H, W) of the raw frames the policy was trained on, recorded by the trainer;
             simulator evaluation renders at this size and resizes like preprocessing did, so depth
             density and image filtering match training (None = render at ``image_size``).
+        odometry: the policy also reads ``odometry``, the base's planar pose relative to where the
+            episode started (x, y, yaw: wheel odometry reset at the start; the simulator's
+            ``odometry`` observation; in training from the episodes' ``chassis_world``). The state's
+            chassis entries are only the last step's motion, so without it a policy cannot tell how
+            far it has driven, e.g. when to stop at a place target it cannot see.
     """
 
     views: list[str] = field(default_factory=lambda: ["head", "left_wrist", "right_wrist", "torso"])
@@ -54,6 +68,7 @@ class ObservationSpec:
     num_points: int | None = None
     point_sampling: Literal["fps", "random"] = "fps"
     render_size: tuple[int, int] | None = None
+    odometry: bool = False
 
     def __post_init__(self) -> None:
         if len(set(self.views)) != len(self.views):
@@ -254,11 +269,11 @@ def check_raw_observation(
     """Refuse a raw observation the policy cannot use, naming the field (:class:`ObservationError`).
 
     Checks what the policy reads: ``state`` a finite (D,) vector within the embodiment's limits
-    (:meth:`dspv2.embodiment.Embodiment.check_values`, quaternions unit within 1e-2); each view's
-    ``rgb`` uint8 (H, W, 3) no larger than ``max_image_size``; the depth camera's ``depth`` (H, W)
-    integer millimetres or float metres (NaN / inf / 0 mark invalid pixels), the same size as its
-    rgb; ``intrinsics`` consistent with the image size; ``T_base_cam`` a finite rigid (4, 4).
-    Other entries are ignored.
+    (:meth:`dspv2.embodiment.Embodiment.check_values`, quaternions unit within 1e-2); ``odometry``
+    a finite (3,) where the spec reads it; each view's ``rgb`` uint8 (H, W, 3) no larger than
+    ``max_image_size``; the depth camera's ``depth`` (H, W) integer millimetres or float metres
+    (NaN / inf / 0 mark invalid pixels), the same size as its rgb; ``intrinsics`` consistent with
+    the image size; ``T_base_cam`` a finite rigid (4, 4). Other entries are ignored.
     """
     if not isinstance(raw, Mapping):
         raise ObservationError(where.rstrip(".") or "message", f"must be a mapping, got {type(raw).__name__}")
@@ -275,6 +290,15 @@ def check_raw_observation(
             raise ObservationError(f"{where}state", str(err)) from None
     elif not np.isfinite(state).all():
         raise ObservationError(f"{where}state", "contains NaN or inf")
+    if spec.odometry:
+        odometry = _array(raw, "odometry", None, where)
+        if odometry.shape != (3,):
+            raise ObservationError(
+                f"{where}odometry",
+                f"must be (3,) x, y (m), yaw (rad) since the episode start, got shape {odometry.shape}",
+            )
+        if not np.isfinite(odometry).all():
+            raise ObservationError(f"{where}odometry", "contains NaN or inf")
     sizes = dict(max_image_size or {})
     rgb_views = list(spec.views) + ([spec.depth_camera] if spec.needs_depth and spec.voxel_colors else [])
     shapes: dict[str, tuple[int, int]] = {}
@@ -345,6 +369,8 @@ class ObservationProcessor:
         state = torch.as_tensor(np.asarray(raw["state"], dtype=np.float32))
         inputs = frame_inputs(raw, self.spec, self.rng)
         batch: dict[str, torch.Tensor] = {OBS_STATE: state[None]}
+        if self.spec.odometry:
+            batch[OBS_ODOMETRY] = torch.as_tensor(np.asarray(raw["odometry"], dtype=np.float32))[None]
         if OBS_IMAGES in inputs:
             batch[OBS_IMAGES] = inputs[OBS_IMAGES][None]
         if OBS_VOXEL_COORDS in inputs and self.spec.use_voxels:

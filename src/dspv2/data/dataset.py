@@ -36,6 +36,7 @@ from dspv2.constants import (
     ACTION_IS_PAD,
     OBS_IMAGES,
     OBS_OBJECT_POSES,
+    OBS_ODOMETRY,
     OBS_POINTS,
     OBS_STATE,
     OBS_VOXEL_COORDS,
@@ -259,6 +260,10 @@ class ChunkDataset(torch.utils.data.Dataset):
             n: {k: cache.arrays(n, k)[: kept[n]].astype(np.float32) for k in ("state", "action")}
             for n in self.episodes
         }
+        for n in self.episodes:  # (N, 3) the base's pose in its episode-start frame
+            if OBS_ODOMETRY in self.keys:
+                world = cache.arrays(n, "chassis_world")[: kept[n]].astype(np.float64)
+                self._low[n]["odometry"] = geometry.se2_delta(world[:1], world).astype(np.float32)
         for n in self.episodes:  # (N, K, 7) base-frame poses of the tracked objects
             if self.object_names:
                 objects = [cache.arrays(n, f"objects/{o}")[: kept[n]] for o in self.object_names]
@@ -403,6 +408,9 @@ class ChunkDataset(torch.utils.data.Dataset):
                 pts.append(p[:, : self.spec.point_channels])
             sample[OBS_POINTS] = np.stack(pts) if self.n_obs > 1 else pts[0]
         sample[OBS_STATE] = state if self.n_obs > 1 else state[0]
+        if OBS_ODOMETRY in self.keys:  # the base's own motion: a scene moved by T leaves it as it is
+            odometry = low["odometry"][obs_t]
+            sample[OBS_ODOMETRY] = odometry if self.n_obs > 1 else odometry[0]
         if self.object_names:
             poses = low["objects"][int(obs_t[-1])]
             if T is not None:  # the scene moved relative to the base: so did its objects

@@ -10,7 +10,7 @@ Layout (full description with units and frames in ``docs/episode_format.md``)::
     /cameras/<name>/T_base_cam  (N, 4, 4)    float64     OpenCV camera frame in the base frame
     /state                      (N, D)       float64     embodiment vector; chassis = delta into t
     /action                     (N, D)       float64     commanded vector; chassis = delta during t
-    /chassis_world              (N, 3)       float64     x, y, yaw in the world (analysis only)
+    /chassis_world              (N, 3)       float64     x, y, yaw in the world (odometry input)
     /extras/<key>               any numeric array (e.g. per-step stage flags, (N, ...))
     /extras/object_pose_<name>  (N, 7)       float64     a tracked object's pose in the base frame
                                                          (xyz + quaternion xyzw; simulated episodes)

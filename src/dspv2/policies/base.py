@@ -34,6 +34,7 @@ from dspv2.constants import (
     CONFIG_NAME,
     NORMALIZATION_NAME,
     OBS_IMAGES,
+    OBS_ODOMETRY,
     OBS_POINTS,
     OBS_STATE,
     OBS_VOXEL_COORDS,
@@ -45,6 +46,19 @@ from dspv2.models.fast_linear import pack_linears
 from dspv2.normalization import NormalizationStats, Normalizer, NormMode
 from dspv2.observation import ObservationSpec
 from dspv2.policies.precision import Precision, check_precision, network_precision
+
+# the entries :func:`odometry_features` makes of the base's pose since the episode start
+ODOMETRY_FEATURES = ("odometry.x", "odometry.y", "odometry.cos_yaw", "odometry.sin_yaw")
+
+
+def odometry_features(odometry: torch.Tensor) -> torch.Tensor:
+    """(..., 3) x, y (m), yaw (rad) since the episode start -> (..., 4) x, y, cos yaw, sin yaw.
+
+    Continuous in the yaw; the metres are used as they are (a base drives about a metre in an
+    episode, already the scale of the normalized state), so no statistics are needed for it.
+    """
+    yaw = odometry[..., 2:3]
+    return torch.cat([odometry[..., :2], torch.cos(yaw), torch.sin(yaw)], -1)
 
 
 @dataclass
@@ -182,6 +196,8 @@ class PolicyConfig(ChoiceRegistry):
             keys += [OBS_VOXEL_COORDS, OBS_VOXEL_FEATS]
         if self.observation.num_points:
             keys.append(OBS_POINTS)
+        if self.observation.odometry:
+            keys.append(OBS_ODOMETRY)
         return tuple(keys)
 
     @property
@@ -255,6 +271,21 @@ class Policy(nn.Module, abc.ABC):
     def policy_state(self, state_normalized: torch.Tensor) -> torch.Tensor:
         """The entries of the normalized state features the network sees (the chassis is excluded)."""
         return state_normalized.index_select(-1, self._state_index.to(state_normalized.device))
+
+    @property
+    def network_state_names(self) -> list[str]:
+        """Names of the entries of :meth:`network_state`, in order."""
+        names = self.features.entry_names()
+        odometry = list(ODOMETRY_FEATURES) if self.config.observation.odometry else []
+        return [names[i] for i in self._state_index.tolist()] + odometry
+
+    def network_state(self, state_normalized: torch.Tensor, obs: dict[str, Any]) -> torch.Tensor:
+        """The state vector the network reads (..., S): :meth:`policy_state`, then, with
+        ``observation.odometry``, the :func:`odometry_features` of ``obs['odometry']``."""
+        state = self.policy_state(state_normalized)
+        if not self.config.observation.odometry:
+            return state
+        return torch.cat([state, odometry_features(obs[OBS_ODOMETRY]).to(state)], -1)
 
     def forward(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
         self.validate_batch(batch, training=True)
@@ -423,6 +454,17 @@ class Policy(nn.Module, abc.ABC):
                 f"{self.name}: batch['{OBS_STATE}'] has NaN/inf at samples {sorted(set(rows.tolist()))[:8]}, "
                 f"components {comps} (of {names})"
             )
+        if self.config.observation.odometry:
+            odometry = batch[OBS_ODOMETRY]
+            want = (3,) if to == 1 else (to, 3)
+            if not isinstance(odometry, torch.Tensor) or tuple(odometry.shape) != (state.shape[0], *want):
+                shape = tuple(odometry.shape) if hasattr(odometry, "shape") else type(odometry).__name__
+                raise ValueError(
+                    f"{self.name}: batch['{OBS_ODOMETRY}'] must be ({state.shape[0]}, "
+                    f"{', '.join(map(str, want))}) x, y, yaw since the episode start, got {shape}"
+                )
+            if not torch.isfinite(odometry).all():
+                raise ValueError(f"{self.name}: batch['{OBS_ODOMETRY}'] contains NaN/inf")
         if training:
             action = batch[ACTION]
             b, t = state.shape[0], self.config.action_window[1]

@@ -7,6 +7,10 @@
         action = executor.act(read_observation())            # (D,) in robot units
         send_to_robot(action)
 
+A policy trained with ``observation.odometry`` (``client.metadata["odometry"]``) also reads
+``obs["odometry"]``: the base's x, y (m), yaw (rad) in the frame of its pose when the episode
+started (reset the wheel odometry, or subtract the start pose, at ``executor.reset()``).
+
 The executor is :class:`dspv2.execution.ActionScheduler`, the same code ``dspv2 eval --executor``
 runs in simulation. ``open_loop`` blocks while it waits for a chunk (the robot holds its last
 command), then executes ``n_action_steps`` of it. ``ensemble`` and ``async`` run the inference in a
@@ -80,7 +84,7 @@ class PolicyClient:
         self._lock = threading.Lock()  # one request at a time on the connection, whichever thread asks
 
     def trim(self, obs: dict[str, Any]) -> dict[str, Any]:
-        """Only what the policy reads (its views, its depth camera, the state): less to send."""
+        """Only what the policy reads (its views, its depth camera, the state, the odometry): less to send."""
         if "views" not in self.metadata:  # a server that does not say: send everything
             return obs
         if "history" in obs:
@@ -88,7 +92,7 @@ class PolicyClient:
         views = list(self.metadata["views"])
         depth = self.metadata.get("depth_camera")
         cams = set(views) | ({depth} if depth else set())
-        out: dict[str, Any] = {k: v for k, v in obs.items() if k == "state"}
+        out: dict[str, Any] = {k: v for k, v in obs.items() if k in ("state", "odometry")}
         for key in ("rgb", "intrinsics", "T_base_cam"):
             if isinstance(obs.get(key), dict):
                 out[key] = {c: v for c, v in obs[key].items() if c in cams}

@@ -94,6 +94,7 @@ class PolicyRuntime:
             "views": list(spec.views),
             "image_size": list(spec.image_size),
             "depth_camera": spec.depth_camera if spec.needs_depth else None,
+            "odometry": spec.odometry,  # the client sends the base's pose since the episode start
             "chunk_size": cfg.chunk_size,
             "n_action_steps": cfg.n_action_steps,
             "n_obs_steps": cfg.n_obs_steps,

@@ -22,7 +22,8 @@ Observation (exactly this layout; the evaluation and collection code rely on it)
      "intrinsics": {cam: float64 (4,)},      # fx, fy, cx, cy at (H, W)
      "T_base_cam": {cam: float64 (4, 4)},    # OpenCV camera frame -> base frame, this frame
      "state": float64 (33,),                 # embodiment vector (chassis = measured delta into t)
-     "chassis_world": float64 (3,)}          # x, y, yaw of the base in the world
+     "chassis_world": float64 (3,),          # x, y, yaw of the base in the world
+     "odometry": float64 (3,)}               # x, y, yaw of the base in its pose at reset's frame
 
 With ``render=False`` there are no ``rgb`` / ``depth`` entries (everything else is unchanged).
 Reward: sparse, the fraction of the task's stages achieved so far. ``terminated``: all stages
@@ -41,6 +42,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from dspv2 import geometry
 from dspv2.configs import ConfigError, from_dict, to_dict
 from dspv2.sim import cameras as C
 from dspv2.sim import robot as R
@@ -164,6 +166,7 @@ class SimEnv(gym.Env):
         self._needs_reset = True
         self._last_obs: dict[str, Any] | None = None
         self._seed: int | None = None
+        self._start_world = np.zeros(3)  # set by reset()
 
     # ------------------------------------------------------------------------------- spaces
     def _make_observation_space(self) -> spaces.Dict:
@@ -181,6 +184,7 @@ class SimEnv(gym.Env):
         )
         parts["state"] = spaces.Box(-big, big, (self.embodiment.dim,), np.float64)
         parts["chassis_world"] = spaces.Box(-big, big, (3,), np.float64)
+        parts["odometry"] = spaces.Box(-big, big, (3,), np.float64)
         return spaces.Dict(parts)
 
     def _make_action_space(self) -> spaces.Box:
@@ -216,6 +220,7 @@ class SimEnv(gym.Env):
         self._stages = dict.fromkeys(self.task.stages, False)
         self._failure: str | None = None
         self._needs_reset = False
+        self._start_world = self.sim.base_world()  # what wheel odometry is reset to at an episode start
         obs = self._observe()
         return obs, self._info()
 
@@ -289,6 +294,7 @@ class SimEnv(gym.Env):
         obs["T_base_cam"] = C.T_base_cams(sim.model, sim.data, self.cameras, sim.T_world_base())
         obs["state"] = sim.controller.read_state()
         obs["chassis_world"] = sim.base_world()
+        obs["odometry"] = geometry.se2_delta(self._start_world, obs["chassis_world"])
         self._last_obs = obs
         return obs
 

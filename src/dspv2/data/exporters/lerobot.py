@@ -8,7 +8,7 @@ What goes where (LeRobot's names; ``D`` = the embodiment's vector size, 33 for `
                                            (LeRobot's lossless depth storage, ``image.is_depth_map``);
                                            or, with ``depth=video``, 12-bit HEVC (lossless codes of a
                                            linear 1..k mm quantization, ``video.is_depth_map``)
-    dspv2.chassis_world                    float64 (3,) world x, y, yaw (analysis only)
+    dspv2.chassis_world                    float64 (3,) world x, y, yaw (the odometry input)
     dspv2.T_base_cam.<camera>              float64 (16,) row-major camera pose in the base frame
     dspv2.extras.<key>                     per-step extras (stage flags, timestamps, ...)
     timestamp, frame_index, episode_index, index, task_index   LeRobot's default columns

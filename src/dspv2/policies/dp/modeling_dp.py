@@ -97,11 +97,11 @@ class DPPolicy(Policy):
 
     def __init__(self, config: DPConfig, stats: NormalizationStats | None = None) -> None:
         super().__init__(config, stats)
-        self.model = DPModel(config, len(self.features.state_indices()), self.features.dim)
+        self.model = DPModel(config, len(self.network_state_names), self.features.dim)
         self.generator: torch.Generator | None = None
 
     def _obs_state(self, obs: dict[str, Any]) -> Tensor:
-        state = self.policy_state(obs[OBS_STATE])
+        state = self.network_state(obs[OBS_STATE], obs)
         return state if self.config.n_obs_steps > 1 else state[:, None]
 
     def _obs_images(self, obs: dict[str, Any]) -> Tensor:

@@ -99,11 +99,11 @@ class DP3Policy(Policy):
 
     def __init__(self, config: DP3Config, stats: NormalizationStats | None = None) -> None:
         super().__init__(config, stats)
-        self.model = DP3Model(config, len(self.features.state_indices()), self.features.dim)
+        self.model = DP3Model(config, len(self.network_state_names), self.features.dim)
         self.generator: torch.Generator | None = None
 
     def _inputs(self, obs: dict[str, Any]) -> tuple[Tensor, Tensor]:
-        points, state = obs[OBS_POINTS], self.policy_state(obs[OBS_STATE])
+        points, state = obs[OBS_POINTS], self.network_state(obs[OBS_STATE], obs)
         if self.config.n_obs_steps == 1:
             points, state = points[:, None], state[:, None]
         return points, state

@@ -183,8 +183,7 @@ class DSPv2Policy(Policy):
         weights instead of fetching ``vision.pretrained``: the checkpoint holds the weights."""
         super().__init__(config, stats)
         feats = self.features
-        all_names = feats.entry_names()
-        names = [all_names[i] for i in feats.state_indices()]
+        names = self.network_state_names
         config = self.config  # the policy's own copy
         backbone = None
         if restore and config.vision_backbone is not None:
@@ -229,12 +228,12 @@ class DSPv2Policy(Policy):
             raise ValueError(f"{self.name}: batch['{OBS_VOXEL_FEATS}'] contains NaN/inf")
 
     def compute_loss(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
-        state = self.policy_state(batch[OBS_STATE])
+        state = self.network_state(batch[OBS_STATE], batch)
         loss, metrics = self.model.compute_loss(batch, state, batch[ACTION], batch.get(ACTION_IS_PAD))
         return loss, {"loss": float(loss.detach()), **metrics}
 
     def generate_actions(self, obs: dict[str, Any]) -> Tensor:
-        return self.model.generate(obs, self.policy_state(obs[OBS_STATE]))
+        return self.model.generate(obs, self.network_state(obs[OBS_STATE], obs))
 
     @torch.no_grad()
     def predict_object_poses(self, obs: dict[str, Any]) -> Tensor:
@@ -246,7 +245,7 @@ class DSPv2Policy(Policy):
         if head is None:
             raise ValueError(f"{self.name}: this policy has no object head (trained without object_aux)")
         self.validate_batch(obs, training=False)
-        state = self.policy_state(self.normalize(OBS_STATE, obs[OBS_STATE]))
+        state = self.network_state(self.normalize(OBS_STATE, obs[OBS_STATE]), obs)
         f = head.read(self.model.condition(obs, state)[2]).float()
         aux = self.config.object_aux
         yaw = torch.atan2(f[..., 4], f[..., 3]) / aux.yaw_symmetry

@@ -87,9 +87,9 @@ class DSPv2DiffusionPolicy(DSPv2Policy):
         self.generator: torch.Generator | None = None
 
     def compute_loss(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
-        state = self.policy_state(batch[OBS_STATE])
+        state = self.network_state(batch[OBS_STATE], batch)
         loss, metrics = self.model.compute_loss(batch, state, batch[ACTION], batch.get(ACTION_IS_PAD))
         return loss, {"loss": float(loss.detach()), **metrics}
 
     def generate_actions(self, obs: dict[str, Any]) -> Tensor:
-        return self.model.generate(obs, self.policy_state(obs[OBS_STATE]), self.generator)
+        return self.model.generate(obs, self.network_state(obs[OBS_STATE], obs), self.generator)

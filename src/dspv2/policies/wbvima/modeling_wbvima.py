@@ -254,11 +254,11 @@ class WBVIMAPolicy(Policy):
         self._state_index = (
             torch.arange(feats.dim, dtype=torch.long) if config.proprio_chassis else self._state_index
         )
-        self.model = WBVIMAModel(config, len(self._state_index), parts, feats.dim)
+        self.model = WBVIMAModel(config, len(self.network_state_names), parts, feats.dim)
         self.generator: torch.Generator | None = None
 
     def _inputs(self, obs: dict[str, Any]) -> tuple[Tensor, Tensor]:
-        points, state = obs[OBS_POINTS], self.policy_state(obs[OBS_STATE])
+        points, state = obs[OBS_POINTS], self.network_state(obs[OBS_STATE], obs)
         if self.config.n_obs_steps == 1:
             points, state = points[:, None], state[:, None]
         return points, state
