@@ -149,3 +149,28 @@ def test_the_live_processor_passes_it_and_names_it_when_missing_or_bad():
     # a policy without it ignores the entry
     blind = ObservationProcessor(ObservationSpec(views=[], pointcloud=None, use_voxels=False))
     assert OBS_ODOMETRY not in blind({"state": state, "odometry": np.zeros(3)})
+
+
+def test_diagnose_feeds_an_odometry_policy_the_pose_training_saw(tmp_path, monkeypatch):
+    from dspv2.evaluation import diagnose as diag
+
+    episodes = tmp_path / "episodes"
+    for i in range(2):
+        write_episode(episodes / f"episode_{i:06d}.hdf5", make_synthetic_episode(FRAMES, (IMG, IMG), seed=i))
+    ckpt = DSPv2Policy(_odometry_config()).save_pretrained(tmp_path / "ckpt")
+    seen = []
+    frames = diag._frames
+
+    def recording(reader, spec, t):
+        obs = frames(reader, spec, t)
+        seen.append((t, obs["odometry"], reader.chassis_world))
+        return obs
+
+    monkeypatch.setattr(diag, "_frames", recording)
+    report = diag.diagnose(
+        diag.DiagnoseConfig(checkpoint=str(ckpt), episodes=str(episodes), blind_steps=0, progress=False)
+    )
+    assert len(report["episodes"]) == 2 and seen
+    for t, odometry, world in seen:
+        np.testing.assert_allclose(odometry, geometry.se2_delta(world[0], world[t]), atol=1e-12)
+    assert max(np.abs(o[:2]).max() for _, o, _ in seen) > 0.3

@@ -203,6 +203,13 @@ def fit_blind_baseline(
 
 
 # ----------------------------------------------------------------------------- the campaign
+def _odometry(reader: Any, t: int) -> np.ndarray:
+    """The base's pose at frame t in its frame at the episode's first frame (x, y, yaw)."""
+    from dspv2 import geometry
+
+    return geometry.se2_delta(reader.chassis_world[0], reader.chassis_world[t])
+
+
 def _frames(reader: Any, spec: Any, t: int) -> dict[str, Any]:
     """The live observation of frame t of an episode (what the robot client would send)."""
     cams = list(dict.fromkeys([*spec.views, *([spec.depth_camera] if spec.needs_depth else [])]))
@@ -212,6 +219,8 @@ def _frames(reader: Any, spec: Any, t: int) -> dict[str, Any]:
         "intrinsics": {},
         "T_base_cam": {},
         "state": reader.state[t],
+        # the base's pose since the episode start (read by policies with observation.odometry)
+        "odometry": _odometry(reader, t),
     }
     for c in cams:
         obs["rgb"][c] = reader.rgb(c, t)
@@ -353,7 +362,8 @@ def diagnose(cfg: DiagnoseConfig) -> dict[str, Any]:
                     preds["blind"] = blind(state[t])
                 if other is not None:  # the same state in another episode's scene
                     swapped = _frames(other, spec, min(t, len(other.state) - 1))
-                    swapped["state"] = state[t]
+                    swapped["state"] = state[t]  # and the robot's own motion: only the scene differs
+                    swapped["odometry"] = _odometry(reader, t)
                     f_other = policy.predict_action_features(processor(swapped))[
                         0, policy.config.first_executed :
                     ]
