@@ -351,25 +351,9 @@ class _PolicyRunner:
         policy.reset()
 
     def raw(self, t: int) -> dict[str, Any]:
-        r, spec = self.r, self.spec
-        cams = set(spec.views) | ({spec.depth_camera} if spec.needs_depth else set())
-        missing = [c for c in cams if c not in r.camera_names]
-        if missing:
-            raise KeyError(f"{r.path.name} lacks cameras {missing} that the policy uses")
-        obs: dict[str, Any] = {
-            "state": r.state[t],
-            "rgb": {},
-            "depth": {},
-            "intrinsics": {},
-            "T_base_cam": {},
-        }
-        for c in cams:
-            obs["rgb"][c] = r.rgb(c, t)
-            obs["intrinsics"][c] = r.intrinsics(c)
-            obs["T_base_cam"][c] = r.T_base_cam(c)[t]
-            if r.has_depth(c):
-                obs["depth"][c] = r.depth(c, t)
-        return obs
+        spec = self.spec
+        cams = list(dict.fromkeys([*spec.views, *([spec.depth_camera] if spec.needs_depth else [])]))
+        return self.r.observation(t, cams)
 
     def step(self, t: int) -> None:
         import torch

@@ -203,32 +203,10 @@ def fit_blind_baseline(
 
 
 # ----------------------------------------------------------------------------- the campaign
-def _odometry(reader: Any, t: int) -> np.ndarray:
-    """The base's pose at frame t in its frame at the episode's first frame (x, y, yaw)."""
-    from dspv2 import geometry
-
-    return geometry.se2_delta(reader.chassis_world[0], reader.chassis_world[t])
-
-
 def _frames(reader: Any, spec: Any, t: int) -> dict[str, Any]:
     """The live observation of frame t of an episode (what the robot client would send)."""
     cams = list(dict.fromkeys([*spec.views, *([spec.depth_camera] if spec.needs_depth else [])]))
-    obs: dict[str, Any] = {
-        "rgb": {},
-        "depth": {},
-        "intrinsics": {},
-        "T_base_cam": {},
-        "state": reader.state[t],
-        # the base's pose since the episode start (read by policies with observation.odometry)
-        "odometry": _odometry(reader, t),
-    }
-    for c in cams:
-        obs["rgb"][c] = reader.rgb(c, t)
-        obs["intrinsics"][c] = reader.intrinsics(c)
-        obs["T_base_cam"][c] = reader.T_base_cam(c)[t]
-        if spec.needs_depth and c == spec.depth_camera:
-            obs["depth"][c] = reader.depth(c, t)
-    return obs
+    return reader.observation(t, cams)
 
 
 def _run_dir(ckpt: Path) -> Path | None:
@@ -349,7 +327,8 @@ def diagnose(cfg: DiagnoseConfig) -> dict[str, Any]:
                 if t % cfg.frame_stride and not grasp[t]:
                     continue
                 target, valid = target_chunk(action, t, horizon, emb)
-                batch = processor(_frames(reader, spec, t))
+                frame = _frames(reader, spec, t)
+                batch = processor(frame)
                 feats = policy.predict_action_features(batch)[0, policy.config.first_executed :].cpu()
                 hold = hold_chunk(emb, state[t], horizon)
                 current = torch.as_tensor(state[t])
@@ -363,7 +342,7 @@ def diagnose(cfg: DiagnoseConfig) -> dict[str, Any]:
                 if other is not None:  # the same state in another episode's scene
                     swapped = _frames(other, spec, min(t, len(other.state) - 1))
                     swapped["state"] = state[t]  # and the robot's own motion: only the scene differs
-                    swapped["odometry"] = _odometry(reader, t)
+                    swapped["odometry"] = frame["odometry"]
                     f_other = policy.predict_action_features(processor(swapped))[
                         0, policy.config.first_executed :
                     ]
