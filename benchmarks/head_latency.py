@@ -108,7 +108,7 @@ def head_only(policy: Policy, obs: dict[str, torch.Tensor]):
     model, name = policy.model, policy.name
     o = dict(obs)
     o[OBS_STATE] = policy.normalize(OBS_STATE, o[OBS_STATE])
-    state = policy.policy_state(o[OBS_STATE])
+    state = policy.network_state(o[OBS_STATE], o)
     if name == "dspv2":
         cond, mask = model.encode(o, state)
         return lambda: model.head(cond, mask)

@@ -90,7 +90,7 @@ def module_times(policy: DSPv2Policy, obs: dict, precision: str, device, repeats
     """Each module of the ``precision`` network on its real inputs (the previous module's outputs)."""
     with network_precision(policy, precision):
         model = policy.model
-        state = policy.policy_state(policy.normalize("state", obs["state"]))
+        state = policy.network_state(policy.normalize("state", obs["state"]), obs)
 
         def sparse():
             with torch.autocast(device_type=device.type, enabled=False):  # as DSPv2Encoder.encode

@@ -174,3 +174,14 @@ def test_diagnose_feeds_an_odometry_policy_the_pose_training_saw(tmp_path, monke
     for t, odometry, world in seen:
         np.testing.assert_allclose(odometry, geometry.se2_delta(world[0], world[t]), atol=1e-12)
     assert max(np.abs(o[:2]).max() for _, o, _ in seen) > 0.3
+
+
+def test_fine_tuning_across_the_odometry_setting_is_refused(tmp_path):
+    from dspv2.configs import ConfigError
+    from dspv2.training.trainer import load_init_weights
+
+    plain = DSPv2Policy(tiny_dspv2_config(IMG)).save_pretrained(tmp_path / "plain")
+    with pytest.raises(ConfigError, match="odometry=false, this run has true"):
+        load_init_weights(DSPv2Policy(_odometry_config()), plain, new_channels=True)
+    same = DSPv2Policy(_odometry_config())
+    load_init_weights(same, same.save_pretrained(tmp_path / "same"))  # the same setting loads

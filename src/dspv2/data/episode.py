@@ -681,10 +681,13 @@ class EpisodeReader:
         """(H, W) / (K, H, W) uint16 millimetres, 0 = invalid."""
         return self._frames(camera, "depth", index)
 
-    def observation(self, t: int, cameras: Sequence[str]) -> dict[str, Any]:
+    def observation(
+        self, t: int, cameras: Sequence[str], depth_cameras: Sequence[str] | None = None
+    ) -> dict[str, Any]:
         """Frame t as the live raw observation (what the robot client sends, ``dspv2.observation``):
-        the cameras' rgb, depth where recorded, intrinsics and ``T_base_cam``, the state, and the
-        odometry (the base's pose in its frame at the episode's first frame)."""
+        the cameras' rgb, intrinsics and ``T_base_cam``, the depth of ``depth_cameras`` (default:
+        every listed camera that recorded one), the state, and the odometry (the base's pose in its
+        frame at the episode's first frame)."""
         from dspv2 import geometry
 
         missing = [c for c in cameras if c not in self.camera_names]
@@ -692,7 +695,11 @@ class EpisodeReader:
             raise KeyError(f"{self.path.name} lacks cameras {missing}; it has {self.camera_names}")
         obs: dict[str, Any] = {
             "rgb": {c: self.rgb(c, t) for c in cameras},
-            "depth": {c: self.depth(c, t) for c in cameras if self.has_depth(c)},
+            "depth": {
+                c: self.depth(c, t)
+                for c in (cameras if depth_cameras is None else depth_cameras)
+                if self.has_depth(c)
+            },
             "intrinsics": {c: self.intrinsics(c) for c in cameras},
             "T_base_cam": {c: self.T_base_cam(c)[t] for c in cameras},
             "state": self.state[t],

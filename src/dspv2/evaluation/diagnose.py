@@ -205,8 +205,8 @@ def fit_blind_baseline(
 # ----------------------------------------------------------------------------- the campaign
 def _frames(reader: Any, spec: Any, t: int) -> dict[str, Any]:
     """The live observation of frame t of an episode (what the robot client would send)."""
-    cams = list(dict.fromkeys([*spec.views, *([spec.depth_camera] if spec.needs_depth else [])]))
-    return reader.observation(t, cams)
+    depth = [spec.depth_camera] if spec.needs_depth else []
+    return reader.observation(t, list(dict.fromkeys([*spec.views, *depth])), depth_cameras=depth)
 
 
 def _run_dir(ckpt: Path) -> Path | None:

@@ -46,7 +46,9 @@ class StateEncoderConfig:
 
 
 class StateEncoder(nn.Module):
-    """state (B, S) normalized, chassis already dropped → F_S (B, 1, D)."""
+    """state (B, S) → F_S (B, 1, D): the normalized state features without the chassis, and with
+    ``observation.odometry`` the base's pose since the episode start after them
+    (``Policy.network_state``)."""
 
     def __init__(
         self,

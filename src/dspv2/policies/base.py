@@ -54,8 +54,8 @@ ODOMETRY_FEATURES = ("odometry.x", "odometry.y", "odometry.cos_yaw", "odometry.s
 def odometry_features(odometry: torch.Tensor) -> torch.Tensor:
     """(..., 3) x, y (m), yaw (rad) since the episode start -> (..., 4) x, y, cos yaw, sin yaw.
 
-    Continuous in the yaw; the metres are used as they are (a base drives about a metre in an
-    episode, already the scale of the normalized state), so no statistics are needed for it.
+    Continuous in the yaw; the metres are used as they are (a base drives one or two metres in an
+    episode of these tasks, the scale of the normalized state), so no statistics are needed for it.
     """
     yaw = odometry[..., 2:3]
     return torch.cat([odometry[..., :2], torch.cos(yaw), torch.sin(yaw)], -1)
@@ -269,7 +269,8 @@ class Policy(nn.Module, abc.ABC):
         return torch.device("cpu")
 
     def policy_state(self, state_normalized: torch.Tensor) -> torch.Tensor:
-        """The entries of the normalized state features the network sees (the chassis is excluded)."""
+        """The entries of the normalized state features the network sees (the chassis is excluded);
+        :meth:`network_state` adds the odometry where the policy reads it."""
         return state_normalized.index_select(-1, self._state_index.to(state_normalized.device))
 
     @property

@@ -2,7 +2,8 @@
 
 On connect the server sends the policy's metadata (method, embodiment layout, cameras, image size,
 chunk size, the largest message it accepts). Each message from the client is one raw observation
-(the simulator's layout: ``rgb``, ``depth``, ``intrinsics``, ``T_base_cam``, ``state``) — or, for
+(the simulator's layout: ``rgb``, ``depth``, ``intrinsics``, ``T_base_cam``, ``state``, and
+``odometry`` for policies that read it, ``metadata["odometry"]``) — or, for
 methods that look at To > 1 frames (``n_obs_steps`` in the metadata), ``{"history": [To
 observations, oldest first]}`` (the client keeps the history, so the server holds no per-robot
 state). The reply is ``{"actions": (T, D) float32 in robot units, "timing": {...}}`` or

@@ -57,7 +57,8 @@ class TrainConfig:
         init_from_new_channels: with ``init_from``, a layer that now reads more inputs than the
             checkpoint's (the sparse stem once ``observation.voxel_colors`` is on) keeps its weights
             for the old ones and starts the new ones at zero: training begins from the
-            checkpoint's behaviour and learns to use the new channels.
+            checkpoint's behaviour and learns to use the new channels. (Not for
+            ``observation.odometry``: a checkpoint trained with another setting is refused.)
         init_from_fresh: with ``init_from``, parameter-name prefixes left at this run's fresh
             initialization instead of loaded (e.g. ``[model.object_head.]`` to learn the
             training-only object head again for other objects); each must name a parameter.

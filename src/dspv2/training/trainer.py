@@ -31,7 +31,7 @@ from torch.utils.data import DataLoader, Sampler
 from tqdm.auto import tqdm
 
 from dspv2.configs import ConfigError, load_config, save_config, to_dict
-from dspv2.constants import NORMALIZATION_NAME, WEIGHTS_NAME
+from dspv2.constants import CONFIG_NAME, NORMALIZATION_NAME, WEIGHTS_NAME
 from dspv2.data.dataset import build_datasets, collate_samples
 from dspv2.errors import UserError
 from dspv2.normalization import NormalizationStats
@@ -237,6 +237,17 @@ def load_init_weights(
     """
     from safetensors.torch import load_file
 
+    config_path = pretrained / CONFIG_NAME
+    if config_path.is_file():  # the state input's layout, not only its width, depends on this
+        was = bool(json.loads(config_path.read_text()).get("observation", {}).get("odometry", False))
+        now = bool(policy.config.observation.odometry)
+        if was != now:
+            raise ConfigError(
+                f"init_from {pretrained}: trained with policy.observation.odometry={str(was).lower()}, "
+                f"this run has {str(now).lower()}; the odometry entries sit inside every observation "
+                "step's state input, so those weights cannot be widened or cut: keep the checkpoint's "
+                "setting or train from scratch"
+            )
     path = pretrained / WEIGHTS_NAME
     saved = load_file(str(path))
     own = policy.state_dict()
