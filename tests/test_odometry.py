@@ -185,3 +185,24 @@ def test_fine_tuning_across_the_odometry_setting_is_refused(tmp_path):
         load_init_weights(DSPv2Policy(_odometry_config()), plain, new_channels=True)
     same = DSPv2Policy(_odometry_config())
     load_init_weights(same, same.save_pretrained(tmp_path / "same"))  # the same setting loads
+
+
+def test_odometry_noise_blurs_training_samples_only(tmp_path):
+    cache = _cache(tmp_path)
+    noisy = DatasetConfig(cache_dir=str(cache), val_fraction=0.5, odometry_noise=(0.1, 0.2))
+    train, val, _ = build_datasets(noisy, _odometry_config(), 0)
+    clean, clean_val, _ = build_datasets(
+        DatasetConfig(cache_dir=str(cache), val_fraction=0.5), _odometry_config(), 0
+    )
+    err = np.stack(
+        [train[(i, e)][OBS_ODOMETRY] - clean[i][OBS_ODOMETRY] for i in range(len(train)) for e in range(20)]
+    )
+    assert np.std(err[:, :2]) == pytest.approx(0.1, rel=0.25) and np.std(err[:, 2]) == pytest.approx(
+        0.2, rel=0.25
+    )
+    assert np.abs(err.mean(0)).max() < 0.05
+    np.testing.assert_array_equal(train[(3, 1)][OBS_ODOMETRY], train[(3, 1)][OBS_ODOMETRY])  # reproducible
+    for i in range(len(val)):  # validation sees the recorded pose
+        np.testing.assert_array_equal(val[i][OBS_ODOMETRY], clean_val[i][OBS_ODOMETRY])
+    with pytest.raises(ValueError, match="odometry_noise"):
+        DatasetConfig(odometry_noise=(0.1, -1.0))

@@ -124,6 +124,10 @@ class DatasetConfig:
             labels, as if they had not been recorded (applied before ``label_only_tail``). The first
             stage of the two-stage recipe trains on episodes recorded past their success as on the
             default ones; its fine-tune then uses the same frames as a label-only tail.
+        odometry_noise: (metres, radians) standard deviations of a Gaussian error added to each
+            training sample's ``odometry`` (policies with ``observation.odometry``), drawn anew per
+            sample: an exact pose since the start identifies its demonstration, and a network can
+            look actions up by it instead of reading the scene; the noise keeps it a coarse cue.
     """
 
     cache_dir: str = "data/cache"
@@ -137,6 +141,7 @@ class DatasetConfig:
     stats_range_floor: float = 1e-3
     label_only_tail: int = 0
     drop_tail: int = 0
+    odometry_noise: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
         if not 0 <= self.val_fraction < 1:
@@ -149,6 +154,11 @@ class DatasetConfig:
             raise ValueError(f"label_only_tail must be >= 0, got {self.label_only_tail}")
         if self.drop_tail < 0:
             raise ValueError(f"drop_tail must be >= 0, got {self.drop_tail}")
+        self.odometry_noise = tuple(float(v) for v in self.odometry_noise)
+        if len(self.odometry_noise) != 2 or min(self.odometry_noise) < 0:
+            raise ValueError(
+                f"odometry_noise must be (metres, radians) >= 0, got {list(self.odometry_noise)}"
+            )
 
 
 class CacheIndex:
@@ -410,6 +420,10 @@ class ChunkDataset(torch.utils.data.Dataset):
         sample[OBS_STATE] = state if self.n_obs > 1 else state[0]
         if OBS_ODOMETRY in self.keys:  # the base's own motion: a scene moved by T leaves it as it is
             odometry = low["odometry"][obs_t]
+            sigma_m, sigma_rad = self.cfg.odometry_noise
+            if self.train and (sigma_m or sigma_rad):  # one error per sample, as a drifting sensor's
+                scale = np.array([sigma_m, sigma_m, sigma_rad])
+                odometry = (odometry + rng.normal(size=3) * scale).astype(np.float32)
             sample[OBS_ODOMETRY] = odometry if self.n_obs > 1 else odometry[0]
         if self.object_names:
             poses = low["objects"][int(obs_t[-1])]
