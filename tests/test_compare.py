@@ -28,10 +28,15 @@ def test_presets_and_shared_caches():
     assert cache_settings(policy_preset("dp", "small", []))["pointcloud"] is None
     with pytest.raises(KeyError, match="unknown policy"):
         policy_preset("act", "small", [])
-    with pytest.raises(ValueError, match="policy_overrides"):
-        CompareConfig(policies=["dp"], policy_overrides={"dp3": []})
-    with pytest.raises(ValueError, match="finetune for policies not compared"):
-        CompareConfig(policies=["dp"], finetune={"dspv2": FinetuneStage()})
+    with pytest.raises(ValueError, match="policy_overrides: unknown policy 'dp33'"):
+        CompareConfig(policies=["dp"], policy_overrides={"dp33": []})
+    with pytest.raises(ValueError, match="finetune: unknown policy 'dsp'"):
+        CompareConfig(policies=["dp"], finetune={"dsp": FinetuneStage()})
+    with pytest.raises(ValueError, match="policies: unknown policy 'act'"):
+        CompareConfig(policies=["act"])
+    # a config that states the whole table runs a subset of it
+    subset = CompareConfig(policies=["dp"], finetune={"dspv2": FinetuneStage()})
+    assert subset.policies == ["dp"] and "dspv2" in subset.finetune
     with pytest.raises(ValueError, match="share"):
         FinetuneStage(share=1.0)
 

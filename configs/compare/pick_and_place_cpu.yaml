@@ -5,6 +5,8 @@
 # scenes (seeds 100000-100049, temporal ensembling) of the original setting and of each
 # generalization variant (light, spatial).
 #   dspv2 compare --config configs/compare/pick_and_place_cpu.yaml --threads 2
+# A subset of the table from the same file: add e.g. 'policies=[dp,wbvima]' (the other methods'
+# settings below are kept for them, unused).
 # The campaign records its 200 demonstrations first (about 4 min with 2 workers); `episodes=DIR`
 # trains on ones recorded before (e.g. the recipe's: runs/cpu_benchmark_two_stage/episodes).
 # About 8 h on 2 CPU cores (per method 40 min of training, then 35-60 min of evaluations with 2

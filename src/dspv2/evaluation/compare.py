@@ -132,10 +132,16 @@ class CompareConfig:
             raise ValueError(f"calibration_steps must be >= 4, got {self.calibration_steps}")
         if not self.tasks or not self.policies:
             raise ValueError("compare needs at least one task and one policy")
-        for what in ("policy_overrides", "train_overrides", "finetune"):
-            unknown = sorted(set(getattr(self, what)) - set(self.policies))
-            if unknown:
-                raise ValueError(f"{what} for policies not compared: {unknown}")
+        from dspv2.policies.base import get_policy_class
+
+        # settings of a method left out of `policies` are kept (a config that states the whole table
+        # can run a subset of it: policies=[dp]); a name that is no method is a typo
+        for what in ("policies", "policy_overrides", "train_overrides", "finetune"):
+            for name in getattr(self, what):
+                try:
+                    get_policy_class(name)
+                except KeyError as err:
+                    raise ValueError(f"{what}: {err.args[0]}") from None
         if self.demos < 2 or self.eval_episodes < 1 or self.steps < 1:
             raise ValueError("demos must be >= 2, eval_episodes and steps >= 1")
 
