@@ -270,10 +270,9 @@ class ChunkDataset(torch.utils.data.Dataset):
             n: {k: cache.arrays(n, k)[: kept[n]].astype(np.float32) for k in ("state", "action")}
             for n in self.episodes
         }
-        for n in self.episodes:  # (N, 3) the base's pose in its episode-start frame
-            if OBS_ODOMETRY in self.keys:
-                world = cache.arrays(n, "chassis_world")[: kept[n]].astype(np.float64)
-                self._low[n]["odometry"] = geometry.se2_delta(world[:1], world).astype(np.float32)
+        for n in self.episodes if OBS_ODOMETRY in self.keys else ():  # (N, 3) in the start frame
+            world = cache.arrays(n, "chassis_world")[: kept[n]].astype(np.float64)
+            self._low[n]["odometry"] = geometry.se2_delta(world[:1], world).astype(np.float32)
         for n in self.episodes:  # (N, K, 7) base-frame poses of the tracked objects
             if self.object_names:
                 objects = [cache.arrays(n, f"objects/{o}")[: kept[n]] for o in self.object_names]
