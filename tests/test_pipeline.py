@@ -497,3 +497,27 @@ def test_image_augmentation_zooms_without_stretching_a_wide_frame():
     assert float(cols_per_pixel) == pytest.approx(float(rows_per_pixel), rel=0.05)
     with pytest.raises(ValueError, match="crop_ratio"):
         ImageAugmentationConfig(crop_ratio=(2.0, 1.0))
+
+
+def test_illuminant_jitter_changes_the_lamp_colour_not_the_geometry():
+    """Planckian jitter recolours whole images like another lamp's colour temperature: per image one
+    channel gain everywhere (the blue/red ratio moves, the pixels stay where they were)."""
+    from dspv2.data.dataset import ImageAugmentation, ImageAugmentationConfig
+
+    torch.manual_seed(0)
+    h, w = 24, 40
+    frame = torch.full((16, 3, h, w), 0.5)
+    frame[:, :, :, w // 2 :] = 0.25  # a left/right edge that a geometric op would move
+    cfg = ImageAugmentationConfig(perspective_p=0.0, crop_scale=(1.0, 1.0), jitter_p=0.0, illuminant_p=1.0)
+    out = ImageAugmentation(cfg, (h, w))({OBS_IMAGES: frame})[OBS_IMAGES]
+    ratio = out / frame  # per image and channel, one gain at every pixel
+    assert torch.allclose(ratio, ratio[..., :1, :1].expand_as(ratio), atol=0.02)
+    blue_over_red = ratio[:, 2, 0, 0] / ratio[:, 0, 0, 0]
+    assert float(blue_over_red.max() - blue_over_red.min()) > 0.3  # warm and cold lamps drawn
+    plain = ImageAugmentationConfig(perspective_p=0.0, crop_scale=(1.0, 1.0), jitter_p=0.0)
+    off = ImageAugmentation(plain, (h, w))
+    assert torch.allclose(off({OBS_IMAGES: frame})[OBS_IMAGES], frame, atol=1e-5)  # default: off
+    with pytest.raises(ValueError, match="illuminant_mode"):
+        ImageAugmentationConfig(illuminant_mode="tungsten")
+    with pytest.raises(ValueError, match="illuminant_p"):
+        ImageAugmentationConfig(illuminant_p=1.5)

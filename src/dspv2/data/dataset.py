@@ -56,6 +56,11 @@ class ImageAugmentationConfig:
     ``crop_ratio`` is the crop's width/height range; None (the default) keeps the image's own aspect
     ratio, which is the authors' fixed 16/9 on their 16:9 frames. A ratio other than the image's
     stretches every training crop when it is resized back, while inference sees unstretched frames.
+
+    ``illuminant_p`` (not in the authors' recipe, off by default) recolours an image with the
+    probability given as if lit by another black body (kornia's Planckian jitter, Zini et al. 2022;
+    ``illuminant_mode`` ``blackbody`` or ``CIED`` daylight): a change of colour temperature, which
+    a hue rotation does not model (it turns every hue, where a warmer lamp scales blue down).
     """
 
     enabled: bool = True
@@ -68,13 +73,17 @@ class ImageAugmentationConfig:
     contrast: float = 0.4
     saturation: float = 0.2
     hue: float = 0.1
+    illuminant_p: float = 0.0
+    illuminant_mode: str = "blackbody"
 
     def __post_init__(self) -> None:
+        if self.illuminant_mode not in ("blackbody", "CIED"):
+            raise ValueError(f"illuminant_mode must be 'blackbody' or 'CIED', got {self.illuminant_mode!r}")
         if not 0 < self.crop_scale[0] <= self.crop_scale[1] <= 1:
             raise ValueError(f"crop_scale must satisfy 0 < lo <= hi <= 1, got {self.crop_scale}")
         if self.crop_ratio is not None and not 0 < self.crop_ratio[0] <= self.crop_ratio[1]:
             raise ValueError(f"crop_ratio must satisfy 0 < lo <= hi (width/height), got {self.crop_ratio}")
-        for name in ("perspective_p", "jitter_p"):
+        for name in ("perspective_p", "jitter_p", "illuminant_p"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
 
@@ -474,11 +483,14 @@ class ImageAugmentation(nn.Module):
 
         aspect = size[1] / size[0]
         ratio = (aspect, aspect) if cfg.crop_ratio is None else tuple(cfg.crop_ratio)
-        self.ops = nn.Sequential(
+        ops = [
             K.RandomPerspective(distortion_scale=cfg.perspective, p=cfg.perspective_p),
             K.RandomResizedCrop(size, scale=cfg.crop_scale, ratio=ratio),
-            K.ColorJitter(cfg.brightness, cfg.contrast, cfg.saturation, cfg.hue, p=cfg.jitter_p),
-        )
+        ]
+        if cfg.illuminant_p > 0:  # the lamp's colour first, then the camera's exposure and contrast
+            ops.append(K.RandomPlanckianJitter(mode=cfg.illuminant_mode, p=cfg.illuminant_p))
+        ops.append(K.ColorJitter(cfg.brightness, cfg.contrast, cfg.saturation, cfg.hue, p=cfg.jitter_p))
+        self.ops = nn.Sequential(*ops)
 
     def forward(self, batch: dict[str, Any]) -> dict[str, Any]:
         if OBS_IMAGES not in batch:
