@@ -82,6 +82,26 @@ def test_the_packed_copy_follows_weight_updates():
     assert not clone.__dict__.get("_inference_weights")
 
 
+def test_a_fused_optimizer_step_is_followed_once_marked():
+    """AdamW(fused=True) updates the weights without moving their version counters (torch 2.13 on
+    the CPU); ``mark_weights_changed`` makes every cache rebuild all the same."""
+    from dspv2.policies.precision import weights_signature
+
+    torch.manual_seed(0)
+    lin = PackedLinear(512, 1024)
+    x = torch.randn(6, 512)
+    optimizer = torch.optim.AdamW(lin.parameters(), lr=0.1, fused=True)
+    with torch.no_grad():
+        lin(x)
+    signature = weights_signature(lin)
+    lin(x).square().mean().backward()
+    optimizer.step()  # the caches cannot see this one by themselves
+    fast_linear.mark_weights_changed()
+    assert weights_signature(lin) != signature  # the bf16 copy is rebuilt too
+    with torch.no_grad():
+        torch.testing.assert_close(lin(x), F.linear(x, lin.weight, lin.bias), rtol=1e-5, atol=1e-5)
+
+
 def test_fused_linear_stacks_projections_and_fuses_the_activation():
     torch.manual_seed(0)
     owner = nn.Module()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -19,6 +20,7 @@ from dspv2.data.dataset import DatasetConfig, build_datasets, collate_samples
 from dspv2.data.episode import write_episode
 from dspv2.data.preprocess import PreprocessConfig, preprocess
 from dspv2.data.synthetic import make_synthetic_episode
+from dspv2.models.fast_linear import pack_linears
 from dspv2.observation import ObservationSpec
 from dspv2.pointcloud import PointCloudConfig
 from dspv2.policies.base import OptimizerPreset, Policy, PolicyConfig
@@ -58,6 +60,7 @@ class ToyPolicy(Policy):
             nn.Dropout(config.dropout),
             nn.Linear(config.hidden, config.chunk_size * d),
         )
+        pack_linears(self.net)  # the packed inference path, taken only where a test lowers its threshold
 
     def _features(self, obs):
         b = obs[OBS_STATE].shape[0]
@@ -311,6 +314,30 @@ def _train_cfg(tmp_path, steps, run="run"):
         val_batches=2,
         progress=False,
     )
+
+
+def test_the_held_out_loss_is_computed_with_the_current_weights(cache, monkeypatch):
+    """Validation runs without autograd, on the cached inference copies of the weights; the trainer's
+    fused AdamW step does not bump the weights' version counters, so the logged held-out loss of a
+    later validation must still equal that of the checkpoint saved at the same step (it was the
+    first validation's weights before: 0.015 logged against 0.0027 for the real checkpoint)."""
+    from dspv2.models import fast_linear
+    from dspv2.training.trainer import DistInfo, evaluate_loss
+
+    monkeypatch.setattr(fast_linear, "MIN_PACKED_MACS", 0)  # the toy's layers take the packed path
+    tmp_path, _, _ = cache
+    cfg = _train_cfg(tmp_path, 6, "val")
+    run_dir = train(cfg)
+    rows = [json.loads(line) for line in (run_dir / "train_history.jsonl").read_text().splitlines()]
+    logged = {r["step"]: r["val_loss"] for r in rows if "val_loss" in r}
+    assert set(logged) == {3, 6}
+    _, val_ds, _ = build_datasets(cfg.dataset, cfg.policy, seed=cfg.seed)
+    fresh = Policy.from_pretrained(run_dir / "checkpoints" / "000006" / "pretrained")
+    assert any(type(m) is fast_linear.PackedLinear for m in fresh.modules())
+    cpu = torch.device("cpu")
+    again = evaluate_loss(fresh, val_ds, cfg, cpu, DistInfo.from_env(), contextlib.nullcontext)
+    assert logged[6] == pytest.approx(again, rel=1e-5)
+    assert logged[6] != pytest.approx(logged[3], rel=1e-3)  # the weights did move between the two
 
 
 def _losses(run_dir: Path) -> list[float]:

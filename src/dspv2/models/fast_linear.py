@@ -12,9 +12,12 @@ product, same fp32 arithmetic; only the order of the sums differs (outputs agree
 
 The packed copy is cached on the module (not in its state, not copied with it) and rebuilt when the
 source weight changes (storage or version counter), like the stacked q/k/v weights. It costs the
-weight's memory once more. :func:`set_packed_linear` (or ``DSPV2_PACKED_LINEAR=0`` in the
-environment) turns the path off process-wide (benchmarks compare both; a build without oneDNN never
-takes it).
+weight's memory once more. A fused optimizer step (``AdamW(fused=True)`` on the CPU) changes the
+weights without bumping their version counters: whoever updates weights that way calls
+:func:`mark_weights_changed` after each step (the trainer does, through an optimizer hook), or an
+inference between steps (the held-out loss) reads the weights of an earlier step.
+:func:`set_packed_linear` (or ``DSPV2_PACKED_LINEAR=0`` in the environment) turns the path off
+process-wide (benchmarks compare both; a build without oneDNN never takes it).
 """
 
 from __future__ import annotations
@@ -44,7 +47,18 @@ def _available() -> bool:
 
 
 # DSPV2_PACKED_LINEAR=0 starts a process on torch's default path (to reproduce results from before it)
-_state = {"enabled": _available() and os.environ.get("DSPV2_PACKED_LINEAR", "1") != "0"}
+_state = {"enabled": _available() and os.environ.get("DSPV2_PACKED_LINEAR", "1") != "0", "generation": 0}
+
+
+def mark_weights_changed() -> None:
+    """Invalidate every cached inference copy of a weight in this process (one counter, O(1)): for
+    updates the version counters miss, such as a fused optimizer step."""
+    _state["generation"] += 1
+
+
+def weights_generation() -> int:
+    """How many times :func:`mark_weights_changed` was called (part of every cache key)."""
+    return _state["generation"]
 
 
 def packed_linear_enabled() -> bool:
@@ -95,7 +109,7 @@ def stacked_weights(
     Cached on ``owner`` under ``name`` and rebuilt when any of the source parameters changes
     (storage or version counter), so training between inferences never leaves it stale.
     """
-    key = tuple(
+    key = (_state["generation"],) + tuple(
         (lin.weight.data_ptr(), lin.weight._version, lin.weight.dtype)
         + (() if lin.bias is None else (lin.bias.data_ptr(), lin.bias._version))
         for lin in linears
@@ -122,7 +136,7 @@ def packed_matrix(owner: nn.Module, name: str, weight: Tensor) -> Tensor:
     """``weight`` viewed as (its first dim, the rest flattened), in oneDNN's layout for
     :func:`linear_packed` (a sparse convolution's (C_out, k, k, k, C_in) kernel, say); cached on
     ``owner`` under ``name`` and rebuilt when the weight changes."""
-    key = (weight.data_ptr(), weight._version, weight.dtype)
+    key = (_state["generation"], weight.data_ptr(), weight._version, weight.dtype)
     cache = _cache(owner)
     hit = cache.get(name)
     if hit is None or hit[0] != key:

@@ -71,9 +71,13 @@ def _warn_slow_cpu_bf16() -> None:
     )
 
 
-def weights_signature(model: nn.Module) -> tuple[tuple[int, int], ...]:
-    """Storage and version counter of every parameter and buffer: changes whenever any of them does."""
-    return tuple((t.data_ptr(), t._version) for t in itertools.chain(model.parameters(), model.buffers()))
+def weights_signature(model: nn.Module) -> tuple[int | tuple[int, int], ...]:
+    """Storage and version counter of every parameter and buffer: changes whenever any of them does
+    (and after :func:`~dspv2.models.fast_linear.mark_weights_changed`, for a fused optimizer step)."""
+    from dspv2.models.fast_linear import weights_generation
+
+    versions = tuple((t.data_ptr(), t._version) for t in itertools.chain(model.parameters(), model.buffers()))
+    return (weights_generation(),) + versions
 
 
 def merge_adapters(model: nn.Module) -> None:
