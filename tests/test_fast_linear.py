@@ -84,7 +84,7 @@ def test_the_packed_copy_follows_weight_updates():
 
 def test_a_fused_optimizer_step_is_followed_once_marked():
     """AdamW(fused=True) updates the weights without moving their version counters (torch 2.13 on
-    the CPU); ``mark_weights_changed`` makes every cache rebuild all the same."""
+    the CPU); the optimizer hook's ``mark_weights_changed`` makes every cache rebuild all the same."""
     from dspv2.policies.precision import weights_signature
 
     torch.manual_seed(0)
@@ -95,8 +95,7 @@ def test_a_fused_optimizer_step_is_followed_once_marked():
         lin(x)
     signature = weights_signature(lin)
     lin(x).square().mean().backward()
-    optimizer.step()  # the caches cannot see this one by themselves
-    fast_linear.mark_weights_changed()
+    optimizer.step()  # the versions stay; the global optimizer hook marks the weights changed
     assert weights_signature(lin) != signature  # the bf16 copy is rebuilt too
     with torch.no_grad():
         torch.testing.assert_close(lin(x), F.linear(x, lin.weight, lin.bias), rtol=1e-5, atol=1e-5)

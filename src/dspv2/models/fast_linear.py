@@ -13,9 +13,9 @@ product, same fp32 arithmetic; only the order of the sums differs (outputs agree
 The packed copy is cached on the module (not in its state, not copied with it) and rebuilt when the
 source weight changes (storage or version counter), like the stacked q/k/v weights. It costs the
 weight's memory once more. A fused optimizer step (``AdamW(fused=True)`` on the CPU) changes the
-weights without bumping their version counters: whoever updates weights that way calls
-:func:`mark_weights_changed` after each step (the trainer does, through an optimizer hook), or an
-inference between steps (the held-out loss) reads the weights of an earlier step.
+weights without bumping their version counters, so every optimizer step in the process calls
+:func:`mark_weights_changed` (a global optimizer hook registered here); without it an inference
+between steps (the held-out loss) reads the weights of an earlier step.
 :func:`set_packed_linear` (or ``DSPV2_PACKED_LINEAR=0`` in the environment) turns the path off
 process-wide (benchmarks compare both; a build without oneDNN never takes it).
 """
@@ -30,6 +30,7 @@ from contextlib import contextmanager
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.optim.optimizer import register_optimizer_step_post_hook
 
 # oneDNN picks its blocked weight layout for an expected number of rows: one for a few hundred rows
 # ran as fast or faster than the hints 1 and 18 at every row count measured (4, 18, 300).
@@ -54,6 +55,10 @@ def mark_weights_changed() -> None:
     """Invalidate every cached inference copy of a weight in this process (one counter, O(1)): for
     updates the version counters miss, such as a fused optimizer step."""
     _state["generation"] += 1
+
+
+# every optimizer's step, the trainer's or a user's own loop: fused steps leave the versions as they were
+register_optimizer_step_post_hook(lambda *_: mark_weights_changed())
 
 
 def weights_generation() -> int:
@@ -107,7 +112,7 @@ def stacked_weights(
     its own weight, not a copy); ``packed=True``: the weight in oneDNN's layout.
 
     Cached on ``owner`` under ``name`` and rebuilt when any of the source parameters changes
-    (storage or version counter), so training between inferences never leaves it stale.
+    (storage or version counter) or after an optimizer step (:func:`mark_weights_changed`).
     """
     key = (_state["generation"],) + tuple(
         (lin.weight.data_ptr(), lin.weight._version, lin.weight.dtype)

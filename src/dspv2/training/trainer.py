@@ -34,7 +34,6 @@ from dspv2.configs import ConfigError, load_config, save_config, to_dict
 from dspv2.constants import CONFIG_NAME, NORMALIZATION_NAME, WEIGHTS_NAME
 from dspv2.data.dataset import build_datasets, collate_samples
 from dspv2.errors import UserError
-from dspv2.models.fast_linear import mark_weights_changed
 from dspv2.normalization import NormalizationStats
 from dspv2.policies.base import get_policy_class, make_policy
 from dspv2.training.checkpoint import (
@@ -350,10 +349,6 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
         weight_decay=opt_cfg.weight_decay,
         fused=True,  # one kernel for all parameters (CPU and CUDA): several times faster steps
     )
-    # the fused step leaves the parameters' version counters as they were, which is how the inference
-    # caches (packed and stacked linear weights) notice an update: without this the held-out loss is
-    # computed with the weights of the first validation
-    optimizer.register_step_post_hook(lambda *_: mark_weights_changed())
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, cosine_with_warmup(opt_cfg.warmup_steps, cfg.steps, opt_cfg.schedule, opt_cfg.min_lr_ratio)
     )
